@@ -1,0 +1,42 @@
+"""jaxmesh: physics-based, statistically constrained medial deformable models in JAX.
+
+An implementation of Hamarneh & McInerney, "Physics-Based Shape Deformations for
+Medical Image Analysis" (SPIE Medical Imaging 2003). Coordinates are (row, col)
+pixels throughout.
+"""
+
+from .forces import Drag as Drag
+from .forces import RotationForce as RotationForce
+from .forces import TranslationForce as TranslationForce
+from .forces import UserForce as UserForce
+from .forces import center_of_mass as center_of_mass
+from .forces import kinetic_energy as kinetic_energy
+from .forces import spring_energy as spring_energy
+from .forces import spring_forces as spring_forces
+from .forces import user_force as user_force
+from .integrate import INTEGRATORS as INTEGRATORS
+from .integrate import RK4 as RK4
+from .integrate import Euler as Euler
+from .integrate import ForwardEuler as ForwardEuler
+from .integrate import ImplicitEuler as ImplicitEuler
+from .integrate import Integrator as Integrator
+from .integrate import NonFiniteError as NonFiniteError
+from .integrate import SimulationInfo as SimulationInfo
+from .integrate import Status as Status
+from .integrate import Verlet as Verlet
+from .integrate import internal_forces as internal_forces
+from .integrate import simulate as simulate
+from .integrate import stability_bound as stability_bound
+from .integrate import stiffness_mode as stiffness_mode
+from .mesh import Ladder as Ladder
+from .mesh import Mesh as Mesh
+from .mesh import SpringKind as SpringKind
+from .mesh import make_mesh as make_mesh
+from .templates import STRUCTURES as STRUCTURES
+from .templates import arch as arch
+from .templates import from_medial as from_medial
+from .templates import ribbon as ribbon
+from .io import load_mesh as load_mesh
+from .io import save_mesh as save_mesh
+
+__version__ = "0.1.0"

@@ -1,0 +1,93 @@
+"""Matplotlib figures of meshes (springs coloured by kind, as in paper Figs. 1 and 9).
+
+Images are drawn with ``imshow`` (row down, col right); points given in
+``(row, col)`` are plotted at ``x = col, y = row``.
+"""
+
+from __future__ import annotations
+
+import io as _io
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.collections import LineCollection  # noqa: E402
+
+from .io import atomic_write  # noqa: E402
+from .mesh import SpringKind  # noqa: E402
+
+__all__ = ["KIND_COLORS", "plot_mesh", "save_figure"]
+
+#: Colour of each spring kind.
+KIND_COLORS = {
+    SpringKind.STRETCH: "#d62728",
+    SpringKind.BEND: "#9467bd",
+    SpringKind.THICKNESS_LEFT: "#1f77b4",
+    SpringKind.THICKNESS_RIGHT: "#17becf",
+    SpringKind.BOUNDARY: "#2ca02c",
+    SpringKind.SHEAR: "#bbbbbb",
+}
+
+
+def plot_mesh(ax, mesh, *, kinds=None, by_kind=True, color="k", lw=1.0, nodes=True, legend=False, alpha=1.0,
+              outline=False):
+    """Draw ``mesh`` on ``ax``.
+
+    Parameters
+    ----------
+    ax : matplotlib Axes
+    mesh : Mesh
+    kinds : iterable of SpringKind or None
+        Only draw these kinds (all by default).
+    by_kind : bool
+        Colour springs by kind (:data:`KIND_COLORS`), else all in ``color``.
+    nodes : bool
+        Mark medial (black) and boundary (white) nodes.
+    outline : bool
+        Also draw the boundary polygon in ``color``.
+    """
+    x = np.asarray(mesh.x)
+    sp = np.asarray(mesh.springs)
+    kind = np.asarray(mesh.kind)
+    show = set(int(k) for k in (kinds if kinds is not None else SpringKind))
+    order = [SpringKind.SHEAR, SpringKind.BOUNDARY, SpringKind.BEND, SpringKind.THICKNESS_LEFT,
+             SpringKind.THICKNESS_RIGHT, SpringKind.STRETCH]
+    for k in order:
+        if int(k) not in show:
+            continue
+        sel = kind == int(k)
+        if not sel.any():
+            continue
+        segs = np.stack([x[sp[sel, 0]][:, ::-1], x[sp[sel, 1]][:, ::-1]], axis=1)
+        ax.add_collection(
+            LineCollection(segs, colors=KIND_COLORS[k] if by_kind else color, linewidths=lw, alpha=alpha,
+                           label=k.name.lower().replace("_", " ") if by_kind else "_nolegend_")
+        )
+    if outline:
+        poly = np.asarray(mesh.boundary_polygon())
+        poly = np.concatenate([poly, poly[:1]])
+        ax.plot(poly[:, 1], poly[:, 0], "-", color=color, lw=lw * 1.5, alpha=alpha)
+    if nodes:
+        med = np.asarray(mesh.medial)
+        bnd = np.concatenate([np.asarray(mesh.left), np.asarray(mesh.right)]).astype(int)
+        ax.plot(x[bnd, 1], x[bnd, 0], "o", ms=2.5, mfc="w", mec="k", mew=0.5, alpha=alpha)
+        ax.plot(x[med, 1], x[med, 0], "o", ms=2.5, color="k", alpha=alpha)
+    ax.set_aspect("equal")
+    if not ax.yaxis_inverted():
+        ax.invert_yaxis()
+    ax.autoscale_view()
+    if legend:
+        ax.legend(loc="best", fontsize=6, frameon=False)
+    return ax
+
+
+def save_figure(fig, path, dpi=120):
+    """Save ``fig`` as PNG to ``path`` atomically, then close it."""
+    buf = _io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    plt.close(fig)
+    with atomic_write(path, "wb") as f:
+        f.write(buf.getvalue())
+    return path

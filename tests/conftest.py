@@ -1,0 +1,35 @@
+"""Test configuration: float64 available, strict rank promotion, headless matplotlib."""
+
+import os
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_rank_promotion", "raise")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+import jaxmesh as jm  # noqa: E402
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(0)
+
+
+def perturbed(mesh, scale=1.0, seed=0):
+    """The mesh with its positions jittered by N(0, scale^2) px (rest lengths kept)."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    r = np.random.default_rng(seed).normal(size=mesh.x.shape) * scale
+    return dataclasses.replace(mesh, x=mesh.x + jnp.asarray(r, mesh.x.dtype))
+
+
+@pytest.fixture
+def small_ribbon():
+    return jm.ribbon(n_medial=7, length=60.0, width=16.0, center=(50.0, 50.0), dtype="float64")
