@@ -16,6 +16,7 @@ from .forces import spring_forces as spring_forces
 from .forces import user_force as user_force
 from .integrate import INTEGRATORS as INTEGRATORS
 from .integrate import RK4 as RK4
+from .integrate import RestRamp as RestRamp
 from .integrate import Euler as Euler
 from .integrate import ForwardEuler as ForwardEuler
 from .integrate import ImplicitEuler as ImplicitEuler

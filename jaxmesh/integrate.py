@@ -38,6 +38,7 @@ __all__ = [
     "Integrator",
     "NonFiniteError",
     "RK4",
+    "RestRamp",
     "SimulationInfo",
     "State",
     "Status",
@@ -434,6 +435,38 @@ class SimulationInfo:
     dt_bound: Any
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class RestRamp:
+    """Spring actuation (paper sec. 3.2): rest lengths that change while the dynamics run.
+
+    ``rest(t) = start + s(t) (end - start)`` with ``s`` ramping smoothly
+    (smoothstep, C1) from 0 at ``t0`` to 1 at ``t1``, held at the ends. With
+    ``t1 <= t0`` the change is a step at ``t0``. Pass it as
+    ``simulate(..., actuation=RestRamp(...))``; the mesh's own ``rest`` is then
+    ignored.
+
+    Parameters
+    ----------
+    start, end : (S,) float
+        Rest lengths before and after, pixels.
+    t0, t1 : float
+        Start and end times of the ramp.
+    """
+
+    start: Any
+    end: Any
+    t0: Any = 0.0
+    t1: Any = 0.0
+
+    def rest(self, t):
+        span = self.t1 - self.t0
+        s = jnp.where(span > 0, (t - self.t0) / jnp.where(span > 0, span, 1.0), jnp.where(t >= self.t0, 1.0, 0.0))
+        s = jnp.clip(s, 0.0, 1.0)
+        s = s * s * (3.0 - 2.0 * s)
+        return self.start + s.astype(self.start.dtype) * (self.end - self.start)
+
+
 def _max_speed(v):
     return jnp.sqrt(jnp.max(v[0] * v[0] + v[1] * v[1]))
 
@@ -442,13 +475,14 @@ def _max_speed(v):
     jax.jit,
     static_argnames=("integ", "steps", "record_every", "checkpoint", "use_tol", "want_bound", "structured"),
 )
-def _simulate_core(mesh, dt, terms, inv_mass, tol, kv_bound, *, integ, steps, record_every, checkpoint,
-                   use_tol, want_bound, structured):
+def _simulate_core(mesh, dt, terms, inv_mass, tol, kv_bound, actuation, *, integ, steps, record_every,
+                   checkpoint, use_tol, want_bound, structured):
     dtype = mesh.x.dtype
     dt = jnp.asarray(dt, dtype)
 
     def accel(x, v, t):
-        f = internal_forces(mesh, x, v, structured=structured)
+        m = mesh if actuation is None else dataclasses.replace(mesh, rest=actuation.rest(t))
+        f = internal_forces(m, x, v, structured=structured)
         for term in terms:
             f = f + term(x, v, t, mesh)
         return f * inv_mass[None, :]
@@ -536,6 +570,7 @@ def simulate(
     kv=None,
     forces=(),
     fixed=None,
+    actuation=None,
     tol=None,
     record_every: int | None = None,
     checkpoint: bool = False,
@@ -570,6 +605,9 @@ def simulate(
         not given is neither computed nor compiled.
     fixed : int array-like or None
         Indices of nodes held fixed (infinite mass).
+    actuation : RestRamp or None
+        Time-varying rest lengths (spring actuation, paper sec. 3.2); an object
+        with ``rest(t) -> (S,)``. None keeps ``mesh.rest``.
     tol : float or None
         Stop early once the largest node speed falls below ``tol`` (a masked
         scan, so ``grad`` still works). ``None`` compiles no test.
@@ -634,7 +672,9 @@ def simulate(
             f"simulate takes one mesh, got x of shape {mesh.x.shape}; use jax.vmap(simulate) for a batch"
         )
     dtype = mesh.x.dtype
-    concrete = is_concrete(mesh, dt, kv, tuple(forces), fixed, tol)
+    if actuation is not None and not callable(getattr(actuation, "rest", None)):
+        raise ValueError(f"actuation={actuation!r} must have a rest(t) method, e.g. jm.RestRamp(start, end, t0, t1)")
+    concrete = is_concrete(mesh, dt, kv, tuple(forces), fixed, tol, actuation)
     for name, val in (("dt", dt), ("kv", kv), ("tol", tol)):
         if val is None:
             continue
@@ -678,6 +718,7 @@ def simulate(
         inv_mass,
         None if tol is None else jnp.asarray(tol, dtype),
         kv_b,
+        actuation,
         integ=integ,
         steps=steps,
         record_every=record_every,

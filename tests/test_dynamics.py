@@ -385,3 +385,13 @@ def test_trajectory_recording(small_ribbon):
 def test_bad_options(small_ribbon, kw, match):
     with pytest.raises(ValueError, match=match):
         jm.simulate(small_ribbon, **kw)
+
+
+def test_rest_ramp_actuation_reaches_scaled_equilibrium(small_ribbon):
+    ramp = jm.RestRamp(small_ribbon.rest, 1.2 * small_ribbon.rest, t0=0.0, t1=5.0)
+    np.testing.assert_allclose(np.asarray(ramp.rest(0.0)), np.asarray(small_ribbon.rest))
+    np.testing.assert_allclose(np.asarray(ramp.rest(2.5)), 1.1 * np.asarray(small_ribbon.rest))  # smoothstep(1/2)
+    np.testing.assert_allclose(np.asarray(ramp.rest(9.0)), 1.2 * np.asarray(small_ribbon.rest))
+    out = jm.simulate(small_ribbon, dt=0.05, steps=2000, kv=0.5, actuation=ramp)
+    # scaling every rest length by 1.2 has a stress-free equilibrium: the mesh scaled by 1.2
+    np.testing.assert_allclose(np.asarray(out.lengths()), 1.2 * np.asarray(small_ribbon.rest), rtol=1e-4)
