@@ -50,6 +50,12 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _cmd_bench(args) -> int:
+    from jaxmesh.bench import main as bench_main
+
+    return bench_main(args.rest)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxmesh", description="Physics-based medial deformable models in JAX.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -57,12 +63,18 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="run the main job on the embedded default data and write a figure")
     d.add_argument("--out", default="jaxmesh-demo", help="output folder (default: ./jaxmesh-demo)")
     d.set_defaults(func=_cmd_demo)
+
+    b = sub.add_parser("bench", help="dynamics speed/accuracy benchmark (tables to results/bench)", add_help=False)
+    b.set_defaults(func=_cmd_bench)
     return p
 
 
 def main(argv=None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, rest = parser.parse_known_args(argv)
+    if args.command != "bench" and rest:
+        parser.error(f"unrecognized arguments: {' '.join(rest)}")
+    args.rest = rest
     try:
         return int(args.func(args) or 0)
     except CLIError as e:

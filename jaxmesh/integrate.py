@@ -301,14 +301,26 @@ def _ladder_spring_forces(x, v, rest, ks, kd, layout: Ladder):
     return f.reshape(2, 3 * m)
 
 
+#: Smallest ladder (medial nodes) for which ``structured=None`` picks the slice path.
+#: Measured on a 2-core x86-64 CPU (``jaxmesh bench``): XLA's gather/scatter is faster
+#: below about 1000 medial nodes (fewer, larger kernels), the slice path above, where
+#: the scatter's working set leaves the cache.
+LADDER_MIN_MEDIAL = 1000
+
+
 def internal_forces(mesh: Mesh, x, v, *, structured: bool | None = None):
     """Spring forces (paper eq. 2) on ``(2, N)`` positions/velocities of ``mesh``.
 
-    Uses contiguous slices when the mesh has a :class:`~jaxmesh.mesh.Ladder`
-    layout (``structured=None`` or ``True``), the general gather/scatter
-    otherwise (or with ``structured=False``). Both give the same forces.
+    ``structured=True`` uses contiguous slices of the regular ladder (needs a
+    :class:`~jaxmesh.mesh.Ladder` layout); ``False`` the general gather/scatter;
+    ``None`` (default) picks the slice path for ladders of at least
+    :data:`LADDER_MIN_MEDIAL` medial nodes, the faster choice measured on CPU.
+    Both paths give the same forces (to rounding).
     """
-    use_ladder = mesh.layout is not None if structured is None else bool(structured)
+    if structured is None:
+        use_ladder = mesh.layout is not None and mesh.layout.n_medial >= LADDER_MIN_MEDIAL
+    else:
+        use_ladder = bool(structured)
     if use_ladder:
         if mesh.layout is None:
             raise ValueError("structured=True needs a mesh with a Ladder layout; pass structured=None")
@@ -394,10 +406,11 @@ def stability_bound(integrator, w2, g):
     return jnp.where(w > 0, lo, jnp.inf)
 
 
-@jax.jit
-def _bound_all(mesh, kv, inv_mass):
+@functools.partial(jax.jit, static_argnums=0)
+def _dt_bound(integ, mesh, kv, inv_mass):
+    """(bound, w2, g) in one compiled call (the guard runs on every concrete simulate call)."""
     w2, g = stiffness_mode(mesh, kv=kv, inv_mass=inv_mass)
-    return w2, g
+    return stability_bound(integ, w2, g), w2, g
 
 
 # -----------------------------------------------------------------------------------------
@@ -629,7 +642,7 @@ def simulate(
         info's status (requires ``return_info=True``).
     structured : bool or None
         Force the ladder slice path (True) or the general scatter path (False);
-        None picks the ladder path when the mesh has a Ladder layout.
+        None picks the faster one for the mesh (see :func:`internal_forces`).
 
     Returns
     -------
@@ -699,8 +712,8 @@ def simulate(
 
     bound = None
     if check_stability and concrete and integ.explicit:
-        w2, g = _bound_all(mesh, kv_b, inv_mass)
-        bound = float(stability_bound(integ, w2, g))
+        bound, w2, g = _dt_bound(integ, mesh, kv_b, inv_mass)
+        bound = float(bound)
         dtv = float(np.asarray(dt))
         if dtv > bound:
             w = math.sqrt(max(float(w2), 0.0))

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 from typing import Any
 
 import jax
@@ -120,6 +121,17 @@ def ladder_springs(n_medial: int, kinds=tuple(SpringKind)) -> list[tuple[int, np
         k = np.arange(count, dtype=np.int32)
         out.append((kind, bi * m + si + k, bj * m + sj + k))
     return out
+
+
+@functools.lru_cache(maxsize=64)
+def _ladder_table(n_medial: int, kinds: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Cached (S, 2) springs and (S,) kinds of a ladder (read-only arrays)."""
+    groups = ladder_springs(n_medial, kinds)
+    springs = np.concatenate([np.stack([i, j], 1) for _, i, j in groups]).astype(np.int32)
+    kind = np.concatenate([np.full(len(i), k, np.int32) for k, i, _ in groups])
+    springs.flags.writeable = False
+    kind.flags.writeable = False
+    return springs, kind
 
 
 def _is_array(a: Any) -> bool:
@@ -234,7 +246,7 @@ class Mesh:
                 )
         if self.layout is not None and not batch:
             m = self.layout.n_medial
-            ns = sum(len(i) for _, i, _ in ladder_springs(m, self.layout.kinds))
+            ns = len(_ladder_table(m, self.layout.kinds)[0])
             if n != 3 * m or s != ns:
                 raise ValueError(
                     f"Mesh layout {self.layout} needs {3 * m} nodes and {ns} springs, got {n} and {s}; "
@@ -243,12 +255,13 @@ class Mesh:
 
     def _check_values(self):
         n = self.x.shape[-2]
-        springs = np.asarray(self.springs)
-        mass = np.asarray(self.mass)
+        host = dict(zip(_FIELDS, jax.device_get(tuple(getattr(self, f) for f in _FIELDS))))
+        springs = np.asarray(host["springs"])
+        mass = np.asarray(host["mass"])
         if not np.all(mass > 0):
             raise ValueError(f"Mesh field 'mass' must be > 0 everywhere; smallest value is {mass.min()!r}")
         for name in ("rest", "ks", "kd"):
-            a = np.asarray(getattr(self, name))
+            a = np.asarray(host[name])
             if not np.all(np.isfinite(a)) or (a.size and a.min() < 0):
                 bad = a[~np.isfinite(a)][:1] if not np.all(np.isfinite(a)) else [a.min()]
                 raise ValueError(f"Mesh field '{name}' must be finite and >= 0; found {bad[0]!r}")
@@ -258,7 +271,7 @@ class Mesh:
                     f"Mesh field 'springs' has node index {springs.min() if springs.min() < 0 else springs.max()} "
                     f"out of range for {n} nodes; indices must be in [0, {n - 1}]"
                 )
-            flat = springs.reshape(-1, springs.shape[-2], 2)
+            flat = springs.reshape(-1, springs.shape[-2], 2).astype(np.int64)
             for sp in flat:
                 self_loop = sp[:, 0] == sp[:, 1]
                 if self_loop.any():
@@ -266,25 +279,23 @@ class Mesh:
                     raise ValueError(
                         f"Mesh field 'springs' row {k} connects node {sp[k, 0]} to itself; remove self-springs"
                     )
-                key = np.sort(sp, axis=1)
-                _, first, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
-                if (counts > 1).any():
-                    dup = key[first[np.argmax(counts > 1)]]
+                key = np.sort(np.minimum(sp[:, 0], sp[:, 1]) * n + np.maximum(sp[:, 0], sp[:, 1]))
+                dup = np.flatnonzero(key[1:] == key[:-1])
+                if dup.size:
+                    a, b = divmod(int(key[dup[0]]), n)
                     raise ValueError(
-                        f"Mesh field 'springs' has duplicate springs between nodes {int(dup[0])} and "
-                        f"{int(dup[1])}; each node pair may be connected once"
+                        f"Mesh field 'springs' has duplicate springs between nodes {a} and "
+                        f"{b}; each node pair may be connected once"
                     )
-        kind = np.asarray(self.kind)
+        kind = np.asarray(host["kind"])
         if kind.size and (kind.min() < 0 or kind.max() > max(SpringKind)):
             raise ValueError(f"Mesh field 'kind' has value {kind.max()!r} outside jm.SpringKind (0..5)")
         for name in ("medial", "left", "right"):
-            idx = np.asarray(getattr(self, name))
+            idx = np.asarray(host[name])
             if idx.size and (idx.min() < 0 or idx.max() >= n):
                 raise ValueError(f"Mesh field '{name}' has node indices outside [0, {n - 1}]")
         if self.layout is not None and self.x.ndim == 2:
-            want = np.concatenate(
-                [np.stack([i, j], 1) for _, i, j in ladder_springs(self.layout.n_medial, self.layout.kinds)]
-            )
+            want = _ladder_table(self.layout.n_medial, self.layout.kinds)[0]
             if not np.array_equal(springs, want):
                 raise ValueError(
                     "Mesh field 'springs' does not match its Ladder layout; "

@@ -18,7 +18,7 @@ from collections.abc import Mapping, Sequence
 import jax.numpy as jnp
 import numpy as np
 
-from .mesh import Ladder, Mesh, SpringKind, ladder_springs
+from .mesh import Ladder, Mesh, SpringKind, _ladder_table
 
 __all__ = ["STRUCTURES", "arch", "from_medial", "ribbon"]
 
@@ -106,9 +106,7 @@ def from_medial(
     m = med.shape[0]
     kinds = _kinds(structure)
     layout = Ladder(m, kinds)
-    groups = ladder_springs(m, layout.kinds)
-    springs = np.concatenate([np.stack([i, j], 1) for _, i, j in groups]).astype(np.int32)
-    kind = np.concatenate([np.full(len(i), k, np.int32) for k, i, _ in groups])
+    springs, kind = _ladder_table(m, layout.kinds)
     x = np.concatenate([med, lef, rig])
     d = x[springs[:, 0]] - x[springs[:, 1]]
     rest = np.sqrt(np.sum(d * d, axis=1))
