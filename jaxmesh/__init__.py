@@ -14,6 +14,15 @@ from .forces import kinetic_energy as kinetic_energy
 from .forces import spring_energy as spring_energy
 from .forces import spring_forces as spring_forces
 from .forces import user_force as user_force
+from .image import EdgeForce as EdgeForce
+from .image import ImageField as ImageField
+from .image import MedialRidgeForce as MedialRidgeForce
+from .image import PolarityEdgeForce as PolarityEdgeForce
+from .image import PolygonEdgeForce as PolygonEdgeForce
+from .image import estimate_polarity as estimate_polarity
+from .image import image_force as image_force
+from .image import image_potential as image_potential
+from .image import intensity_field as intensity_field
 from .integrate import INTEGRATORS as INTEGRATORS
 from .integrate import RK4 as RK4
 from .integrate import RestRamp as RestRamp
