@@ -266,7 +266,7 @@ def estimate_polarity(image, mask, *, ring: int = 3) -> float:
     mask : (H, W) bool array-like
         The (rough) initial object.
     """
-    from skimage.morphology import binary_dilation, disk
+    from skimage.morphology import dilation, disk
 
     a = _as_image(image)
     m = np.asarray(mask).astype(bool)
@@ -274,7 +274,7 @@ def estimate_polarity(image, mask, *, ring: int = 3) -> float:
         raise ValueError(f"mask has shape {m.shape}; expected the image's shape {a.shape}")
     if not m.any() or m.all():
         raise ValueError("mask is empty or covers the whole image; polarity cannot be estimated")
-    band = binary_dilation(m, disk(ring)) & ~m
+    band = dilation(m, disk(ring)) & ~m
     if not band.any():
         return 1.0
     return 1.0 if float(np.median(a[m])) >= float(np.median(a[band])) else -1.0

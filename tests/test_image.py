@@ -146,17 +146,17 @@ def test_polarity_energy_is_lowest_at_the_true_edge(invert):
     pol = estimate_polarity(img, _band(False) > 0.5)
     assert pol == (-1.0 if invert else 1.0)
     widths = np.arange(2.0, 26.0, 1.0)
-    energies = []
-    for w in widths:
-        mesh = jm.ribbon(n_medial=9, length=80.0, width=w, center=(40.0, 60.0), dtype="float64")
-        energies.append(float(PolarityEdgeForce.create(field, mesh, polarity=pol).energy(mesh.x.T)))
-    best = widths[int(np.argmin(energies))]
-    assert abs(best - 13.0) <= 1.0, (best, energies)  # the band is 13 px wide (rows 34..46)
-    wrong = [float(PolarityEdgeForce.create(field, jm.ribbon(n_medial=9, length=80.0, width=w,
-                                                             center=(40.0, 60.0), dtype="float64"),
-                                            polarity=-pol).energy(
-        jm.ribbon(n_medial=9, length=80.0, width=w, center=(40.0, 60.0), dtype="float64").x.T)) for w in widths]
-    assert abs(widths[int(np.argmax(wrong))] - 13.0) <= 1.0  # the wrong polarity makes the edge a maximum
+
+    def ribbon(w):
+        return jm.ribbon(n_medial=9, length=80.0, width=w, center=(40.0, 60.0), dtype="float64")
+
+    # one fixed (parametric) sampling, moved with the nodes, as during a simulation
+    right = PolarityEdgeForce.create(field, ribbon(13.0), polarity=pol)
+    wrong = PolarityEdgeForce.create(field, ribbon(13.0), polarity=-pol)
+    e_right = [float(right.energy(ribbon(w).x.T)) for w in widths]
+    e_wrong = [float(wrong.energy(ribbon(w).x.T)) for w in widths]
+    assert abs(widths[int(np.argmin(e_right))] - 13.0) <= 1.0, e_right  # the band is 13 px wide (rows 34..46)
+    assert abs(widths[int(np.argmax(e_wrong))] - 13.0) <= 1.0  # the wrong polarity makes the edge a maximum
 
 
 def test_image_forces_pull_a_ribbon_onto_a_band():
