@@ -31,6 +31,7 @@ from .forces import Drag, safe_norm, spring_forces, spring_pair_force
 from .mesh import Ladder, Mesh, is_concrete, ladder_groups
 
 __all__ = [
+    "DIVERGENCE_FACTOR",
     "Euler",
     "ForwardEuler",
     "INTEGRATORS",
@@ -58,10 +59,18 @@ class Status(enum.IntEnum):
     CONVERGED = 1  #: stopped early: max |v| fell below ``tol``
     NONFINITE = 2  #: the state became NaN or inf (see ``first_nonfinite_step``)
     UNSTABLE_DT = 3  #: dt exceeds the stability bound (in-graph check under a transformation)
+    DIVERGED = 4  #: finite, but a spring ended stretched past ``DIVERGENCE_FACTOR`` x the longest rest length
 
 
 class NonFiniteError(FloatingPointError):
-    """The simulated state became NaN or inf."""
+    """The simulated state became NaN or inf, or diverged (see :class:`Status`)."""
+
+
+#: A final state with some ``| |x_i - x_j| - r_ij |`` above this factor times
+#: ``max(max r, 1 px)`` counts as diverged: far beyond any deformation a mesh
+#: survives, so normal scenes never trip it, while an explosion that stays
+#: finite (image forces are bounded, so nodes can be flung off the image) does.
+DIVERGENCE_FACTOR = 10.0
 
 
 class State(NamedTuple):
@@ -546,6 +555,10 @@ def _simulate_core(mesh, dt, terms, inv_mass, tol, kv_bound, actuation, *, integ
             traj = times = None
 
     state, k, done, bad = carry
+    rest_end = mesh.rest if actuation is None else actuation.rest(k.astype(dtype) * dt)
+    d_end = state.x[:, mesh.springs[:, 0]] - state.x[:, mesh.springs[:, 1]]
+    strain = jnp.max(jnp.abs(safe_norm(d_end, axis=0) - rest_end)) if mesh.springs.shape[0] else jnp.zeros((), dtype)
+    diverged = strain > DIVERGENCE_FACTOR * jnp.maximum(jnp.max(rest_end, initial=0.0), 1.0)
     if want_bound:
         frozen = jax.lax.stop_gradient((mesh, kv_bound, inv_mass))
         w2, g = stiffness_mode(frozen[0], kv=frozen[1], inv_mass=frozen[2])
@@ -555,7 +568,11 @@ def _simulate_core(mesh, dt, terms, inv_mass, tol, kv_bound, actuation, *, integ
     status = jnp.where(
         bad >= 0,
         Status.NONFINITE,
-        jnp.where(want_bound & (dt > bound), Status.UNSTABLE_DT, jnp.where(done, Status.CONVERGED, Status.OK)),
+        jnp.where(
+            diverged,
+            Status.DIVERGED,
+            jnp.where(want_bound & (dt > bound), Status.UNSTABLE_DT, jnp.where(done, Status.CONVERGED, Status.OK)),
+        ),
     ).astype(jnp.int32)
     out = dataclasses.replace(mesh, x=state.x.T, v=state.v.T)
     info = SimulationInfo(
@@ -638,8 +655,9 @@ def simulate(
         ``False`` is the explicit override.
     raise_on_nonfinite : bool
         With concrete inputs, raise :class:`NonFiniteError` (naming the first bad
-        step) if the state becomes NaN or inf. ``False`` reports it only in the
-        info's status (requires ``return_info=True``).
+        step) if the state becomes NaN or inf, or diverges while finite
+        (``Status.DIVERGED``). ``False`` reports it only in the info's status
+        (requires ``return_info=True``).
     structured : bool or None
         Force the ladder slice path (True) or the general scatter path (False);
         None picks the faster one for the mesh (see :func:`internal_forces`).
@@ -753,5 +771,11 @@ def simulate(
                 f"(t={bad * float(np.asarray(dt)):.4g}) with integrator '{integ.name}', "
                 f"dt={float(np.asarray(dt)):.4g}{b}; lower dt, add damping (kv), "
                 "or weaken the external forces"
+            )
+        if int(info.status) == Status.DIVERGED:
+            raise NonFiniteError(
+                f"simulate: the mesh diverged (a spring ended more than {DIVERGENCE_FACTOR:g}x the longest rest "
+                f"length away from its rest length) with integrator '{integ.name}', dt={float(np.asarray(dt)):.4g}; "
+                "lower dt, add damping (kv), or weaken the external forces (k_ext)"
             )
     return (out, info) if return_info else out

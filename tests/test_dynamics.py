@@ -395,3 +395,15 @@ def test_rest_ramp_actuation_reaches_scaled_equilibrium(small_ribbon):
     out = jm.simulate(small_ribbon, dt=0.05, steps=2000, kv=0.5, actuation=ramp)
     # scaling every rest length by 1.2 has a stress-free equilibrium: the mesh scaled by 1.2
     np.testing.assert_allclose(np.asarray(out.lengths()), 1.2 * np.asarray(small_ribbon.rest), rtol=1e-4)
+
+
+def test_finite_divergence_is_caught(small_ribbon):
+    # a huge, bounded pull flings one node away: the state stays finite but the mesh is torn
+    drag = jm.user_force(0, [[1e7, 1e7]], stiffness=1e3, dtype="float64")
+    with pytest.raises(jm.NonFiniteError, match="diverged"):
+        jm.simulate(small_ribbon, dt=0.001, steps=2000, forces=(drag,))
+    _, info = jm.simulate(small_ribbon, dt=0.001, steps=2000, forces=(drag,), return_info=True,
+                          raise_on_nonfinite=False)
+    assert int(info.status) == jm.Status.DIVERGED
+    _, ok = jm.simulate(perturbed(small_ribbon, 1.0), dt=0.05, steps=200, kv=0.5, return_info=True)
+    assert int(ok.status) == jm.Status.OK
