@@ -57,7 +57,8 @@ def test_spring_forces_match_numpy_and_sum_to_zero(small_ribbon):
     np.testing.assert_allclose(np.asarray(f), ref, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(np.asarray(f).sum(0), 0.0, atol=1e-10)  # momentum conservation
     # angular momentum: internal central forces exert no net torque
-    torque = np.sum(np.cross(np.asarray(mesh.x), np.asarray(f)))
+    xx, ff = np.asarray(mesh.x), np.asarray(f)
+    torque = np.sum(xx[:, 0] * ff[:, 1] - xx[:, 1] * ff[:, 0])
     assert abs(torque) < 1e-8
 
 
