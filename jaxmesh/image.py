@@ -30,7 +30,13 @@ Force terms for :func:`jaxmesh.simulate` (``forces=(...)``):
   (grad I_s(p_s) . n_out)``, minimised where the intensity falls (bright
   inside, polarity +1) or rises (dark inside, polarity -1) outward;
 * :class:`MedialRidgeForce`: optional attraction of medial nodes to the ridge of
-  the (polarity-signed) smoothed intensity, ``f = k_med * polarity * grad I_s``.
+  the (polarity-signed) smoothed intensity, ``f = k_med * polarity * grad I_s``;
+* :class:`RegionForce`: a region term beyond the paper (Chan-Vese-like):
+  ``E = -k_reg integral over the mesh of f``, ``f = polarity (I_s - tau) /
+  contrast``, so the mesh grows over pixels brighter than ``tau`` and shrinks
+  off darker ones. The area integral is a boundary integral (divergence
+  theorem, ``integral f dA = contour integral G n_row ds`` with ``dG/drow = f``),
+  evaluated on the same polygon samples, so it costs no more than an edge term.
 
 All coordinates are (row, col) pixels.
 """
@@ -53,6 +59,8 @@ __all__ = [
     "MedialRidgeForce",
     "PolarityEdgeForce",
     "PolygonEdgeForce",
+    "RegionForce",
+    "region_field",
     "boundary_nodes",
     "estimate_polarity",
     "image_force",
@@ -289,22 +297,26 @@ def boundary_nodes(mesh) -> np.ndarray:
                                      np.asarray(mesh.medial)[[0, -1]]])).astype(np.int32)
 
 
-def polygon_samples(mesh, *, spacing: float = 1.0, min_per_edge: int = 1):
+def polygon_samples(mesh, *, spacing: float = 1.0, min_per_edge: int = 1, per_edge: int | None = None):
     """Fixed sampling of the boundary polygon at about ``spacing`` px of arc length.
 
     The polygon is ``medial[0], left..., medial[-1], right reversed...`` (closed).
     Returns ``(a, b, tau, w)``: sample ``s`` lies at ``(1 - tau_s) x[a_s] + tau_s
     x[b_s]`` on the edge from node ``a_s`` to ``b_s``; ``w_s = 1/n_edge`` so each
     edge carries the weight of one node. Counts come from the mesh's current
-    edge lengths (numpy, outside jit); the parametric positions then move with
-    the nodes.
+    edge lengths (numpy, outside jit), or are ``per_edge`` on every edge (a
+    fixed sample count, so that meshes of one topology share one compiled
+    program); the parametric positions then move with the nodes.
     """
     idx = np.concatenate([np.asarray(mesh.medial)[:1], np.asarray(mesh.left), np.asarray(mesh.medial)[-1:],
                           np.asarray(mesh.right)[::-1]]).astype(np.int32)
     x = np.asarray(mesh.x, np.float64)
     a, b = idx, np.roll(idx, -1)
     lengths = np.linalg.norm(x[b] - x[a], axis=1)
-    counts = np.maximum(min_per_edge, np.ceil(lengths / float(spacing)).astype(int))
+    if per_edge is not None:
+        counts = np.full(len(a), max(1, int(per_edge)))
+    else:
+        counts = np.maximum(min_per_edge, np.ceil(lengths / float(spacing)).astype(int))
     aa = np.repeat(a, counts)
     bb = np.repeat(b, counts)
     tau = np.concatenate([(np.arange(n) + 0.5) / n for n in counts])
@@ -360,8 +372,8 @@ class PolygonEdgeForce:
     w: Any
 
     @classmethod
-    def create(cls, field, mesh, *, k_ext=1.0, spacing=1.0):
-        a, b, tau, w = polygon_samples(mesh, spacing=spacing)
+    def create(cls, field, mesh, *, k_ext=1.0, spacing=1.0, per_edge=None):
+        a, b, tau, w = polygon_samples(mesh, spacing=spacing, per_edge=per_edge)
         dt = mesh.x.dtype
         return cls(field=field, k_ext=jnp.asarray(k_ext, dt), a=jnp.asarray(a), b=jnp.asarray(b),
                    tau=jnp.asarray(tau, dt), w=jnp.asarray(w, dt))
@@ -397,8 +409,8 @@ class PolarityEdgeForce:
     w: Any
 
     @classmethod
-    def create(cls, field, mesh, *, polarity=1.0, k_ext=1.0, spacing=1.0):
-        a, b, tau, w = polygon_samples(mesh, spacing=spacing)
+    def create(cls, field, mesh, *, polarity=1.0, k_ext=1.0, spacing=1.0, per_edge=None):
+        a, b, tau, w = polygon_samples(mesh, spacing=spacing, per_edge=per_edge)
         dt = mesh.x.dtype
         return cls(field=field, k_ext=jnp.asarray(k_ext, dt), polarity=jnp.asarray(polarity, dt),
                    a=jnp.asarray(a), b=jnp.asarray(b), tau=jnp.asarray(tau, dt), w=jnp.asarray(w, dt))
@@ -444,3 +456,72 @@ class MedialRidgeForce:
     def __call__(self, x, v, t, mesh):
         g = self.field.sample(x[:, self.nodes].T)[1:]  # (2, K)
         return jnp.zeros_like(x).at[:, self.nodes].add((self.k_med * self.polarity * g).astype(x.dtype))
+
+
+def region_field(image, sigma: float, init_mask, *, polarity: float = 1.0, window: int = 12, dtype=None):
+    """Field of the region term: channel 0 is ``G(r, c) = integral_{-1/2}^{r} f(rho, c) d rho``.
+
+    ``f = polarity (I_s - tau) / contrast`` with ``tau`` the Otsu threshold of
+    ``I_s`` within ``window`` px of the init mask (a local object/background
+    split that tolerates a shifted init) and ``contrast`` the difference of the
+    two classes' medians, so ``f`` is about +-1/2 on either side.
+
+    Returns
+    -------
+    ImageField
+        One channel, ``G`` (its row derivative is ``f``).
+    """
+    from skimage.filters import threshold_otsu
+    from skimage.morphology import dilation, disk
+
+    a = normalize_image(image)
+    s = smooth(a, sigma)
+    m = np.asarray(init_mask).astype(bool)
+    if m.shape != a.shape:
+        raise ValueError(f"init mask has shape {m.shape}; expected the image's shape {a.shape}")
+    roi = dilation(m, disk(int(window))) if m.any() else np.ones_like(m)
+    vals = s[roi]
+    tau = float(threshold_otsu(vals)) if np.ptp(vals) > 1e-12 else float(vals.mean())
+    hi, lo = vals[vals > tau], vals[vals <= tau]
+    contrast = float(np.median(hi) - np.median(lo)) if hi.size and lo.size else 1.0
+    f = float(polarity) * (s - tau) / max(contrast, 1e-6)
+    g = np.cumsum(f, axis=0) - 0.5 * f
+    return ImageField.from_arrays(g, dtype=dtype, scale=contrast)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class RegionForce:
+    """Region term: ``-grad`` of ``E = -k_reg integral_mesh f dA`` (see :func:`region_field`).
+
+    The area integral is evaluated as ``sum_s G(p_s) (-e_col,s) w_s`` over the
+    polygon samples: the divergence theorem with the outward normal
+    ``perp(e)`` of each edge ``e`` (the polygon runs counterclockwise as
+    displayed). With ``f = 1`` it is the polygon's area.
+    """
+
+    field: ImageField
+    k_reg: Any
+    a: Any
+    b: Any
+    tau: Any
+    w: Any
+
+    @classmethod
+    def create(cls, field, mesh, *, k_reg=1.0, spacing=1.0, per_edge=None):
+        a, b, tau, w = polygon_samples(mesh, spacing=spacing, per_edge=per_edge)
+        dt = mesh.x.dtype
+        return cls(field=field, k_reg=jnp.asarray(k_reg, dt), a=jnp.asarray(a), b=jnp.asarray(b),
+                   tau=jnp.asarray(tau, dt), w=jnp.asarray(w, dt))
+
+    def integral(self, x):
+        """``integral over the polygon of f dA`` for (2, N) positions."""
+        g = self.field.value(_polygon_points(x, self.a, self.b, self.tau))
+        e = x[:, self.b] - x[:, self.a]
+        return jnp.sum(self.w * g * (-e[1]))
+
+    def energy(self, x):
+        return -self.k_reg * self.integral(x)
+
+    def __call__(self, x, v, t, mesh):
+        return -jax.grad(self.energy)(x).astype(x.dtype)
