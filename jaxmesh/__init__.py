@@ -14,11 +14,16 @@ from .forces import kinetic_energy as kinetic_energy
 from .forces import spring_energy as spring_energy
 from .forces import spring_forces as spring_forces
 from .forces import user_force as user_force
+from .fit import DynamicConfig as DynamicConfig
+from .fit import SegmentInfo as SegmentInfo
+from .fit import segment as segment
+from .fit import transform_mask as transform_mask
 from .image import EdgeForce as EdgeForce
 from .image import ImageField as ImageField
 from .image import MedialRidgeForce as MedialRidgeForce
 from .image import PolarityEdgeForce as PolarityEdgeForce
 from .image import PolygonEdgeForce as PolygonEdgeForce
+from .image import RegionForce as RegionForce
 from .image import estimate_polarity as estimate_polarity
 from .image import image_force as image_force
 from .image import image_potential as image_potential

@@ -11,6 +11,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 __all__ = ["build_parser", "main"]
 
 
@@ -18,35 +20,73 @@ class CLIError(Exception):
     """A user-facing error: printed as one line, exit status 2."""
 
 
-def _cmd_demo(args) -> int:
-    import jax.numpy as jnp
-    import matplotlib.pyplot as plt
-    import numpy as np
+#: Default number of medial nodes, shared by ``segment``, ``mesh`` and ``train``.
+DEFAULT_N_MEDIAL = 30
 
+
+def _write_outputs(out: Path, image, mask, mesh, *, init=None, reference=None, title=None, meta=None):
+    from jaxmesh.io import save_mesh, write_mask
+    from jaxmesh.viz import overlay_figure, save_figure
+
+    if not np.all(np.isfinite(np.asarray(mesh.x))):
+        raise CLIError("the fitted mesh has NaN/inf positions; nothing was written")
+    out.mkdir(parents=True, exist_ok=True)
+    write_mask(out / "mask.png", mask)
+    save_mesh(out / "mesh.json", mesh, meta=meta)
+    save_figure(overlay_figure(image, mesh, init=init, reference=reference, title=title), out / "overlay.png")
+
+
+def _cmd_segment(args) -> int:
     import jaxmesh as jm
-    from jaxmesh.viz import plot_mesh, save_figure
+    from jaxmesh.io import read_image, read_mask
+    from jaxmesh.metrics import summary
 
-    out = Path(args.out)
+    kw = dict(slice_index=args.slice, axis=args.axis, rot90=args.rot90)
+    image = read_image(args.image, **kw)
+    init = read_mask(args.init_mask, shape=image.shape, **kw)
+    reference = read_mask(args.reference, shape=image.shape, **kw) if args.reference else None
+    options = dict(n_medial=args.n_medial)
+    if args.k_ext is not None:
+        options["k_ext"] = args.k_ext
     t0 = time.perf_counter()
-    mesh = jm.ribbon(n_medial=21, length=200.0, width=40.0, center=(128.0, 128.0))
-    tip = int(mesh.medial[-1])
-    start = np.asarray(mesh.x[tip])
-    pts = np.stack([start, start + np.array([-60.0, 0.0]), start + np.array([-60.0, -20.0])])
-    drag = jm.user_force(tip, pts, times=[0.0, 15.0, 25.0], stiffness=2.0)
-    final, info = jm.simulate(mesh, dt=0.05, steps=800, kv=0.5, forces=(drag,), record_every=20,
-                              return_info=True)
+    mask, mesh, info = jm.segment(image, init, method=args.method, **options)
     elapsed = time.perf_counter() - t0
-    fig, ax = plt.subplots(figsize=(6, 4))
-    plot_mesh(ax, mesh, by_kind=False, color="0.7", nodes=False)
-    plot_mesh(ax, final, legend=True)
-    traj = np.asarray(info.trajectory[:, tip])
-    ax.plot(traj[:, 1], traj[:, 0], "k:", lw=1, label="dragged node")
-    ax.plot(pts[:, 1], pts[:, 0], "x-", color="orange", lw=1, label="mouse")
-    ax.set_title("jaxmesh demo: dragging a ribbon by its tip (user force)")
-    save_figure(fig, out / "demo.png")
-    moved = float(jnp.linalg.norm(final.x[tip] - mesh.x[tip]))
-    print(f"jaxmesh demo: tip moved {moved:.1f} px in {elapsed:.2f} s (status {jm.Status(int(info.status)).name}); "
-          f"wrote {out / 'demo.png'}")
+    line = f"jaxmesh segment: {args.method} fit in {elapsed:.2f} s ({info.seconds:.2f} s fitting), area {int(mask.sum())} px"
+    title = f"jaxmesh segment ({args.method})"
+    if reference is not None:
+        s = summary(mask, reference, pixel_mm=args.pixel_mm)
+        line += f", Dice {s['dice']:.3f}, HD95 {s['hd95_px']:.2f} px ({s['hd95_mm']:.2f} mm)"
+        title += f": Dice {s['dice']:.3f}"
+    out = Path(args.out)
+    _write_outputs(out, image, mask, mesh, init=init, reference=reference, title=title,
+                   meta=dict(command="segment", method=args.method, image=Path(args.image).name))
+    print(line + f"; wrote {out / 'mask.png'}, {out / 'mesh.json'}, {out / 'overlay.png'}")
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    import jaxmesh as jm
+    from jaxmesh import data
+    from jaxmesh.fit import transform_mask
+    from jaxmesh.metrics import summary
+
+    image, reference, meta = data.load_mni_slice(0)
+    # a deliberately offset start: another slice's outline, shifted 9 px, rotated 6 degrees, 5% too small
+    other = data.load_mni_slice(6)[1]
+    init = transform_mask(other, angle=np.deg2rad(6.0), scale=0.95, translation=(-4.0, -8.0))
+    t0 = time.perf_counter()
+    mask, mesh, info = jm.segment(image, init)
+    elapsed = time.perf_counter() - t0
+    warm = jm.segment(image, init)[2].seconds  # the same fit again, now compiled
+    s = summary(mask, reference)
+    s0 = summary(init, reference)
+    out = Path(args.out)
+    _write_outputs(out, image, mask, mesh, init=init, reference=reference,
+                   title=f"jaxmesh demo: CC on the MNI152 mid-sagittal slice, Dice {s0['dice']:.2f} -> {s['dice']:.3f}",
+                   meta=dict(command="demo", source="MNI ICBM152 2009a, x = 0 mm"))
+    print(f"jaxmesh demo: corpus callosum on the bundled MNI152 mid-sagittal slice: Dice {s0['dice']:.3f} (init) -> "
+          f"{s['dice']:.3f}, HD95 {s['hd95_px']:.2f} px; first fit {elapsed:.2f} s with compilation, "
+          f"{warm:.2f} s compiled; wrote {out / 'overlay.png'}, {out / 'mask.png'}, {out / 'mesh.json'}")
     return 0
 
 
@@ -60,9 +100,25 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxmesh", description="Physics-based medial deformable models in JAX.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    d = sub.add_parser("demo", help="run the main job on the embedded default data and write a figure")
+    d = sub.add_parser("demo", help="segment the corpus callosum on the bundled MNI slice (the main job)")
     d.add_argument("--out", default="jaxmesh-demo", help="output folder (default: ./jaxmesh-demo)")
     d.set_defaults(func=_cmd_demo)
+
+    sg = sub.add_parser("segment", help="segment an image from a rough initial mask",
+                        description="Fit a medial spring-mass mesh to IMG starting from INIT-MASK. Writes "
+                                    "DIR/mask.png (0/255, the image's shape), DIR/mesh.json and DIR/overlay.png.")
+    sg.add_argument("--image", required=True, help="PNG/TIFF/JPEG (8/16-bit), .npy, or NIfTI (.nii/.nii.gz)")
+    sg.add_argument("--init-mask", required=True, help="rough initial mask of the object (same shape as the image)")
+    sg.add_argument("--out", required=True, help="output folder (created if missing)")
+    sg.add_argument("--reference", help="reference mask: also print Dice and HD95")
+    sg.add_argument("--method", default="dynamic", choices=["dynamic"], help="fitting method (default: dynamic)")
+    sg.add_argument("--n-medial", type=int, default=DEFAULT_N_MEDIAL, help=f"medial nodes (default {DEFAULT_N_MEDIAL})")
+    sg.add_argument("--k-ext", type=float, default=None, help="image force strength (default: jm.DynamicConfig)")
+    sg.add_argument("--pixel-mm", type=float, default=1.0, help="pixel size in mm, for HD95 in mm (default 1)")
+    sg.add_argument("--slice", type=int, default=None, help="for volumes: slice index along --axis (default: middle)")
+    sg.add_argument("--axis", type=int, default=0, help="for volumes: slicing axis (default 0, sagittal in RAS)")
+    sg.add_argument("--rot90", type=int, default=1, help="for volumes: quarter turns applied to the slice (default 1)")
+    sg.set_defaults(func=_cmd_segment)
 
     b = sub.add_parser("bench", help="dynamics speed/accuracy benchmark (tables to results/bench)", add_help=False)
     b.set_defaults(func=_cmd_bench)

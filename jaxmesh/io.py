@@ -37,7 +37,21 @@ import numpy as np
 
 from .mesh import Ladder, Mesh, SpringKind
 
-__all__ = ["MESH_FORMAT_VERSION", "atomic_write", "load_mesh", "mesh_to_dict", "save_mesh"]
+__all__ = [
+    "IMAGE_SUFFIXES",
+    "MESH_FORMAT_VERSION",
+    "atomic_write",
+    "load_mesh",
+    "mesh_to_dict",
+    "read_image",
+    "read_mask",
+    "save_mesh",
+    "write_mask",
+    "write_png",
+]
+
+#: File types :func:`read_image` understands.
+IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".jpeg", ".npy", ".nii", ".nii.gz")
 
 MESH_FORMAT_VERSION = 1
 _FORMAT = "jaxmesh.mesh"
@@ -161,3 +175,127 @@ def load_mesh(path, *, dtype=None) -> Mesh:
         )
     except KeyError as e:
         raise ValueError(f"mesh file {str(path)!r} lacks the field {e.args[0]!r}") from e
+
+
+def _suffix(path: Path) -> str:
+    name = path.name.lower()
+    return ".nii.gz" if name.endswith(".nii.gz") else path.suffix.lower()
+
+
+def read_image(path, *, slice_index: int | None = None, axis: int = 0, rot90: int = 1) -> np.ndarray:
+    """Read a 2-D grayscale image from PNG/TIFF/JPEG (8 or 16 bit, RGB made gray), ``.npy`` or NIfTI.
+
+    Parameters
+    ----------
+    path : str or Path
+    slice_index : int or None
+        For NIfTI (or a 3-D ``.npy``): the slice along ``axis``; the middle one
+        when None.
+    axis : int
+        Slicing axis of a 3-D volume (0 = the first voxel axis; for a
+        RAS-oriented brain volume, sagittal slices).
+    rot90 : int
+        Quarter turns (``np.rot90``) applied to a slice taken from a volume; the
+        default 1 shows an RAS sagittal slice with superior up and anterior to the
+        right, as jaxmesh's bundled slices.
+
+    Returns
+    -------
+    (H, W) float64
+        The image; its values are not rescaled.
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``path`` does not exist.
+    ValueError
+        If the file cannot be read as an image, is not 2-D after slicing, or holds NaN/inf.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"image file {str(path)!r} does not exist; check the path")
+    suf = _suffix(path)
+    if suf not in IMAGE_SUFFIXES:
+        raise ValueError(f"image file {str(path)!r} has an unsupported type {suf!r}; use one of {IMAGE_SUFFIXES}")
+    if suf in (".nii", ".nii.gz"):
+        try:
+            import nibabel
+        except ImportError as e:
+            raise ValueError("reading NIfTI needs nibabel: pip install 'jaxmesh[mri]'") from e
+        try:
+            vol = np.asarray(nibabel.load(str(path)).get_fdata())
+        except Exception as e:  # noqa: BLE001 - any reader failure is an unreadable file
+            raise ValueError(f"cannot read NIfTI file {str(path)!r}: {e}") from e
+    elif suf == ".npy":
+        try:
+            vol = np.load(path, allow_pickle=False)
+        except Exception as e:  # noqa: BLE001
+            raise ValueError(f"cannot read .npy file {str(path)!r}: {e}") from e
+    else:
+        import cv2
+
+        data = np.fromfile(str(path), np.uint8)
+        vol = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+        if vol is None:
+            raise ValueError(f"cannot read image file {str(path)!r}: not a valid {suf} image")
+        if vol.ndim == 3:
+            vol = vol[..., :3][..., ::-1]  # OpenCV's BGR(A) -> RGB
+    vol = np.asarray(vol)
+    if vol.ndim == 4 and vol.shape[-1] == 1:
+        vol = vol[..., 0]
+    is_volume = vol.ndim == 3 and (suf in (".nii", ".nii.gz") or (suf == ".npy" and vol.shape[-1] not in (3, 4)))
+    if is_volume:
+        n = vol.shape[axis]
+        k = n // 2 if slice_index is None else int(slice_index)
+        if not 0 <= k < n:
+            raise ValueError(f"slice_index={k} is out of range for {n} slices along axis {axis}")
+        vol = np.rot90(np.take(vol, k, axis=axis), k=rot90)
+    if vol.ndim == 3 and vol.shape[-1] in (3, 4):
+        vol = vol[..., :3].astype(np.float64) @ np.array([0.2125, 0.7154, 0.0721])
+    if vol.ndim != 2:
+        raise ValueError(f"image {str(path)!r} has shape {vol.shape}; expected a 2-D image (or a volume and a slice)")
+    if not (np.issubdtype(vol.dtype, np.number) or vol.dtype == bool):
+        raise ValueError(f"image {str(path)!r} has non-numeric dtype {vol.dtype}")
+    out = vol.astype(np.float64)
+    if not np.all(np.isfinite(out)):
+        raise ValueError(f"image {str(path)!r} contains {int(np.sum(~np.isfinite(out)))} NaN/inf pixels; "
+                         "fill or mask them first")
+    return out
+
+
+def read_mask(path, *, shape=None, **kw) -> np.ndarray:
+    """Read a binary mask (any image type of :func:`read_image`): pixels above half the maximum are True.
+
+    Raises ValueError if ``shape`` is given and differs, or if the mask is empty.
+    """
+    a = read_image(path, **kw)
+    if shape is not None and a.shape != tuple(shape):
+        raise ValueError(f"mask {str(path)!r} has shape {a.shape} but the image has shape {tuple(shape)}; "
+                         "pass a mask of the image's shape")
+    hi = float(a.max())
+    m = a > (hi / 2 if hi > 0 else 0)
+    if not m.any():
+        raise ValueError(f"mask {str(path)!r} is empty (no nonzero pixels); draw the object's outline")
+    return m
+
+
+def write_png(path, array) -> Path:
+    """Write a uint8 or uint16 (H, W) or (H, W, 3) RGB array as PNG, atomically."""
+    import cv2
+
+    a = np.asarray(array)
+    if a.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"write_png needs uint8 or uint16 data, got {a.dtype}")
+    if a.ndim == 3:
+        a = a[..., ::-1]  # RGB -> OpenCV's BGR
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(a))
+    if not ok:
+        raise ValueError(f"could not encode an array of shape {a.shape} as PNG")
+    with atomic_write(path, "wb") as f:
+        f.write(buf.tobytes())
+    return Path(path)
+
+
+def write_mask(path, mask) -> Path:
+    """Write a boolean mask as a 0/255 uint8 PNG, atomically."""
+    return write_png(path, np.asarray(mask).astype(bool).astype(np.uint8) * 255)

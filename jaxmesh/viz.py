@@ -91,3 +91,38 @@ def save_figure(fig, path, dpi=120):
     with atomic_write(path, "wb") as f:
         f.write(buf.getvalue())
     return path
+
+
+def overlay_figure(image, mesh=None, *, init=None, reference=None, title=None, zoom=True, pad=12):
+    """Figure of ``image`` with the fitted ``mesh`` (red outline, springs faint), the ``init``
+    mask's outline (yellow, dashed) and the ``reference`` mask's outline (green).
+
+    With ``zoom`` the view is cropped to the union of the outlines plus ``pad`` px.
+    Returns the matplotlib Figure.
+    """
+    img = np.asarray(image, float)
+    fig, ax = plt.subplots(figsize=(7, 5))
+    ax.imshow(img, cmap="gray", interpolation="nearest")
+    boxes = []
+    for m, color, style, label in ((reference, "#2ca02c", "-", "reference"), (init, "#ffcc00", "--", "init")):
+        if m is not None and np.asarray(m).any():
+            ax.contour(np.asarray(m, float), [0.5], colors=color, linestyles=style, linewidths=1.2)
+            ax.plot([], [], style, color=color, label=label)
+            rr, cc = np.nonzero(m)
+            boxes.append((rr.min(), rr.max(), cc.min(), cc.max()))
+    if mesh is not None:
+        plot_mesh(ax, mesh, by_kind=False, color="#ff7f0e", lw=0.4, nodes=False, alpha=0.6)
+        poly = np.asarray(mesh.boundary_polygon())
+        poly = np.concatenate([poly, poly[:1]])
+        ax.plot(poly[:, 1], poly[:, 0], "-", color="#d62728", lw=1.4, label="jaxmesh")
+        boxes.append((poly[:, 0].min(), poly[:, 0].max(), poly[:, 1].min(), poly[:, 1].max()))
+    if zoom and boxes:
+        b = np.array(boxes)
+        ax.set_xlim(max(b[:, 2].min() - pad, -0.5), min(b[:, 3].max() + pad, img.shape[1] - 0.5))
+        ax.set_ylim(min(b[:, 1].max() + pad, img.shape[0] - 0.5), max(b[:, 0].min() - pad, -0.5))
+    ax.legend(loc="lower left", fontsize=7)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    if title:
+        ax.set_title(title, fontsize=9)
+    return fig
