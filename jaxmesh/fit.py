@@ -109,7 +109,7 @@ class DynamicConfig:
     steps: int = 400
     tol: float = 0.02
     shift: float = 16.0
-    shift_step: float = 2.0
+    shift_step: float = 4.0
     angles: tuple[float, ...] = (-10.0, -5.0, 0.0, 5.0, 10.0)
     scales: tuple[float, ...] = (0.9, 1.0, 1.1, 1.25)
     pose_steps: int = 300
@@ -180,24 +180,41 @@ class _Sum:
         return sum(term(x, v, t, mesh) for term in self.terms)
 
 
-def _image_terms(cfg, image, init_mask, sigma, mesh, *, polarity, per_edge):
-    edge = _image_term(cfg.image_term, image, sigma, mesh, polarity=polarity, k_ext=cfg.k_ext,
-                       spacing=cfg.spacing, per_edge=per_edge)
-    if not cfg.k_reg:
-        return edge
-    region = RegionForce.create(region_field(image, sigma, init_mask, polarity=polarity, dtype=mesh.x.dtype), mesh,
-                                k_reg=cfg.k_reg, spacing=cfg.spacing, per_edge=per_edge)
-    return _Sum((edge, region))
+class _Fields:
+    """Image fields of one segmentation, computed once per sigma (numpy, outside jit)."""
 
+    def __init__(self, cfg, image, init_mask, dtype):
+        self.cfg, self.image, self.init_mask, self.dtype = cfg, image, init_mask, dtype
+        self._cache = {}
 
-def _image_term(kind, image, sigma, mesh, *, polarity, k_ext, spacing, per_edge):
-    if kind == "polarity":
-        return PolarityEdgeForce.create(intensity_field(image, sigma, dtype=mesh.x.dtype), mesh, polarity=polarity,
-                                        k_ext=k_ext, per_edge=per_edge)
-    field = image_potential(image, sigma, dtype=mesh.x.dtype)
-    if kind == "potential":
-        return PolygonEdgeForce.create(field, mesh, k_ext=k_ext, per_edge=per_edge)
-    return EdgeForce.create(field, mesh, k_ext=k_ext)
+    def get(self, kind, sigma):
+        key = (kind, float(sigma))
+        if key not in self._cache:
+            if kind == "intensity":
+                f = intensity_field(self.image, sigma, dtype=self.dtype)
+            elif kind == "potential":
+                f = image_potential(self.image, sigma, dtype=self.dtype)
+            else:
+                f = region_field(self.image, sigma, self.init_mask, polarity=1.0, dtype=self.dtype)
+            self._cache[key] = f
+        return self._cache[key]
+
+    def terms(self, sigma, mesh, *, polarity, per_edge):
+        """The scene's image terms at ``sigma``: the edge term, plus the region term if ``k_reg > 0``."""
+        cfg = self.cfg
+        if cfg.image_term == "polarity":
+            edge = PolarityEdgeForce.create(self.get("intensity", sigma), mesh, polarity=polarity, k_ext=cfg.k_ext,
+                                            spacing=cfg.spacing, per_edge=per_edge)
+        elif cfg.image_term == "potential":
+            edge = PolygonEdgeForce.create(self.get("potential", sigma), mesh, k_ext=cfg.k_ext, spacing=cfg.spacing,
+                                           per_edge=per_edge)
+        else:
+            edge = EdgeForce.create(self.get("potential", sigma), mesh, k_ext=cfg.k_ext)
+        if not cfg.k_reg:
+            return edge
+        region = RegionForce.create(self.get("region", sigma), mesh, k_reg=cfg.k_reg * polarity,
+                                    spacing=cfg.spacing, per_edge=per_edge)
+        return _Sum((edge, region))
 
 
 def boundary_energy_fn(term):
@@ -301,24 +318,33 @@ def _segment_dynamic(image, init_mask, cfg: DynamicConfig, *, init_mesh=None, dt
     dt_ = mesh0.x.dtype
     stages = []
 
-    # 2. pose search on a grid, at the coarsest sigma (and over both polarities unless given)
+    # 2. pose search: a coarse grid (over both polarities unless given), then a fine one around the best
+    fields = _Fields(cfg, img, m, dt_)
     x0 = mesh0.x
     c0 = jnp.mean(x0, axis=0)
     shifts = np.arange(-cfg.shift, cfg.shift + 1e-9, cfg.shift_step)
-    grid = np.array([[tr, tc, np.deg2rad(a), np.log(s)] for tr in shifts for tc in shifts for a in cfg.angles
-                     for s in cfg.scales])
+    coarse_grid = np.array([[tr, tc, np.deg2rad(a), np.log(s)] for tr in shifts for tc in shifts
+                            for a in cfg.angles for s in cfg.scales])
     guess = estimate_polarity(img, m)
     candidates = [float(cfg.polarity)] if cfg.polarity is not None else [guess, -guess]
     best = None
     for pol in candidates:
-        term = _image_terms(cfg, img, m, cfg.sigmas[0], mesh0, polarity=pol, per_edge=per_edge)
-        energies = np.asarray(_grid_energies(term, x0, c0, jnp.asarray(grid, dt_)))
+        term = fields.terms(cfg.sigmas[0], mesh0, polarity=pol, per_edge=per_edge)
+        energies = np.asarray(_grid_energies(term, x0, c0, jnp.asarray(coarse_grid, dt_)))
         k = int(np.argmin(energies))
         if best is None or energies[k] < best[0]:
-            best = (float(energies[k]), pol, grid[k], term)
-    e_grid, polarity, q, coarse = best
-    stages.append(dict(stage="pose grid", sigma=cfg.sigmas[0], steps=len(grid) * len(candidates), status="OK",
-                       energy=e_grid))
+            best = (float(energies[k]), pol, coarse_grid[k], term)
+    _, polarity, q, coarse = best
+    half = cfg.shift_step / 2
+    da = np.deg2rad(np.diff(cfg.angles).min() / 2) if len(cfg.angles) > 1 else 0.0
+    ds = np.log(cfg.scales[1] / cfg.scales[0]) / 2 if len(cfg.scales) > 1 else 0.0
+    steps1 = np.linspace(-half, half, 5)
+    fine_grid = np.array([q + np.array([a, b, c, d]) for a in steps1 for b in steps1 for c in (-da, 0.0, da)
+                          for d in (-ds, 0.0, ds)])
+    energies = np.asarray(_grid_energies(coarse, x0, c0, jnp.asarray(fine_grid, dt_)))
+    q = fine_grid[int(np.argmin(energies))]
+    stages.append(dict(stage="pose grid", sigma=cfg.sigmas[0], steps=len(coarse_grid) * len(candidates) +
+                       len(fine_grid), status="OK", energy=float(energies.min())))
 
     # 3. pose dynamics: translation and rotation forces plus global scale actuation
     if cfg.pose_steps:
@@ -331,7 +357,7 @@ def _segment_dynamic(image, init_mask, cfg: DynamicConfig, *, init_mesh=None, dt
 
     # 4. deformation, coarse to fine
     def run(mesh, sigma, name):
-        term = _image_terms(cfg, img, m, sigma, mesh, polarity=polarity, per_edge=per_edge)
+        term = fields.terms(sigma, mesh, polarity=polarity, per_edge=per_edge)
         out, info = simulate(mesh, dt=cfg.dt, steps=cfg.steps, kv=cfg.kv, forces=(term,), tol=cfg.tol,
                              return_info=True)
         e = float(boundary_energy_fn(term)(out.x))

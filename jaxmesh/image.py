@@ -265,6 +265,14 @@ def image_force(field: ImageField, x, k_ext):
     return k_ext * field.gradient(x)
 
 
+def _dilate(mask, radius: int) -> np.ndarray:
+    """Binary dilation by a disc of ``radius`` px (OpenCV; fast for large radii)."""
+    import cv2
+
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+    return cv2.dilate(np.asarray(mask, np.uint8), k) > 0
+
+
 def estimate_polarity(image, mask, *, ring: int = 3) -> float:
     """+1 if the object in ``mask`` is brighter than a ``ring``-px band around it, else -1.
 
@@ -274,15 +282,13 @@ def estimate_polarity(image, mask, *, ring: int = 3) -> float:
     mask : (H, W) bool array-like
         The (rough) initial object.
     """
-    from skimage.morphology import dilation, disk
-
     a = _as_image(image)
     m = np.asarray(mask).astype(bool)
     if m.shape != a.shape:
         raise ValueError(f"mask has shape {m.shape}; expected the image's shape {a.shape}")
     if not m.any() or m.all():
         raise ValueError("mask is empty or covers the whole image; polarity cannot be estimated")
-    band = dilation(m, disk(ring)) & ~m
+    band = _dilate(m, ring) & ~m
     if not band.any():
         return 1.0
     return 1.0 if float(np.median(a[m])) >= float(np.median(a[band])) else -1.0
@@ -472,14 +478,13 @@ def region_field(image, sigma: float, init_mask, *, polarity: float = 1.0, windo
         One channel, ``G`` (its row derivative is ``f``).
     """
     from skimage.filters import threshold_otsu
-    from skimage.morphology import dilation, disk
 
     a = normalize_image(image)
     s = smooth(a, sigma)
     m = np.asarray(init_mask).astype(bool)
     if m.shape != a.shape:
         raise ValueError(f"init mask has shape {m.shape}; expected the image's shape {a.shape}")
-    roi = dilation(m, disk(int(window))) if m.any() else np.ones_like(m)
+    roi = _dilate(m, int(window)) if m.any() else np.ones_like(m)
     vals = s[roi]
     tau = float(threshold_otsu(vals)) if np.ptp(vals) > 1e-12 else float(vals.mean())
     hi, lo = vals[vals > tau], vals[vals <= tau]
