@@ -94,6 +94,9 @@ class DynamicConfig:
         Steps of pose dynamics after the grid.
     relax_ks : float or None
         Spring softening factor of the relaxation stage (None: no relaxation).
+    relax_rounds : int
+        Relaxation rounds; each resets the rest lengths to the current lengths
+        (plastic creep), so the shape can drift further from the init's.
     spacing : float
         Boundary samples per px of arc length (about).
     """
@@ -114,6 +117,7 @@ class DynamicConfig:
     scales: tuple[float, ...] = (0.9, 1.0, 1.1, 1.25)
     pose_steps: int = 300
     relax_ks: float | None = 0.3
+    relax_rounds: int = 3
     spacing: float = 1.0
 
     def __post_init__(self):
@@ -370,9 +374,11 @@ def _segment_dynamic(image, init_mask, cfg: DynamicConfig, *, init_mesh=None, dt
         mesh, energy = run(mesh, sigma, "deform")
     # 5. relaxation: rest lengths relaxed to the current shape, springs softened
     if cfg.relax_ks is not None:
-        mesh = dataclasses.replace(mesh, rest=mesh.lengths(), ks=mesh.ks * cfg.relax_ks, v=jnp.zeros_like(mesh.v))
-        mesh, energy = run(mesh, cfg.sigmas[-1], "relax")
-        mesh = dataclasses.replace(mesh, ks=mesh.ks / cfg.relax_ks)
+        ks0 = mesh.ks
+        for _ in range(cfg.relax_rounds):
+            mesh = dataclasses.replace(mesh, rest=mesh.lengths(), ks=ks0 * cfg.relax_ks, v=jnp.zeros_like(mesh.v))
+            mesh, energy = run(mesh, cfg.sigmas[-1], "relax")
+        mesh = dataclasses.replace(mesh, ks=ks0)
     mesh = dataclasses.replace(mesh, v=jnp.zeros_like(mesh.v))
     seconds = time.perf_counter() - t0
     mask = rasterize(mesh, img.shape)
