@@ -40,4 +40,9 @@ from .templates import ribbon as ribbon
 from .io import load_mesh as load_mesh
 from .io import save_mesh as save_mesh
 
+# mesh generation from masks, rasterization, bundled data (issue 4)
+from . import data as data
+from .meshing import mesh_from_mask as mesh_from_mask
+from .meshing import rasterize as rasterize
+
 __version__ = "0.1.0"
