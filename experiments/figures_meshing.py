@@ -121,7 +121,7 @@ def sampling_figure(out):
 
 def references_figure(out):
     xs = jd.mni_slices()
-    fig, axs = plt.subplots(2, len(xs), figsize=(2.6 * len(xs), 3.4))
+    fig, axs = plt.subplots(2, len(xs), figsize=(2.1 * len(xs), 2.9))
     for j, x in enumerate(xs):
         image, mask, _ = jd.load_mni_slice(x, crop=True)
         wm = jd.load_mni_wm(x, crop=True)
@@ -136,7 +136,7 @@ def references_figure(out):
     fig.suptitle("CC references (red) from the MNI152 2009a WM map: seed component of WM >= 0.5 within 2 px of "
                  "the mid-sagittal CC", fontsize=9)
     fig.tight_layout()
-    save_figure(fig, out / "mni_references.png", dpi=100)
+    save_figure(fig, out / "mni_references.png", dpi=80)
 
 
 def mni_2mm_figure(out):
@@ -154,7 +154,7 @@ def mni_2mm_figure(out):
 
 def phantoms_figure(out, n=8):
     pop = jd.phantom_population(n, seed=0)
-    fig, axs = plt.subplots(2, n // 2, figsize=(3.2 * (n // 2), 4.6))
+    fig, axs = plt.subplots(2, n // 2, figsize=(2.7 * (n // 2), 4.0))
     for ax, ph in zip(axs.ravel(), pop):
         ax.imshow(ph.image, cmap="gray", vmin=0, vmax=1)
         plot_mesh(ax, ph.mesh, by_kind=False, color="y", lw=0.3, nodes=False, outline=True)
@@ -166,7 +166,7 @@ def phantoms_figure(out, n=8):
     fig.suptitle("Synthetic CC phantoms (jaxmesh.data.phantom_population(8, seed=0)) with their true meshes; "
                  "t = genu/body/splenium thickness (px)", fontsize=9)
     fig.tight_layout()
-    save_figure(fig, out / "phantoms.png", dpi=100)
+    save_figure(fig, out / "phantoms.png", dpi=80)
 
 
 def roundtrip_table(out, xs, phantoms=0):

@@ -88,6 +88,7 @@ def _read_mask(path):
 
 
 def _cmd_mesh(args) -> int:
+    import io
     import json
 
     import matplotlib.pyplot as plt
@@ -96,7 +97,7 @@ def _cmd_mesh(args) -> int:
     import jaxmesh as jm
     from jaxmesh.io import atomic_write, mesh_to_dict
     from jaxmesh.meshing import dice
-    from jaxmesh.viz import plot_mesh, save_figure
+    from jaxmesh.viz import plot_mesh
 
     out = Path(args.out)
     mask_path = Path(args.mask).resolve()
@@ -139,9 +140,13 @@ def _cmd_mesh(args) -> int:
     ax.set_xlim(-0.5, mask.shape[1] - 0.5)
     ax.set_ylim(mask.shape[0] - 0.5, -0.5)
     ax.set_title(f"{Path(args.mask).name}: n_medial={args.n_medial}, {args.sampling}, Dice {d:.3f}", fontsize=9)
+    buf = io.BytesIO()  # render first, so that either both files are written or neither
+    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
+    plt.close(fig)
     with atomic_write(out / "mesh.json", "w") as fh:
         fh.write(text)
-    save_figure(fig, out / "overlay.png")
+    with atomic_write(out / "overlay.png", "wb") as fh:
+        fh.write(buf.getvalue())
     print(f"jaxmesh mesh: {3 * args.n_medial} nodes, {int(mesh.n_springs)} springs, medial axis "
           f"{geom.length:.1f} px, round-trip Dice {d:.3f}; wrote {out / 'mesh.json'} and {out / 'overlay.png'}")
     return 0

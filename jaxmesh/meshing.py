@@ -13,20 +13,21 @@
    along the border's outer pixel edge.
 3. **Skeleton** (Fig. 16c). ``skimage.morphology.skeletonize``.
 4. **Pruned skeleton / medial axis** (Fig. 16d). The skeleton pixels form a
-   graph (8-neighbours, edge lengths 1 and sqrt 2). The medial path is the
-   shortest path between its two mutually farthest pixels (double-sweep
-   Dijkstra) on the skeleton left after removing its spurs (end branches
-   shorter than 1.5 times the distance to the background at their junction):
-   every spur is removed and the longest path is kept. A skeleton with loops
-   is cut at its loops (holes are filled first, so loops can only be small
-   digital ones, but the path search does not rely on that). Near each end the skeleton forks
-   toward the corners of the object's tip; the fork is trimmed (the path is
-   cut at its innermost point, within its first half, whose maximal inscribed
-   disc still contains the end pixel), the path is smoothed (Gaussian, sigma about half the
-   median half-width, at least 1 px), and it is **extended to the object's
-   tips** along its end tangents: both end medial nodes lie on the 0.5
-   iso-contour. A blob whose skeleton has no usable length (a disc) gets a
-   straight medial axis along its principal axis through its centroid.
+   graph (m-adjacency: 4-neighbours, plus diagonal neighbours that share no
+   4-neighbour in the skeleton; edge lengths 1 and sqrt 2). Spurs are removed
+   (end branches shorter than 1.5 times the distance to the background at
+   their junction, repeated until none is left) and the longest path is kept:
+   the shortest path between the two mutually farthest pixels (double-sweep
+   Dijkstra). A skeleton with loops is cut at its loops (holes are filled
+   first, so loops can only be small digital ones, but the path search does
+   not rely on that). Near each end a skeleton may still bend into a corner
+   of the object's tip, so the path is cut at its innermost point (within its
+   first half) whose maximal inscribed disc still contains the end pixel. The
+   path is smoothed (Gaussian, sigma half the median half-width, at least
+   1 px) and **extended to the object's tips** along its end tangents: both
+   end medial nodes lie on the 0.5 iso-contour. A blob whose skeleton has no
+   usable length (a disc) gets a straight medial axis along its principal
+   axis through its centroid.
 5. **Sampling.** ``n_medial`` points are sampled on the medial path, always
    including both tips, by one of four methods (``sampling=``):
 
@@ -129,6 +130,9 @@ _TRIM_RATIO = 1.0  # fork trimming: cut the ends whose end pixel lies within rat
 _SMOOTH = 0.5  # medial path smoothing sigma, as a fraction of the median half-width (at least 1 px)
 _DENSE_STEP = 0.25  # px, resampling step of the dense medial path
 _MIN_GAP = 0.1  # px, smallest spacing kept between boundary nodes along the contour
+# shoelace sign, in (row, col), of the boundary polygon medial[0], left..., medial[-1], right reversed
+# (for a ribbon along +col the left side is at smaller row, and this polygon has negative area)
+_POLY_SIGN = -1.0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -527,10 +531,6 @@ def mask_geometry(mask, *, threshold=None, start="max_col") -> MaskGeometry:
     # orient the contour like the boundary polygon (medial[0], left..., medial[-1], right reversed)
     contour = _orient_contour(contour, _POLY_SIGN)
     return MaskGeometry(binary, contour, skel, pruned, skel_path, medial, tips, fallback)
-
-
-# the shoelace sign (in (row, col)) of the boundary polygon medial[0], left..., medial[-1], right reversed
-_POLY_SIGN = -1.0
 
 
 # ---------------------------------------------------------------------------------------------

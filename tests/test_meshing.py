@@ -186,6 +186,23 @@ def test_no_degenerate_springs_at_the_tips(mni0):
         assert lengths.min() > 0.1
 
 
+def test_spurs_are_removed_and_the_pruned_skeleton_is_a_path():
+    bar = np.zeros((30, 80), bool)
+    bar[10:20, 5:75] = True
+    bar[7:10, 30:33] = True  # bumps make skeleton spurs
+    bar[20:23, 50:53] = True
+    _, info = jm.mesh_from_mask(bar, n_medial=20, return_info=True)
+    g = info.geometry
+    _, nbrs, _ = meshing._skeleton_graph(g.skeleton)
+    assert max(len(n) for n in nbrs) >= 3  # the raw skeleton branches
+    _, nbrs, _ = meshing._skeleton_graph(g.pruned)
+    deg = np.array([len(n) for n in nbrs])
+    assert deg.max() <= 2 and (deg == 1).sum() == 2  # one simple path
+    # the medial axis is the bar's centre line, from tip to tip (blunt ends: the middle of each end edge)
+    assert np.abs(g.medial_path[:, 0] - 14.5).max() < 0.6
+    np.testing.assert_allclose(sorted(g.tips[:, 1]), [4.5, 74.5], atol=1e-9)
+
+
 # ---------------------------------------------------------------------------------------------
 # topology and ordering
 # ---------------------------------------------------------------------------------------------
