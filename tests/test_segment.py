@@ -1,0 +1,250 @@
+"""Segmentation by dynamics (paper sec. 2, 3.1, 3.3): jm.segment, jaxmesh segment / demo, image I/O."""
+
+import hashlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import jaxmesh as jm
+from jaxmesh import data
+from jaxmesh.io import read_image, read_mask, write_mask, write_png
+from jaxmesh.metrics import dice, hd95, summary
+
+NEAR = dict(translation=(2.0, 2.0), angle=np.deg2rad(3.0), scale=0.95)
+FAR = dict(translation=(-4.0, -8.0), angle=np.deg2rad(6.0), scale=0.9)
+
+
+@pytest.fixture(scope="module")
+def mni0():
+    img, ref, _ = data.load_mni_slice(0)
+    other = data.load_mni_slice(6)[1]  # the init is another slice's shape, never the reference itself
+    return img, ref, other
+
+
+@pytest.mark.parametrize("start, target", [(NEAR, 0.93), (FAR, 0.85)])
+def test_mni_midsagittal_from_near_and_far_starts(mni0, start, target):
+    img, ref, other = mni0
+    init = jm.transform_mask(other, **start)
+    mask, mesh, info = jm.segment(img, init)
+    assert dice(mask, ref) >= target, (dice(init, ref), dice(mask, ref), info.stages)
+    assert mask.shape == img.shape and mask.dtype == bool
+    np.testing.assert_array_equal(mask, jm.rasterize(mesh, img.shape))  # the model is the product
+    assert info.polarity == 1.0 and np.all(np.isfinite(np.asarray(mesh.x)))
+
+
+def test_contrast_inversion_flips_polarity(mni0):
+    img, ref, other = mni0
+    mask, _, info = jm.segment(img.max() - img, jm.transform_mask(other, **NEAR))
+    assert info.polarity == -1.0
+    assert dice(mask, ref) >= 0.9
+
+
+def test_eq3_image_term_by_name(mni0):
+    img, ref, other = mni0
+    mask, _, _ = jm.segment(img, jm.transform_mask(other, **NEAR), image_term="potential")
+    assert dice(mask, ref) >= 0.8  # eq. 3 alone (with the region term) still works from a near start
+
+
+def test_missing_edge_does_not_leak():
+    ph = data.cc_phantom(3, vary=False)
+    img = np.array(ph.image, dtype=float)
+    inside = float(np.median(img[ph.mask]))
+    rr, cc = np.nonzero(ph.mask)
+    top = rr.min()
+    body = cc[rr == top].mean()
+    # a bright slab touching the top of the body: the edge there is gone over ~20 px
+    leak = np.zeros_like(ph.mask)
+    leak[max(top - 14, 0):top + 1, int(body) - 10:int(body) + 10] = True
+    leak &= ~ph.mask
+    img[leak] = inside
+    init = jm.transform_mask(ph.mask, **NEAR)
+    mask, _, _ = jm.segment(img, init)
+    assert dice(mask, ph.mask) >= 0.85
+    assert (mask & leak).sum() < 0.25 * leak.sum(), "the boundary leaked into the slab"
+
+
+def test_transform_mask_is_ccw_and_keeps_input():
+    m = np.zeros((60, 60), bool)
+    m[28:32, 10:50] = True  # a horizontal bar
+    before = m.copy()
+    r = jm.transform_mask(m, angle=np.deg2rad(30.0))
+    np.testing.assert_array_equal(m, before)
+    rr, cc = np.nonzero(r)
+    # counterclockwise as displayed: the right end (high col) moves up (lower row)
+    assert rr[cc > 40].mean() < 30 < rr[cc < 20].mean()
+    t = jm.transform_mask(m, translation=(5.0, -3.0))
+    np.testing.assert_allclose(np.argwhere(t).mean(0) - np.argwhere(m).mean(0), [5.0, -3.0], atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "image, mask, match",
+    [
+        (np.full((40, 40), np.nan), np.ones((40, 40), bool), "NaN/inf pixels"),
+        (np.zeros((40, 40)), np.ones((30, 40), bool), "has shape"),
+        (np.zeros((40, 40)), np.zeros((40, 40), bool), "empty"),
+    ],
+)
+def test_bad_inputs(image, mask, match):
+    if mask.shape == (40, 40) and mask.any():
+        mask = mask.copy()
+        mask[0] = False
+    with pytest.raises(ValueError, match=match):
+        jm.segment(image, mask)
+
+
+def test_bad_options(mni0):
+    img, ref, _ = mni0
+    with pytest.raises(ValueError, match="unknown segment option"):
+        jm.segment(img, ref, k_exd=3)
+    with pytest.raises(ValueError, match="image_term='edges' is unknown"):
+        jm.segment(img, ref, image_term="edges")
+
+
+def test_metrics_against_hand_values():
+    a = np.zeros((20, 20), bool)
+    b = np.zeros((20, 20), bool)
+    a[5:15, 5:15] = True
+    b[5:15, 7:17] = True
+    assert dice(a, b) == pytest.approx(2 * 80 / 200)
+    assert hd95(a, a) == 0.0
+    assert hd95(a, b) == pytest.approx(2.0, abs=1e-6)  # the contours are 2 px apart on the left/right sides
+    assert summary(a, b, pixel_mm=2.0)["hd95_mm"] == pytest.approx(4.0, abs=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# I/O
+# ---------------------------------------------------------------------------------------------
+def test_read_image_formats(tmp_path):
+    import cv2
+
+    base = (np.arange(30 * 40).reshape(30, 40) % 251).astype(np.uint8)
+    write_png(tmp_path / "a8.png", base)
+    np.testing.assert_array_equal(read_image(tmp_path / "a8.png"), base)
+    u16 = base.astype(np.uint16) * 250
+    write_png(tmp_path / "a16.png", u16)
+    np.testing.assert_array_equal(read_image(tmp_path / "a16.png"), u16)
+    rgb = np.stack([base, base, base], -1)
+    write_png(tmp_path / "rgb.png", rgb)
+    np.testing.assert_allclose(read_image(tmp_path / "rgb.png"), base, atol=1e-9)
+    cv2.imwrite(str(tmp_path / "a.tif"), u16)
+    np.testing.assert_array_equal(read_image(tmp_path / "a.tif"), u16)
+    cv2.imwrite(str(tmp_path / "a.jpg"), base)
+    assert read_image(tmp_path / "a.jpg").shape == base.shape
+    np.save(tmp_path / "a.npy", base.astype(np.float32))
+    np.testing.assert_array_equal(read_image(tmp_path / "a.npy"), base)
+
+
+def test_read_nifti_slice(tmp_path):
+    nib = pytest.importorskip("nibabel")
+    vol = np.random.default_rng(0).normal(size=(5, 12, 9))
+    nib.save(nib.Nifti1Image(vol, np.eye(4)), str(tmp_path / "v.nii.gz"))
+    np.testing.assert_allclose(read_image(tmp_path / "v.nii.gz", slice_index=3), np.rot90(vol[3]))
+    np.testing.assert_allclose(read_image(tmp_path / "v.nii.gz"), np.rot90(vol[2]))  # the middle slice
+    with pytest.raises(ValueError, match="slice_index=7 is out of range"):
+        read_image(tmp_path / "v.nii.gz", slice_index=7)
+
+
+def test_read_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        read_image(tmp_path / "missing.png")
+    (tmp_path / "junk.png").write_bytes(b"not a png")
+    with pytest.raises(ValueError, match="cannot read image file"):
+        read_image(tmp_path / "junk.png")
+    np.save(tmp_path / "nan.npy", np.full((8, 8), np.nan))
+    with pytest.raises(ValueError, match="NaN/inf pixels"):
+        read_image(tmp_path / "nan.npy")
+    write_mask(tmp_path / "empty.png", np.zeros((8, 8), bool))
+    with pytest.raises(ValueError, match="is empty"):
+        read_mask(tmp_path / "empty.png")
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI
+# ---------------------------------------------------------------------------------------------
+def _run(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "jaxmesh", *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=900)
+
+
+def _sha(path):
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@pytest.fixture(scope="module")
+def cli_inputs(tmp_path_factory, mni0):
+    d = tmp_path_factory.mktemp("cli")
+    img, ref, other = mni0
+    write_png(d / "img.png", np.round(img * 65535).astype(np.uint16))
+    write_mask(d / "init.png", jm.transform_mask(other, **NEAR))
+    write_mask(d / "ref.png", ref)
+    return d
+
+
+def test_cli_segment_writes_outputs(cli_inputs, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "mask.png").write_bytes(b"old")  # an existing file is replaced whole
+    before = {p.name: _sha(p) for p in cli_inputs.iterdir()}
+    r = _run("segment", "--image", str(cli_inputs / "img.png"), "--init-mask", str(cli_inputs / "init.png"),
+             "--out", str(out), "--reference", str(cli_inputs / "ref.png"))
+    assert r.returncode == 0, r.stderr
+    assert "Dice" in r.stdout and "HD95" in r.stdout and len(r.stdout.strip().splitlines()) == 1
+    m = read_image(out / "mask.png")
+    assert m.shape == (189, 233) and set(np.unique(m)) <= {0.0, 255.0}
+    assert dice(m > 0, read_mask(cli_inputs / "ref.png")) >= 0.93
+    assert jm.load_mesh(out / "mesh.json").n_nodes == 90
+    assert (out / "overlay.png").stat().st_size > 1000
+    assert {p.name: _sha(p) for p in cli_inputs.iterdir()} == before  # inputs untouched
+    assert sorted(p.name for p in out.iterdir()) == ["mask.png", "mesh.json", "overlay.png"]
+
+
+@pytest.mark.parametrize(
+    "case, match",
+    [
+        ("missing", "does not exist"),
+        ("unreadable", "cannot read image file"),
+        ("shape", "has shape"),
+        ("empty", "is empty"),
+        ("nan", "NaN/inf pixels"),
+    ],
+)
+def test_cli_segment_bad_input(cli_inputs, tmp_path, case, match):
+    image, init = cli_inputs / "img.png", cli_inputs / "init.png"
+    if case == "missing":
+        image = tmp_path / "nope.png"
+    elif case == "unreadable":
+        image = tmp_path / "bad.png"
+        image.write_bytes(b"\x89PNG garbage")
+    elif case == "shape":
+        init = tmp_path / "small.png"
+        write_mask(init, np.ones((20, 20), bool))
+    elif case == "empty":
+        init = tmp_path / "empty.png"
+        write_mask(init, np.zeros((189, 233), bool))
+    elif case == "nan":
+        image = tmp_path / "nan.npy"
+        a = np.zeros((189, 233))
+        a[5, 5] = np.nan
+        np.save(image, a)
+    out = tmp_path / "out"
+    r = _run("segment", "--image", str(image), "--init-mask", str(init), "--out", str(out))
+    assert r.returncode == 2
+    assert match in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_cli_help_lists_every_option():
+    r = _run("segment", "--help")
+    for opt in ("--image", "--init-mask", "--out", "--reference", "--method", "--n-medial", "--slice"):
+        assert opt in r.stdout
+
+
+def test_demo_runs(tmp_path):
+    r = _run("demo", "--out", str(tmp_path / "demo"))
+    assert r.returncode == 0, r.stderr
+    assert "Dice" in r.stdout
+    d = float(r.stdout.split("->")[1].split(",")[0])
+    assert d >= 0.93
+    assert (tmp_path / "demo" / "overlay.png").exists()
