@@ -40,4 +40,23 @@ from .templates import ribbon as ribbon
 from .io import load_mesh as load_mesh
 from .io import save_mesh as save_mesh
 
+# Deformation operators and actuation (paper sec. 3.2-3.3, eq. 5-10), affine transforms (sec. 3.3)
+from .operators import actuate as actuate
+from .operators import bend as bend
+from .operators import bulge as bulge
+from .operators import local_scale as local_scale
+from .operators import medial_point as medial_point
+from .operators import region_mask as region_mask
+from .operators import scale as scale
+from .operators import stretch as stretch
+from .operators import taper as taper
+from .pose import RotationDrive as RotationDrive
+from .pose import TranslationPulse as TranslationPulse
+from .pose import rotate_by_forces as rotate_by_forces
+from .pose import rotation_matrix as rotation_matrix
+from .pose import transform_by_forces as transform_by_forces
+from .pose import transform_mesh as transform_mesh
+from .pose import transform_points as transform_points
+from .pose import translate_by_forces as translate_by_forces
+
 __version__ = "0.1.0"

@@ -1,0 +1,513 @@
+"""Affine transformations: through forces (paper sec. 3.3, Figs. 10-11) and direct pose transforms.
+
+Through forces, as in the paper: a rotation is driven by rotation forces on all
+nodes, normal to the line from each node to the centre of mass, all in one
+sense (Fig. 10a); a translation by forces on all nodes along the desired
+translation (Fig. 10b); scaling by actuating every spring, ``r = S r_old``
+(:func:`jaxmesh.scale`). To *reach* a requested offset or angle and stop
+there, the magnitudes follow a pulse that starts and ends at rest. A
+translation uses one period of a sine, ``a(t) = a0 sin(2 pi t / T)``; for
+paper eq. 4 the amplitude a0 is calibrated on the discrete update itself
+(``x_N - x_0 = dt^2 sum_k (N - k) a_k``), so the centre of mass lands on the
+requested offset to rounding (internal forces sum to zero). A rotation uses
+the same field shape as the paper with its angular acceleration steered
+(:class:`RotationDrive`): the feed-forward of a rigid turn plus a feedback on
+the angle reached, which corrects what an elastic mesh loses as it stretches
+under the centripetal load. No viscous drag is used (drag would resist the
+rigid motion); the springs' own damping ``kd`` settles the vibrations.
+
+Direct pose transforms (:func:`transform_points`, :func:`transform_mesh`) are
+plain differentiable similarity transforms of positions, for fitting.
+
+Coordinates are ``(row, col)`` pixels; angles are radians, positive
+counterclockwise as displayed (from +col toward -row).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .forces import RotationForce, TranslationForce, center_of_mass
+from .integrate import RestRamp, get_integrator, simulate
+from .mesh import Mesh, SpringKind, is_concrete
+
+__all__ = [
+    "RotationDrive",
+    "TranslationPulse",
+    "auto_duration",
+    "pulse_amplitude",
+    "rotate_by_forces",
+    "rotation_matrix",
+    "transform_by_forces",
+    "transform_mesh",
+    "transform_points",
+    "translate_by_forces",
+]
+
+
+# -----------------------------------------------------------------------------------------
+# Direct, differentiable pose transforms
+# -----------------------------------------------------------------------------------------
+def rotation_matrix(angle):
+    """2x2 matrix rotating ``(row, col)`` vectors by ``angle`` counterclockwise as displayed.
+
+    ``R = [[cos, -sin], [sin, cos]]`` acting on ``(row, col)``: it takes +col,
+    ``(0, 1)``, to ``(-sin, cos)`` (toward -row, i.e. up on screen, for a small
+    positive angle).
+
+    Parameters
+    ----------
+    angle : float, radians
+
+    Returns
+    -------
+    (2, 2) float
+    """
+    a = jnp.asarray(angle)
+    c, s = jnp.cos(a), jnp.sin(a)
+    return jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
+
+
+def transform_points(points, *, angle=0.0, scale=1.0, translation=(0.0, 0.0), center=None):
+    """Similarity transform of points: ``p' = c + scale R(angle) (p - c) + translation``.
+
+    Pure and differentiable in every argument (jit/vmap/grad).
+
+    Parameters
+    ----------
+    points : (..., N, 2) float, (row, col) pixels
+    angle : float, radians
+        Counterclockwise as displayed.
+    scale : float
+        Isotropic scale factor (> 0 for a proper similarity).
+    translation : (2,) float, (row, col) pixels
+    center : (2,) float or None
+        The fixed point of the rotation and scaling; the centroid of ``points``
+        (mean over N) when None.
+
+    Returns
+    -------
+    (..., N, 2) float
+        Same shape and dtype as ``points``.
+
+    Examples
+    --------
+    >>> import jaxmesh as jm
+    >>> mesh = jm.ribbon(n_medial=11)
+    >>> x = jm.transform_points(mesh.x, angle=0.3, scale=1.2, translation=(5.0, -3.0))
+    """
+    p = jnp.asarray(points)
+    if p.ndim < 2 or p.shape[-1] != 2:
+        raise ValueError(f"transform_points: points has shape {p.shape}; expected (..., N, 2) (row, col) points")
+    dtype = p.dtype if jnp.issubdtype(p.dtype, jnp.floating) else jnp.zeros(()).dtype
+    p = p.astype(dtype)
+    t = jnp.asarray(translation, dtype)
+    if t.shape != (2,):
+        raise ValueError(f"transform_points: translation has shape {t.shape}; expected (2,) (row, col)")
+    c = jnp.mean(p, axis=-2, keepdims=True) if center is None else jnp.asarray(center, dtype)
+    if center is not None and c.shape != (2,):
+        raise ValueError(f"transform_points: center has shape {c.shape}; expected (2,) (row, col)")
+    rot = rotation_matrix(jnp.asarray(angle, dtype)).astype(dtype)
+    s = jnp.asarray(scale, dtype)
+    return c + s * jnp.einsum("ij,...nj->...ni", rot, p - c) + t
+
+
+def transform_mesh(mesh: Mesh, *, angle=0.0, scale=1.0, translation=(0.0, 0.0), center=None) -> Mesh:
+    """Apply a similarity transform directly to a mesh's pose (no dynamics).
+
+    Positions are transformed by :func:`transform_points` (about the centre
+    of mass when ``center`` is None), velocities are rotated and scaled, and
+    rest lengths are multiplied by ``|scale|``, so a mesh at rest stays at rest.
+    Differentiable in every argument; for fitting a pose.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    angle : float, radians, counterclockwise as displayed
+    scale : float
+    translation : (2,) float, (row, col) pixels
+    center : (2,) float or None
+        Fixed point; the mass-weighted centre of mass when None.
+
+    Returns
+    -------
+    Mesh
+    """
+    if not isinstance(mesh, Mesh):
+        raise ValueError(f"transform_mesh expects a jm.Mesh, got {type(mesh).__name__}")
+    dtype = mesh.x.dtype
+    if center is None:
+        center = center_of_mass(mesh.x.T, mesh.mass)[:, 0]
+    x = transform_points(mesh.x, angle=angle, scale=scale, translation=translation, center=center)
+    rot = rotation_matrix(jnp.asarray(angle, dtype)).astype(dtype)
+    s = jnp.asarray(scale, dtype)
+    v = s * mesh.v @ rot.T
+    return dataclasses.replace(mesh, x=x, v=v, rest=jnp.abs(s) * mesh.rest)
+
+
+# -----------------------------------------------------------------------------------------
+# Pulsed force terms
+# -----------------------------------------------------------------------------------------
+def _profile(t, period, t_end):
+    """One period of ``sin(2 pi t / T)`` on ``[0, t_end)``, zero after."""
+    return jnp.where((t >= 0) & (t < t_end), jnp.sin(2.0 * jnp.pi * t / period), 0.0)
+
+
+def _cross(a, b):
+    """(row, col) cross product ``a_r b_c - a_c b_r`` of (2, ...) arrays: +sin for a counterclockwise turn."""
+    return a[0] * b[1] - a[1] * b[0]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class RotationDrive:
+    """Rotation force (paper sec. 3.3, Fig. 10a) whose magnitude is steered to reach an angle.
+
+    The force field is the paper's: on every node, normal to the line from the
+    centre of mass c to the node, all in one sense, ``f_i = m_i alpha(t)
+    |x_i - c| n_i`` (as :class:`jaxmesh.RotationForce`). Only the angular
+    acceleration ``alpha(t)`` is chosen, to follow the reference rotation
+    ``phi(t) = angle (u - sin(2 pi u) / (2 pi))``, ``u = t / period`` (held at
+    ``angle`` for ``t >= period``), which starts and ends at rest::
+
+        alpha = phi''(t) - gain^2 e - 2 gain (omega - phi'(t))
+
+    where ``e`` is the angle from the reference pose (``ref`` rotated by
+    ``phi(t)``) to the mesh's current pose (mass-weighted Procrustes angle
+    about the centre of mass) and ``omega = sum m (r x v) / sum m |r|^2`` the
+    mesh's angular velocity. The feed-forward term ``phi''`` alone would turn a
+    rigid body by ``angle``; the feedback (a critically damped loop of rate
+    ``gain``) corrects what an elastic mesh loses as it stretches under the
+    centripetal load, so the angle reached is the one requested, in the
+    requested sense, even past pi.
+
+    Attributes
+    ----------
+    ref : (2, N) float
+        Reference node offsets from the centre of mass at t = 0 (row, col pixels;
+        structure-of-arrays layout).
+    angle : float
+        Requested rotation, radians, counterclockwise as displayed (either sign).
+    period : float
+        Duration of the reference turn.
+    gain : float
+        Feedback rate, 1 / time (``2 pi / period`` is a good default).
+    """
+
+    ref: Any
+    angle: Any
+    period: Any
+    gain: Any
+
+    def reference(self, t):
+        """Reference angle and angular velocity at time t."""
+        u = jnp.clip(t / self.period, 0.0, 1.0)
+        two_pi = 2.0 * jnp.pi
+        phi = self.angle * (u - jnp.sin(two_pi * u) / two_pi)
+        dphi = jnp.where(t < self.period, self.angle / self.period * (1.0 - jnp.cos(two_pi * u)), 0.0)
+        ddphi = jnp.where(t < self.period, self.angle * two_pi / self.period**2 * jnp.sin(two_pi * u), 0.0)
+        return phi, dphi, ddphi
+
+    def __call__(self, x, v, t, mesh):
+        m = mesh.mass
+        c = center_of_mass(x, m)
+        r = x - c
+        vc = v - jnp.sum(v * m[None, :], axis=1, keepdims=True) / jnp.sum(m)
+        phi, dphi, ddphi = self.reference(t)
+        target = rotation_matrix(phi).astype(x.dtype) @ self.ref
+        err = jnp.arctan2(jnp.sum(m * _cross(target, r)), jnp.sum(m * jnp.sum(target * r, axis=0)))
+        inertia = jnp.sum(m * jnp.sum(r * r, axis=0))
+        omega = jnp.sum(m * _cross(r, vc)) / jnp.where(inertia > 0, inertia, 1.0)
+        alpha = ddphi - self.gain**2 * err - 2.0 * self.gain * (omega - dphi)
+        return RotationForce(alpha.astype(x.dtype))(x, v, t, mesh)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class TranslationPulse:
+    """Translation force (paper sec. 3.3, Fig. 10b) with a pulsed acceleration.
+
+    ``f_i = m_i a(t)`` on every node with ``a(t) = a0 sin(2 pi t / period)``
+    for ``0 <= t < t_end`` and 0 after.
+
+    Attributes
+    ----------
+    accel0 : (2,) float
+        Peak acceleration, (row, col) pixels per unit time squared.
+    period, t_end : float
+        As in :class:`RotationPulse`.
+    """
+
+    accel0: Any
+    period: Any
+    t_end: Any
+
+    def __call__(self, x, v, t, mesh):
+        g = _profile(t, self.period, self.t_end)
+        return TranslationForce(self.accel0 * g)(x, v, t, mesh)
+
+
+def pulse_amplitude(target, *, n_steps: int, dt: float, integrator="euler"):
+    """Peak acceleration of a sine pulse of ``n_steps`` steps that moves a free body by ``target``.
+
+    For paper eq. 4 (``integrator="euler"``) the discrete displacement is
+    ``dt^2 sum_{k<N} (N - k) a(k dt)``, so the amplitude is calibrated on that
+    sum (exact for a translation); for other integrators the continuous value
+    ``2 pi target / T^2`` (T = N dt) is used.
+
+    Parameters
+    ----------
+    target : float or (2,) float
+        Requested angle (radians) or offset (pixels).
+    n_steps : int
+        Steps in the pulse (>= 2).
+    dt : float
+        Time step.
+
+    Returns
+    -------
+    float or (2,) float, the peak acceleration.
+    """
+    n = int(n_steps)
+    if n < 2:
+        raise ValueError(f"pulse_amplitude: n_steps={n_steps!r} must be >= 2")
+    dtf = float(dt)
+    if get_integrator(integrator).name == "euler":
+        k = np.arange(n)
+        gain = dtf * dtf * float(np.sum((n - k) * np.sin(2.0 * np.pi * k / n)))
+    else:
+        gain = (n * dtf) ** 2 / (2.0 * np.pi)
+    return jnp.asarray(target) / gain
+
+
+# -----------------------------------------------------------------------------------------
+# Transforms through forces
+# -----------------------------------------------------------------------------------------
+def _finite_float(value, name, op, *, positive=False):
+    if not is_concrete(value):
+        raise ValueError(f"{op}: {name} must be a concrete number (it sets the static step count); got a tracer")
+    a = np.asarray(value, np.float64)
+    if a.ndim != 0 or not math.isfinite(float(a)):
+        raise ValueError(f"{op}: {name}={value!r} must be a finite scalar")
+    if positive and float(a) <= 0:
+        raise ValueError(f"{op}: {name}={float(a)!r} must be > 0")
+    return float(a)
+
+
+def auto_duration(mesh: Mesh, *, angle=np.pi, scale=1.0, speed_fraction=0.2, minimum=10.0) -> float:
+    """A gentle duration for :func:`transform_by_forces`: the fastest node moves at a fraction of the wave speed.
+
+    The centripetal strain of a spinning elastic mesh grows like
+    ``(omega R / c)^2``, with R the largest node distance from the centre of
+    mass and ``c = r sqrt(ks / m)`` the speed of elastic waves along the
+    springs (median rest length, stiffness and mass). The reference turn peaks
+    at ``omega = 2 |angle| / T``, so ``T = 2 |angle| R / (speed_fraction c)``
+    keeps the strain small (about 1 % for the default fraction on the
+    templates), and the same for the expansion of a scaling ``|S - 1| R / T``.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    angle : float
+        Rotation (radians); a traced angle counts as pi.
+    scale : float
+        Scale factor; a traced one counts as 2.
+    speed_fraction : float
+        Peak node speed as a fraction of the wave speed.
+    minimum : float
+        Shortest duration returned (time units).
+
+    Returns
+    -------
+    float, time units.
+    """
+    x = np.asarray(mesh.x, np.float64)
+    m = np.asarray(mesh.mass, np.float64)
+    c = (m[:, None] * x).sum(0) / m.sum()
+    radius = float(np.sqrt(((x - c) ** 2).sum(1)).max())
+    rest, kind = np.asarray(mesh.rest, np.float64), np.asarray(mesh.kind)
+    spacing = rest[kind == SpringKind.STRETCH] if np.any(kind == SpringKind.STRETCH) else rest
+    wave = float(np.median(spacing) * np.sqrt(np.median(np.asarray(mesh.ks)) / np.median(m)))
+    ang = abs(float(angle)) if is_concrete(angle) else np.pi
+    s = abs(float(scale) - 1.0) if is_concrete(scale) else 1.0
+    if wave <= 0:
+        return float(minimum)
+    return float(max(minimum, 2.0 * max(ang, s) * radius / (speed_fraction * wave)))
+
+
+def transform_by_forces(
+    mesh: Mesh,
+    *,
+    angle=0.0,
+    translation=(0.0, 0.0),
+    scale=1.0,
+    duration=None,
+    settle=None,
+    dt=0.05,
+    integrator="euler",
+    record_every: int | None = None,
+    return_info: bool = False,
+    **simulate_kwargs,
+):
+    """Rotate, translate and scale a mesh through its dynamics (paper sec. 3.3, Fig. 11).
+
+    Over ``[0, duration)`` the mesh is driven by a rotation pulse
+    (:class:`RotationPulse`, about the moving centre of mass) that turns it
+    by ``angle``, a translation pulse (:class:`TranslationPulse`) that moves
+    its centre of mass by ``translation``, and a rest-length ramp to
+    ``scale * rest`` (spring actuation, :func:`jaxmesh.scale`); then the
+    forces are off and it settles for ``settle`` time units under the springs'
+    damping ``kd`` (no viscous drag, which would resist the rigid motion). A
+    term that is not requested (angle 0, translation 0, scale 1) is not
+    compiled.
+
+    Accuracy. The translation of the centre of mass is exact (internal forces
+    sum to zero). The rotation is held on the requested angle by the feedback
+    of :class:`RotationDrive`, also while scaling (which changes the moment of
+    inertia during the spin); on the templates the angle reached is within
+    1e-3 rad of the request after settling. Too short a ``duration`` (a fast
+    spin) stretches the mesh and leaves it vibrating; the default
+    (:func:`auto_duration`) keeps the fastest node at a fifth of the elastic
+    wave speed. ``kv``, ``fixed`` and ``actuation`` are refused: drag and
+    fixed nodes would resist the motion.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    angle : float
+        Rotation, radians, counterclockwise as displayed; either sign.
+    translation : (2,) float
+        Offset of the centre of mass, (row, col) pixels.
+    scale : float
+        S > 0: rest lengths go to ``S * rest`` over the pulse.
+    duration : float or None
+        Pulse length T (time units); longer is gentler. None: :func:`auto_duration`.
+    settle : float or None
+        Time to settle after the pulse; ``duration`` when None.
+    dt : float
+        Time step (``duration / dt`` steps in the pulse).
+    integrator : str
+        As in :func:`jaxmesh.simulate`; the pulse is calibrated for ``"euler"``.
+    record_every : int or None
+        Record the trajectory (``info.trajectory``) every so many steps.
+    return_info : bool
+        Also return the :class:`jaxmesh.SimulationInfo`.
+    **simulate_kwargs
+        Passed to :func:`jaxmesh.simulate`.
+
+    Returns
+    -------
+    Mesh, or (Mesh, SimulationInfo)
+        The mesh at the end, with ``rest = scale * mesh.rest``.
+
+    Examples
+    --------
+    >>> import numpy as np, jaxmesh as jm
+    >>> mesh = jm.ribbon(n_medial=11, length=100.0, width=20.0)
+    >>> turned = jm.transform_by_forces(mesh, angle=np.pi / 4, scale=1.2)
+    """
+    op = "transform_by_forces"
+    if not isinstance(mesh, Mesh):
+        raise ValueError(f"{op} expects a jm.Mesh, got {type(mesh).__name__}")
+    for key in ("kv", "actuation", "fixed"):
+        if key in simulate_kwargs:
+            raise ValueError(
+                f"{op}: {key}= is not allowed (drag, fixed nodes or another actuation would resist or "
+                "replace the transform); use jm.simulate for other scenes"
+            )
+    dtype = mesh.x.dtype
+    dtv = _finite_float(dt, "dt", op, positive=True)
+    if duration is None:
+        duration = auto_duration(mesh, angle=angle, scale=scale)
+    dur = _finite_float(duration, "duration", op, positive=True)
+    settle_t = dur if settle is None else _finite_float(settle, "settle", op)
+    if settle_t < 0:
+        raise ValueError(f"{op}: settle={settle_t!r} must be >= 0")
+    ang = jnp.asarray(angle, dtype)
+    off = jnp.asarray(translation, dtype)
+    s = jnp.asarray(scale, dtype)
+    if ang.shape != ():
+        raise ValueError(f"{op}: angle must be a scalar (radians), got shape {ang.shape}")
+    if off.shape != (2,):
+        raise ValueError(f"{op}: translation must be a (row, col) offset of shape (2,), got shape {off.shape}")
+    if s.shape != ():
+        raise ValueError(f"{op}: scale must be a scalar, got shape {s.shape}")
+    # A requested motion that is concretely zero compiles no term; traced values always do.
+    use_rot = use_off = use_scale = True
+    if is_concrete(ang):
+        _finite_float(ang, "angle", op)
+        use_rot = float(ang) != 0.0
+    if is_concrete(off):
+        if not bool(np.all(np.isfinite(np.asarray(off)))):
+            raise ValueError(f"{op}: translation={np.asarray(off).tolist()} must be finite (row, col) pixels")
+        use_off = bool(np.any(np.asarray(off) != 0.0))
+    if is_concrete(s):
+        _finite_float(s, "scale", op, positive=True)
+        use_scale = float(s) != 1.0
+    n_pulse = int(round(dur / dtv))
+    if n_pulse < 8:
+        raise ValueError(f"{op}: duration={dur} is only {n_pulse} steps of dt={dtv}; use duration >= 8 dt")
+    n_total = n_pulse + int(round(settle_t / dtv))
+    period = jnp.asarray(n_pulse * dtv, dtype)
+    t_end = jnp.asarray((n_pulse - 0.5) * dtv, dtype)
+    forces = list(simulate_kwargs.pop("forces", ()))
+    if use_rot:
+        ref = mesh.x.T - center_of_mass(mesh.x.T, mesh.mass)
+        forces.append(RotationDrive(ref, ang, period, jnp.asarray(2.0 * np.pi, dtype) / period))
+    if use_off:
+        a0 = pulse_amplitude(off, n_steps=n_pulse, dt=dtv, integrator=integrator)
+        forces.append(TranslationPulse(jnp.asarray(a0, dtype), period, t_end))
+    actuation = None
+    new_rest = mesh.rest
+    if use_scale:
+        new_rest = s * mesh.rest
+        actuation = RestRamp(mesh.rest, new_rest, jnp.asarray(0.0, dtype), period)
+    out, info = simulate(
+        mesh,
+        dt=dtv,
+        steps=max(n_total, 1),
+        integrator=integrator,
+        forces=tuple(forces),
+        actuation=actuation,
+        record_every=record_every,
+        return_info=True,
+        **simulate_kwargs,
+    )
+    out = dataclasses.replace(out, rest=new_rest)
+    return (out, info) if return_info else out
+
+
+def rotate_by_forces(mesh: Mesh, angle, **kwargs):
+    """Rotate a mesh about its centre of mass by ``angle`` with rotation forces (paper sec. 3.3, Fig. 10a).
+
+    ``angle`` in radians, counterclockwise as displayed for ``angle > 0``,
+    clockwise for ``angle < 0``. Keyword arguments as in
+    :func:`transform_by_forces` (``duration``, ``settle``, ``dt``, ``scale``,
+    ``record_every``, ``return_info``, ...).
+
+    Examples
+    --------
+    >>> import numpy as np, jaxmesh as jm
+    >>> turned = jm.rotate_by_forces(jm.ribbon(n_medial=11, length=100.0, width=20.0), np.pi / 3)
+    """
+    return transform_by_forces(mesh, angle=angle, **kwargs)
+
+
+def translate_by_forces(mesh: Mesh, offset, **kwargs):
+    """Translate a mesh by ``offset`` (row, col) pixels with translation forces (paper sec. 3.3, Fig. 10b).
+
+    The centre of mass moves by exactly ``offset`` (to rounding, for paper eq. 4).
+    Keyword arguments as in :func:`transform_by_forces`.
+
+    Examples
+    --------
+    >>> import jaxmesh as jm
+    >>> moved = jm.translate_by_forces(jm.ribbon(n_medial=11), (20.0, -35.0))
+    """
+    return transform_by_forces(mesh, translation=offset, **kwargs)
