@@ -142,7 +142,7 @@ def region_mask(mesh, center, radius):
         True where ``|x_i - C| <= R`` or ``|x_j - C| <= R``.
     """
     xi, xj = _endpoints(mesh)
-    c = jnp.asarray(center, mesh.x.dtype)
+    c = jnp.asarray(center, mesh.x.dtype)[None, :]
     r2 = jnp.asarray(radius, mesh.x.dtype) ** 2
     return (jnp.sum((xi - c) ** 2, -1) <= r2) | (jnp.sum((xj - c) ** 2, -1) <= r2)
 

@@ -110,12 +110,16 @@ def transform_points(points, *, angle=0.0, scale=1.0, translation=(0.0, 0.0), ce
     t = jnp.asarray(translation, dtype)
     if t.shape != (2,):
         raise ValueError(f"transform_points: translation has shape {t.shape}; expected (2,) (row, col)")
-    c = jnp.mean(p, axis=-2, keepdims=True) if center is None else jnp.asarray(center, dtype)
-    if center is not None and c.shape != (2,):
-        raise ValueError(f"transform_points: center has shape {c.shape}; expected (2,) (row, col)")
+    if center is None:
+        c = jnp.mean(p, axis=-2, keepdims=True)
+    else:
+        c = jnp.asarray(center, dtype)
+        if c.shape != (2,):
+            raise ValueError(f"transform_points: center has shape {c.shape}; expected (2,) (row, col)")
+        c = jnp.reshape(c, (1,) * (p.ndim - 1) + (2,))
     rot = rotation_matrix(jnp.asarray(angle, dtype)).astype(dtype)
     s = jnp.asarray(scale, dtype)
-    return c + s * jnp.einsum("ij,...nj->...ni", rot, p - c) + t
+    return c + s * jnp.einsum("ij,...nj->...ni", rot, p - c) + jnp.reshape(t, c.shape[:-1] + (2,))
 
 
 def transform_mesh(mesh: Mesh, *, angle=0.0, scale=1.0, translation=(0.0, 0.0), center=None) -> Mesh:
