@@ -445,14 +445,14 @@ def transform_by_forces(
     # A requested motion that is concretely zero compiles no term; traced values always do.
     use_rot = use_off = use_scale = True
     if is_concrete(ang):
-        _finite_float(ang, "angle", op)
+        _finite_float(float(ang), "angle", op)
         use_rot = float(ang) != 0.0
     if is_concrete(off):
         if not bool(np.all(np.isfinite(np.asarray(off)))):
             raise ValueError(f"{op}: translation={np.asarray(off).tolist()} must be finite (row, col) pixels")
         use_off = bool(np.any(np.asarray(off) != 0.0))
     if is_concrete(s):
-        _finite_float(s, "scale", op, positive=True)
+        _finite_float(float(s), "scale", op, positive=True)
         use_scale = float(s) != 1.0
     n_pulse = int(round(dur / dtv))
     if n_pulse < 8:
