@@ -50,6 +50,7 @@ from .operators import region_mask as region_mask
 from .operators import scale as scale
 from .operators import stretch as stretch
 from .operators import taper as taper
+from .pose import DeformationDrag as DeformationDrag
 from .pose import RotationDrive as RotationDrive
 from .pose import TranslationPulse as TranslationPulse
 from .pose import rotate_by_forces as rotate_by_forces

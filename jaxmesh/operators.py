@@ -18,13 +18,15 @@ Factors and the safe range. For an amplitude K > 0 every factor lies between
 ``min(K, 1/K)`` and ``max(K, 1/K)`` (between 1 and K for eq. 5-6), so rest
 lengths stay finite and strictly positive for any finite K > 0; K <= 0, NaN or
 inf raise a ValueError. Measured on the template ribbon (21 medial nodes,
-``experiments/figures_operators.py``), the equilibrium outline stays a simple
-(non-self-intersecting) polygon for K in about [0.5, 2] for bend, and over the
-whole tested range [0.01, 100] for bulge, stretch, local scale and taper (the
-safe range table in ``results/operators/``). Outside the safe range the
-equilibrium is still finite (tested at K = 0.01 and 100), but the mesh folds
-over itself: the spring network has no term that prevents inversion, so
-springs asked to shrink to 1 % of their length crumple their neighbours.
+200 x 40 px, operator at the middle; ``experiments/figures_operators.py``
+writes the table to ``results/operators/safe_range.md``), the equilibrium
+outline stays a simple (non-self-intersecting) polygon for K in about
+[0.5, 5] for bulge (R = 40), [0.2, 5] for stretch along the axis (R = 50),
+[0.33, 5] for local scale (R = 50), [0.5, 2] for bend (R = 50) and
+[0.05, 20] for taper (R = 110). Outside it the equilibrium is still finite (tested
+at K = 0.01 and 100), but the mesh folds over itself: the spring network
+has no term that prevents inversion, so springs asked to shrink to 1 % of
+their length, or to grow 100 times, crumple their neighbours.
 
 All operators are jit/vmap/grad-friendly: centre, radius, amplitude and
 direction may be traced, and ``jax.grad`` with respect to them is finite
@@ -385,10 +387,12 @@ def bend(mesh: Mesh, *, center, radius, amplitude) -> Mesh:
     the axis (stretch, hinge) and across it (thickness) hardly at all. The
     resulting curvature: with K > 1 the left side grows and the right side
     shrinks, so the medial axis curves toward the right (shortened) side;
-    ``amplitude=1/K`` gives the mirror image. The bent part turns by roughly
-    ``arc * log(K) / w`` radians for a ribbon of width w and an arc of length
-    ``arc`` inside the region (a lengthened and a shortened fibre at distance w/2
-    either side of the axis).
+    ``amplitude=1/K`` gives the mirror image. The bent part is close to a
+    circular arc that turns by about ``arc (K - 1/K) / w`` radians, for a
+    ribbon of width w and an arc of length ``arc`` inside the region (boundary
+    fibres at +-w/2 lengthened by K and shortened by 1/K): on the template
+    ribbon (w = 40, R = 50, arc ~ 100 px) K = 1.2 turns it by 54 degrees and
+    K = 1.5 by 122 (formula: 53 and 119; ``results/operators/bend_curvature.png``).
 
     The factor does not depend on C and R except through the region
     membership, so its gradient with respect to them is zero.

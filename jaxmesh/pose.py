@@ -35,12 +35,14 @@ import numpy as np
 
 from .forces import RotationForce, TranslationForce, center_of_mass
 from .integrate import RestRamp, get_integrator, simulate
-from .mesh import Mesh, SpringKind, is_concrete
+from .mesh import Mesh, is_concrete
 
 __all__ = [
+    "DeformationDrag",
     "RotationDrive",
     "TranslationPulse",
     "auto_duration",
+    "lowest_mode",
     "pulse_amplitude",
     "rotate_by_forces",
     "rotation_matrix",
@@ -304,16 +306,60 @@ def _finite_float(value, name, op, *, positive=False):
     return float(a)
 
 
-def auto_duration(mesh: Mesh, *, angle=np.pi, scale=1.0, speed_fraction=0.2, minimum=10.0) -> float:
-    """A gentle duration for :func:`transform_by_forces`: the fastest node moves at a fraction of the wave speed.
+def lowest_mode(mesh: Mesh) -> float:
+    """Angular frequency of the mesh's slowest elastic mode, 1 / time (rigid motions excluded).
 
-    The centripetal strain of a spinning elastic mesh grows like
-    ``(omega R / c)^2``, with R the largest node distance from the centre of
-    mass and ``c = r sqrt(ks / m)`` the speed of elastic waves along the
-    springs (median rest length, stiffness and mass). The reference turn peaks
-    at ``omega = 2 |angle| / T``, so ``T = 2 |angle| R / (speed_fraction c)``
-    keeps the strain small (about 1 % for the default fraction on the
-    templates), and the same for the expansion of a scaling ``|S - 1| R / T``.
+    The fourth-smallest eigenvalue w^2 of the mass-normalised stiffness
+    ``M^-1/2 K M^-1/2`` with ``K = sum_s ks (u_s u_s^T)`` at the current
+    geometry (the first three, the rigid motions of the plane, are zero).
+    Numpy/scipy, outside jit: dense for up to 1500 degrees of freedom,
+    sparse shift-invert (``scipy.sparse.linalg.eigsh``) above.
+    """
+    x = np.asarray(mesh.x, np.float64)
+    sp = np.asarray(mesh.springs)
+    ks = np.asarray(mesh.ks, np.float64)
+    n = x.shape[0]
+    d = x[sp[:, 0]] - x[sp[:, 1]]
+    length = np.linalg.norm(d, axis=1)
+    u = np.where(length[:, None] > 0, d / np.where(length > 0, length, 1.0)[:, None], 0.0)
+    blocks = ks[:, None, None] * u[:, :, None] * u[:, None, :]  # (S, 2, 2)
+    rows, cols, vals = [], [], []
+    for a, b, sign in ((0, 0, 1.0), (1, 1, 1.0), (0, 1, -1.0), (1, 0, -1.0)):
+        for p in range(2):
+            for q in range(2):
+                rows.append(2 * sp[:, a] + p)
+                cols.append(2 * sp[:, b] + q)
+                vals.append(sign * blocks[:, p, q])
+    rows, cols, vals = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+    scale = np.repeat(1.0 / np.sqrt(np.asarray(mesh.mass, np.float64)), 2)
+    vals = vals * scale[rows] * scale[cols]
+    dof = 2 * n
+    if dof <= 3:
+        return 0.0
+    if dof <= 1500:
+        mat = np.zeros((dof, dof))
+        np.add.at(mat, (rows, cols), vals)
+        ev = np.linalg.eigvalsh(mat)
+    else:
+        import scipy.sparse as sparse
+        from scipy.sparse.linalg import eigsh
+
+        mat = sparse.csc_matrix((vals, (rows, cols)), shape=(dof, dof))
+        shift = 1e-6 * float(np.max(np.abs(mat.diagonal())))
+        ev = np.sort(eigsh(mat, k=4, sigma=-shift, which="LM", return_eigenvectors=False))
+    return float(np.sqrt(max(ev[3], 0.0)))
+
+
+def auto_duration(mesh: Mesh, *, angle=np.pi, scale=1.0, strain=0.01, minimum=10.0) -> float:
+    """A gentle duration for :func:`transform_by_forces`, from the mesh's slowest elastic mode.
+
+    Spinning at angular velocity omega loads the mesh with the centrifugal
+    acceleration ``omega^2 r``; its slowest mode (frequency w, :func:`lowest_mode`)
+    yields by a relative amount of about ``(omega / w)^2``. The reference turn
+    peaks at ``omega = 2 |angle| / T``, so ``T = 2 |angle| / (sqrt(strain) w)``
+    keeps that below ``strain``; a scaling ``S`` counts like an angle of
+    ``|S - 1|``; and the pulse lasts at least two periods of the slowest mode
+    (``4 pi / w``) and ``minimum``.
 
     Parameters
     ----------
@@ -322,8 +368,8 @@ def auto_duration(mesh: Mesh, *, angle=np.pi, scale=1.0, speed_fraction=0.2, min
         Rotation (radians); a traced angle counts as pi.
     scale : float
         Scale factor; a traced one counts as 2.
-    speed_fraction : float
-        Peak node speed as a fraction of the wave speed.
+    strain : float
+        Tolerated relative deformation during the turn.
     minimum : float
         Shortest duration returned (time units).
 
@@ -331,18 +377,45 @@ def auto_duration(mesh: Mesh, *, angle=np.pi, scale=1.0, speed_fraction=0.2, min
     -------
     float, time units.
     """
-    x = np.asarray(mesh.x, np.float64)
-    m = np.asarray(mesh.mass, np.float64)
-    c = (m[:, None] * x).sum(0) / m.sum()
-    radius = float(np.sqrt(((x - c) ** 2).sum(1)).max())
-    rest, kind = np.asarray(mesh.rest, np.float64), np.asarray(mesh.kind)
-    spacing = rest[kind == SpringKind.STRETCH] if np.any(kind == SpringKind.STRETCH) else rest
-    wave = float(np.median(spacing) * np.sqrt(np.median(np.asarray(mesh.ks)) / np.median(m)))
+    w = lowest_mode(mesh)
+    if not w > 0:
+        return float(minimum)
     ang = abs(float(angle)) if is_concrete(angle) else np.pi
     s = abs(float(scale) - 1.0) if is_concrete(scale) else 1.0
-    if wave <= 0:
-        return float(minimum)
-    return float(max(minimum, 2.0 * max(ang, s) * radius / (speed_fraction * wave)))
+    return float(max(minimum, 4.0 * np.pi / w, 2.0 * max(ang, s) / (np.sqrt(strain) * w)))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class DeformationDrag:
+    """Viscous drag on the non-rigid part of the motion only: ``f_i = -rate m_i (v_i - V - omega x r_i)``.
+
+    ``V`` is the centre-of-mass velocity and ``omega = sum m (r x v) / sum m
+    |r|^2`` the angular velocity about the centre of mass, so the term exerts
+    no net force and no net torque: it damps vibrations (a rate of ``rate``
+    per unit time) without resisting a translation or rotation. Not a term of
+    the paper; :func:`transform_by_forces` uses it so the mesh settles promptly
+    after a turn (its springs' own damping ``kd`` barely damps bending).
+
+    Attributes
+    ----------
+    rate : float
+        Damping rate, 1 / time (>= 0).
+    """
+
+    rate: Any
+
+    def __call__(self, x, v, t, mesh):
+        m = mesh.mass
+        mt = jnp.sum(m)
+        c = center_of_mass(x, m)
+        r = x - c
+        vc = jnp.sum(v * m[None, :], axis=1, keepdims=True) / mt
+        rel = v - vc
+        inertia = jnp.sum(m * jnp.sum(r * r, axis=0))
+        omega = jnp.sum(m * _cross(r, rel)) / jnp.where(inertia > 0, inertia, 1.0)
+        rigid = vc + omega * jnp.stack([-r[1], r[0]])
+        return -self.rate * m[None, :] * (v - rigid)
 
 
 def transform_by_forces(
@@ -354,6 +427,7 @@ def transform_by_forces(
     duration=None,
     settle=None,
     dt=0.05,
+    damping=0.5,
     integrator="euler",
     record_every: int | None = None,
     return_info: bool = False,
@@ -361,25 +435,24 @@ def transform_by_forces(
 ):
     """Rotate, translate and scale a mesh through its dynamics (paper sec. 3.3, Fig. 11).
 
-    Over ``[0, duration)`` the mesh is driven by a rotation pulse
-    (:class:`RotationPulse`, about the moving centre of mass) that turns it
-    by ``angle``, a translation pulse (:class:`TranslationPulse`) that moves
-    its centre of mass by ``translation``, and a rest-length ramp to
-    ``scale * rest`` (spring actuation, :func:`jaxmesh.scale`); then the
-    forces are off and it settles for ``settle`` time units under the springs'
-    damping ``kd`` (no viscous drag, which would resist the rigid motion). A
-    term that is not requested (angle 0, translation 0, scale 1) is not
-    compiled.
+    Over ``[0, duration)`` the mesh is driven by rotation forces
+    (:class:`RotationDrive`, normal to the lines to the moving centre of mass)
+    that turn it by ``angle``, translation forces (:class:`TranslationPulse`)
+    that move its centre of mass by ``translation``, and a rest-length ramp to
+    ``scale * rest`` (spring actuation, :func:`jaxmesh.scale`); then it settles
+    for ``settle`` time units, the rotation drive holding the angle. Vibrations
+    are damped by the springs' ``kd`` and by :class:`DeformationDrag` (rate
+    ``damping``), which exerts no net force or torque; plain viscous drag
+    (``kv``) is refused, since it would resist the rigid motion. A motion that
+    is not requested (angle 0, translation 0, scale 1) compiles no term.
 
     Accuracy. The translation of the centre of mass is exact (internal forces
     sum to zero). The rotation is held on the requested angle by the feedback
     of :class:`RotationDrive`, also while scaling (which changes the moment of
-    inertia during the spin); on the templates the angle reached is within
-    1e-3 rad of the request after settling. Too short a ``duration`` (a fast
-    spin) stretches the mesh and leaves it vibrating; the default
-    (:func:`auto_duration`) keeps the fastest node at a fifth of the elastic
-    wave speed. ``kv``, ``fixed`` and ``actuation`` are refused: drag and
-    fixed nodes would resist the motion.
+    inertia during the spin): on the templates the angle reached is within
+    1e-3 rad of the request. Too short a ``duration`` (a fast spin) stretches
+    the mesh under the centrifugal load; the default (:func:`auto_duration`)
+    keeps that below about 1 %. ``fixed`` and ``actuation`` are refused too.
 
     Parameters
     ----------
@@ -396,8 +469,11 @@ def transform_by_forces(
         Time to settle after the pulse; ``duration`` when None.
     dt : float
         Time step (``duration / dt`` steps in the pulse).
+    damping : float
+        Rate of the :class:`DeformationDrag` (1 / time); 0 leaves only the
+        springs' own damping (the paper's physics, slow to settle).
     integrator : str
-        As in :func:`jaxmesh.simulate`; the pulse is calibrated for ``"euler"``.
+        As in :func:`jaxmesh.simulate`; the translation pulse is calibrated for ``"euler"``.
     record_every : int or None
         Record the trajectory (``info.trajectory``) every so many steps.
     return_info : bool
@@ -467,6 +543,11 @@ def transform_by_forces(
     if use_off:
         a0 = pulse_amplitude(off, n_steps=n_pulse, dt=dtv, integrator=integrator)
         forces.append(TranslationPulse(jnp.asarray(a0, dtype), period, t_end))
+    damp = _finite_float(damping, "damping", op)
+    if damp < 0:
+        raise ValueError(f"{op}: damping={damp!r} must be >= 0")
+    if damp > 0:
+        forces.append(DeformationDrag(jnp.asarray(damp, dtype)))
     actuation = None
     new_rest = mesh.rest
     if use_scale:

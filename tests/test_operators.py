@@ -455,3 +455,55 @@ def test_actuate_warns_when_not_at_equilibrium_and_checks_input(rib):
         jm.actuate(rib, target, ramp=-1.0)
     with pytest.raises(ValueError, match=r"operator returned ndarray"):
         jm.actuate(rib, lambda m: np.ones(3))
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line and figure script
+# ---------------------------------------------------------------------------------------------
+def test_deform_cli_writes_mesh_and_figure(tmp_path, capsys, rib):
+    from jaxmesh.cli import main
+
+    shape = ["--n-medial", "13", "--length", "80", "--width", "24", "--steps", str(STEPS)]
+    ops = ["--op", "bulge at=0.5 radius=24 amplitude=1.6", "--op", "bend center=128,128 radius=25 amplitude=1.3"]
+    assert main(["deform", *shape, *ops, "--compose", "--out", str(tmp_path / "c")]) == 0
+    assert "wrote" in capsys.readouterr().out
+    got = jm.load_mesh(tmp_path / "c" / "mesh.json")
+    base = jm.ribbon(n_medial=13, length=80.0, width=24.0)
+    target = jm.bend(jm.bulge(base, center=(128.0, 128.0), radius=24.0, amplitude=1.6), center=(128.0, 128.0),
+                     radius=25.0, amplitude=1.3)
+    want = jm.actuate(base, target, steps=STEPS, ramp=20.0)
+    np.testing.assert_allclose(np.asarray(got.x), np.asarray(want.x), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(got.rest), np.asarray(target.rest), rtol=1e-12)
+    assert (tmp_path / "c" / "deform.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # sequential (default): the second operator acts on the first one's equilibrium
+    assert main(["deform", *shape, *ops, "--out", str(tmp_path / "s")]) == 0
+    seq = jm.load_mesh(tmp_path / "s" / "mesh.json")
+    assert np.max(np.abs(np.asarray(seq.x) - np.asarray(got.x))) > 0.1
+    # from a mesh.json, and bad input: one line, exit status 2, nothing written
+    assert main(["deform", "--mesh", str(tmp_path / "s" / "mesh.json"), "--steps", str(STEPS), "--op",
+                 "scale factor=0.8", "--out", str(tmp_path / "m")]) == 0
+    assert jm.load_mesh(tmp_path / "m" / "mesh.json").rest[0] == pytest.approx(0.8 * float(seq.rest[0]))
+    capsys.readouterr()
+    for bad, msg in [("bulge radius=4 amplitude=2", "missing center (or at)"),
+                     ("bulge at=0.5 radius=-4 amplitude=2", "bulge: radius=-4.0 must be > 0"),
+                     ("twist at=0.5", "unknown operator 'twist'"),
+                     ("stretch at=0.5 radius=4 amplitude=2 direction=1", "direction takes 2 numbers")]:
+        assert main(["deform", *shape, "--op", bad, "--out", str(tmp_path / "bad")]) == 2
+        err = capsys.readouterr().err
+        assert msg in err and err.count("\n") == 1, err
+    assert not (tmp_path / "bad").exists()
+
+
+def test_figure_script_quick(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "figures_operators.py"
+    spec = importlib.util.spec_from_file_location("figures_operators", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.main(["--quick", "--out", str(tmp_path)]) == 0
+    for name in ["fig8_operators.png", "fig8_more_operators.png", "bend_curvature.png", "fig5_coefficient_map.png",
+                 "fig10_force_fields.png", "fig11_affine.png"]:
+        assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG", name
+    assert "| bend (R=50) |" in (tmp_path / "safe_range.md").read_text()
