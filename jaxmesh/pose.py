@@ -246,8 +246,10 @@ class TranslationPulse:
     ----------
     accel0 : (2,) float
         Peak acceleration, (row, col) pixels per unit time squared.
-    period, t_end : float
-        As in :class:`RotationPulse`.
+    period : float
+        Pulse duration T.
+    t_end : float
+        Time after which the force is off (``T - dt/2`` for a pulse of N steps of dt).
     """
 
     accel0: Any
@@ -306,14 +308,14 @@ def _finite_float(value, name, op, *, positive=False):
     return float(a)
 
 
-def lowest_mode(mesh: Mesh) -> float:
+def lowest_mode(mesh: Mesh, *, dense_max: int = 1500) -> float:
     """Angular frequency of the mesh's slowest elastic mode, 1 / time (rigid motions excluded).
 
     The fourth-smallest eigenvalue w^2 of the mass-normalised stiffness
     ``M^-1/2 K M^-1/2`` with ``K = sum_s ks (u_s u_s^T)`` at the current
     geometry (the first three, the rigid motions of the plane, are zero).
-    Numpy/scipy, outside jit: dense for up to 1500 degrees of freedom,
-    sparse shift-invert (``scipy.sparse.linalg.eigsh``) above.
+    Numpy/scipy, outside jit: dense for up to ``dense_max`` degrees of
+    freedom (2 per node), sparse shift-invert (``scipy.sparse.linalg.eigsh``) above.
     """
     x = np.asarray(mesh.x, np.float64)
     sp = np.asarray(mesh.springs)
@@ -336,7 +338,7 @@ def lowest_mode(mesh: Mesh) -> float:
     dof = 2 * n
     if dof <= 3:
         return 0.0
-    if dof <= 1500:
+    if dof <= dense_max:
         mat = np.zeros((dof, dof))
         np.add.at(mat, (rows, cols), vals)
         ev = np.linalg.eigvalsh(mat)

@@ -9,6 +9,7 @@ import pytest
 from conftest import perturbed
 
 import jaxmesh as jm
+from jaxmesh.pose import lowest_mode
 
 # one compiled program for every rotation below (the step count and recording are static)
 ROT = dict(duration=40.0, settle=40.0, dt=0.05, record_every=40, return_info=True)
@@ -193,3 +194,26 @@ def test_transform_mesh_keeps_a_mesh_at_rest(rib):
     np.testing.assert_array_equal(np.asarray(moving.x), np.asarray(rib.x))  # input untouched
     with pytest.raises(ValueError, match=r"points has shape \(3,\)"):
         jm.transform_points(np.zeros(3))
+
+
+def test_lowest_mode_dense_and_sparse_match_numpy(rib):
+    mesh = perturbed(jm.arch(n_medial=9, dtype="float64"), 0.5, 6)
+    x, sp, ks, m = (np.asarray(a) for a in (mesh.x, mesh.springs, mesh.ks, mesh.mass))
+    n = len(x)
+    kmat = np.zeros((2 * n, 2 * n))
+    for (i, j), k in zip(sp, ks):
+        u = (x[i] - x[j]) / np.linalg.norm(x[i] - x[j])
+        for a, b, sign in ((i, i, 1), (j, j, 1), (i, j, -1), (j, i, -1)):
+            kmat[2 * a:2 * a + 2, 2 * b:2 * b + 2] += sign * k * np.outer(u, u)
+    minv = np.repeat(1 / np.sqrt(m), 2)
+    ev = np.linalg.eigvalsh(minv[:, None] * kmat * minv[None, :])
+    assert np.all(np.abs(ev[:3]) < 1e-8 * ev[-1])  # three rigid motions
+    want = np.sqrt(ev[3])
+    assert lowest_mode(mesh) == pytest.approx(want, rel=1e-8)
+    assert lowest_mode(mesh, dense_max=0) == pytest.approx(want, rel=1e-6)  # sparse shift-invert
+
+
+def test_default_duration_rotation(rib):
+    out = jm.rotate_by_forces(rib, -np.pi / 2)
+    assert np_rotation_angle(np.asarray(rib.x), np.asarray(out.x)) == pytest.approx(-np.pi / 2, abs=0.01)
+    assert np.max(np.abs(np.asarray(out.lengths()) / np.asarray(rib.rest) - 1)) < 0.02
