@@ -233,10 +233,11 @@ def boundary_energy_fn(term):
 
 def _similarity(x0, c0, q):
     """x = c0 + t + exp(log_s) R(angle) (x0 - c0), q = (t_row, t_col, angle, log_s); (N, 2)."""
-    d = x0 - c0
+    c = jnp.reshape(c0, (1, 2))
+    d = x0 - c
     ca, sa = jnp.cos(q[2]), jnp.sin(q[2])
     rot = ca * d + sa * perp(d)
-    return c0 + q[:2] + jnp.exp(q[3]) * rot
+    return c + jnp.reshape(q[:2], (1, 2)) + jnp.exp(q[3]) * rot
 
 
 @jax.jit
@@ -249,7 +250,7 @@ def _grid_energies(term, x0, c0, qs):
 def _pose_dynamics(term, x0, c0, mass, q0, dt, gamma, steps_arr):
     """Rigid-body + scale dynamics of the mesh under its image forces (sec. 3.3), eq. 4 in q."""
     energy = boundary_energy_fn(term)
-    d = x0 - c0
+    d = x0 - jnp.reshape(c0, (1, 2))
     r2 = jnp.sum(mass[:, None] * d * d)
     msum = jnp.sum(mass)
     # generalised masses of (t_row, t_col, angle, log s) at q0's scale

@@ -203,6 +203,8 @@ class Mesh:
                 object.__setattr__(self, name, np.asarray(val))
         if not all(_is_array(getattr(self, n)) for n in _FIELDS):
             return
+        if any(getattr(self, n).dtype == jax.dtypes.float0 for n in _FIELDS):
+            return  # a tangent / cotangent of a mesh (autodiff), not a mesh
         self._check_shapes()
         if is_concrete(*(getattr(self, n) for n in _FIELDS)):
             self._check_values()

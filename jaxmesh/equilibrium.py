@@ -1,0 +1,183 @@
+"""Static equilibrium of the internal springs, and its implicit gradient.
+
+The shape a set of rest lengths produces is the equilibrium of the spring
+forces (paper eq. 2). That equilibrium is only defined up to the three
+rigid-body motions, and up to the mechanisms of loose structures (the
+thickness-only structure of Fig. 1 can fold freely). Both are regularised by a
+weak tether to an anchor configuration ``a`` (for fitting: the posed starting
+shape)::
+
+    x*(r, a) = argmin_x  U(x; r) + eps/2 |x - a|^2,
+    U(x; r) = sum_s ks_s/2 (|x_i - x_j| - r_s)^2        (the potential of eq. 2's Hooke term)
+
+Two paths reach ``x*``:
+
+* :func:`equilibrium` with ``method="dynamics"``: the reference. Paper eq. 4
+  (``integrator="euler"``) on springs + the tether force (:class:`TetherForce`)
+  + drag, to convergence; gradients by backpropagation through the
+  ``lax.scan`` (optionally checkpointed).
+* ``method="newton"``: Newton's method on ``grad U + eps (x - a) = 0`` with the
+  analytic spring Hessian (its geometric part clamped at zero while iterating,
+  so every step solves a positive definite system by Cholesky), and an
+  implicit-function-theorem gradient (``jax.custom_vjp``): the backward pass
+  solves one linear system with the same regularised Hessian, ``(K + eps I)
+  lam = dL/dx*``, then ``dL/d(r, a) = -lam^T d(grad)/d(r, a)``. Dense, so for
+  meshes up to a few hundred nodes (the CC mesh has 90).
+
+The equilibrium includes only the internal springs and the tether, not the
+image forces: a fit's parameters determine the shape, and the image enters
+only through the boundary energy evaluated on it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from .forces import safe_norm
+from .integrate import simulate
+from .mesh import Mesh
+
+__all__ = ["TetherForce", "equilibrium", "spring_hessian", "tethered_energy"]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class TetherForce:
+    """Weak spring of every node to its anchor: ``f_i = -eps (x_i - a_i)``.
+
+    The dynamic counterpart of the tether in :func:`tethered_energy`; ``anchor`` is (N, 2).
+    """
+
+    anchor: Any
+    eps: Any
+
+    def __call__(self, x, v, t, mesh):
+        return -self.eps * (x - self.anchor.T)
+
+
+def tethered_energy(x, rest, mesh: Mesh, anchor, eps):
+    """``U(x; r) + eps/2 |x - a|^2`` for (N, 2) positions ``x`` and anchors ``a``."""
+    d = x[mesh.springs[:, 0]] - x[mesh.springs[:, 1]]
+    length = safe_norm(d, axis=-1)
+    return 0.5 * jnp.sum(mesh.ks * (length - rest) ** 2) + 0.5 * eps * jnp.sum((x - anchor) ** 2)
+
+
+def _gradient(x, rest, mesh, anchor, eps):
+    return jax.grad(tethered_energy)(x, rest, mesh, anchor, eps)
+
+
+def spring_hessian(x, rest, mesh: Mesh, *, clamp: bool = False):
+    """Dense Hessian of ``U`` (2N, 2N), from the analytic 2x2 spring blocks.
+
+    Block of spring s: ``ks [u u^T + (1 - r/L)(I - u u^T)]`` (material plus
+    geometric stiffness). With ``clamp`` the geometric factor is clamped at 0,
+    which makes every block positive semidefinite.
+    """
+    n = x.shape[0]
+    i, j = mesh.springs[:, 0], mesh.springs[:, 1]
+    d = x[i] - x[j]
+    length = safe_norm(d, axis=-1)
+    ok = length > 0
+    inv = jnp.where(ok, 1.0 / jnp.where(ok, length, 1.0), 0.0)
+    u = d * inv[:, None]
+    uu = u[:, :, None] * u[:, None, :]
+    geo = 1.0 - rest * inv
+    geo = jnp.where(ok, geo, 0.0)
+    if clamp:
+        geo = jnp.maximum(geo, 0.0)
+    eye = jnp.eye(2, dtype=x.dtype)
+    blk = mesh.ks[:, None, None] * (uu + geo[:, None, None] * (eye[None] - uu))
+    h = jnp.zeros((n, n, 2, 2), x.dtype)
+    h = h.at[i, i].add(blk).at[j, j].add(blk).at[i, j].add(-blk).at[j, i].add(-blk)
+    return h.transpose(0, 2, 1, 3).reshape(2 * n, 2 * n)
+
+
+def _newton_solve(x0, rest, mesh, anchor, eps, iters):
+    n2 = 2 * x0.shape[0]
+    eye = jnp.eye(n2, dtype=x0.dtype)
+
+    def body(x, _):
+        g = _gradient(x, rest, mesh, anchor, eps).reshape(-1)
+        # full Newton where its Hessian is positive definite (Cholesky succeeds), else the
+        # clamped (always positive definite) one: fast near the solution, safe far from it
+        full = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(spring_hessian(x, rest, mesh) + eps * eye), g)
+        safe = jax.scipy.linalg.cho_solve(
+            jax.scipy.linalg.cho_factor(spring_hessian(x, rest, mesh, clamp=True) + eps * eye), g)
+        step = jnp.where(jnp.all(jnp.isfinite(full)), full, safe)
+        return x - step.reshape(x.shape), None
+
+    x, _ = jax.lax.scan(body, x0, None, length=iters)
+    return x
+
+
+@jax.custom_vjp
+def _newton_equilibrium(x0, rest, mesh, anchor, eps, iters_arr):
+    return _newton_solve(x0, rest, mesh, anchor, eps, iters_arr.shape[0])
+
+
+def _newton_fwd(x0, rest, mesh, anchor, eps, iters_arr):
+    x = _newton_solve(x0, rest, mesh, anchor, eps, iters_arr.shape[0])
+    return x, (x, rest, mesh, anchor, eps, x0, iters_arr)
+
+
+def _newton_bwd(res, xbar):
+    x, rest, mesh, anchor, eps, x0, iters_arr = res
+    n2 = x.size
+    h = spring_hessian(x, rest, mesh) + eps * jnp.eye(n2, dtype=x.dtype)
+    lam = jnp.linalg.solve(h, xbar.reshape(-1)).reshape(x.shape)
+    # g(x, r, mesh, a, eps) = 0 at x*: dL/dtheta = -lam^T dg/dtheta
+    _, vjp = jax.vjp(lambda r, m, a, e: _gradient(x, r, m, a, e), rest, mesh, anchor, eps)
+    g_rest, g_mesh, g_anchor, g_eps = vjp(-lam)
+    zeros = jax.tree_util.tree_map(jnp.zeros_like, (x0, iters_arr))
+    return zeros[0], g_rest, g_mesh, g_anchor, g_eps, zeros[1]
+
+
+_newton_equilibrium.defvjp(_newton_fwd, _newton_bwd)
+
+
+def equilibrium(mesh: Mesh, *, rest=None, anchor=None, eps=0.05, method="newton", x0=None, iters=8,
+                dt=0.05, steps=2000, kv=0.5, checkpoint=False):
+    """Static equilibrium ``x*`` of the mesh's springs, tethered to ``anchor`` (see the module docstring).
+
+    Parameters
+    ----------
+    mesh : Mesh
+        Topology, ks (and kd, mass for the dynamics path).
+    rest : (S,) float or None
+        Rest lengths (``mesh.rest`` by default).
+    anchor : (N, 2) float or None
+        Tether anchors, (row, col) px (``mesh.x`` by default).
+    eps : float
+        Tether stiffness; removes the rigid-body zero modes and mechanisms.
+        The equilibrium is biased toward the anchor by O(eps / ks).
+    method : str
+        ``"newton"`` (implicit gradient) or ``"dynamics"`` (paper eq. 4, the
+        reference; backpropagation through the scan).
+    x0 : (N, 2) float or None
+        Starting guess (the anchor by default).
+    iters : int
+        Newton iterations.
+    dt, steps, kv, checkpoint
+        The dynamics path's time step, steps, drag and checkpointing.
+
+    Returns
+    -------
+    (N, 2) float
+        Equilibrium positions, (row, col) px.
+    """
+    rest = mesh.rest if rest is None else rest
+    anchor = mesh.x if anchor is None else anchor
+    x0 = anchor if x0 is None else x0
+    eps = jnp.asarray(eps, mesh.x.dtype)
+    if method == "newton":
+        return _newton_equilibrium(x0, rest, mesh, anchor, eps, jnp.zeros((int(iters),)))
+    if method == "dynamics":
+        m = dataclasses.replace(mesh, x=x0, v=jnp.zeros_like(x0), rest=rest)
+        out = simulate(m, dt=dt, steps=int(steps), kv=kv, forces=(TetherForce(anchor, eps),),
+                       checkpoint=checkpoint)
+        return out.x
+    raise ValueError(f"method={method!r} is unknown; use 'newton' or 'dynamics'")

@@ -1,0 +1,161 @@
+"""Static equilibrium with implicit gradients, and the gradient-based fit (optax)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmesh as jm
+from jaxmesh import data
+from jaxmesh.equilibrium import equilibrium, spring_hessian, tethered_energy
+from jaxmesh.gradfit import GradientConfig, OperatorSpec, _problem, fit_batch, fit_gradient, make_energy
+from jaxmesh.metrics import dice
+
+
+def _deformed_rest(mesh):
+    c = jm.medial_point(mesh, 0.5)
+    m = jm.bulge(mesh, center=c, radius=30.0, amplitude=1.4)
+    return jm.bend(m, center=jm.medial_point(mesh, 0.3), radius=30.0, amplitude=1.25).rest
+
+
+@pytest.fixture(scope="module")
+def ribbon64():
+    return jm.ribbon(n_medial=10, length=100.0, width=24.0, dtype="float64")
+
+
+def test_spring_hessian_matches_autodiff(ribbon64):
+    rest = _deformed_rest(ribbon64)
+    x = ribbon64.x + jnp.asarray(np.random.default_rng(0).normal(size=ribbon64.x.shape))
+    h = spring_hessian(x, rest, ribbon64)
+    ref = jax.hessian(lambda y: tethered_energy(y, rest, ribbon64, ribbon64.x, 0.0))(x).reshape(h.shape)
+    np.testing.assert_allclose(np.asarray(h), np.asarray(ref), atol=1e-9)
+
+
+@pytest.mark.parametrize("structure", ["full", "thickness"])
+def test_newton_equilibrium_matches_eq4_reference(structure):
+    mesh = jm.ribbon(n_medial=10, length=100.0, width=24.0, structure=structure, dtype="float64")
+    rest = mesh.rest * jnp.asarray(np.random.default_rng(1).uniform(0.85, 1.15, mesh.n_springs))
+    xn = equilibrium(mesh, rest=rest, method="newton", iters=12)
+    xd = equilibrium(mesh, rest=rest, method="dynamics", steps=30000, dt=0.05, kv=1.0)
+    # the thickness-only structure is a mechanism: the tether makes its equilibrium unique
+    np.testing.assert_allclose(np.asarray(xn), np.asarray(xd), atol=1e-7)
+    g = jax.grad(tethered_energy)(xn, rest, mesh, mesh.x, 0.05)
+    assert float(jnp.max(jnp.abs(g))) < 1e-8
+
+
+def test_implicit_gradient_matches_backprop_through_eq4(ribbon64):
+    rest = _deformed_rest(ribbon64)
+    w = jnp.asarray(np.random.default_rng(2).normal(size=ribbon64.x.shape))
+
+    def loss(r, a, method, **kw):
+        return jnp.sum(equilibrium(ribbon64, rest=r, anchor=a, method=method, **kw) * w)
+
+    gn = jax.grad(loss, argnums=(0, 1))(rest, ribbon64.x, "newton", iters=12)
+    gd = jax.grad(loss, argnums=(0, 1))(rest, ribbon64.x, "dynamics", steps=30000, dt=0.05, kv=1.0)
+    for a, b in zip(gn, gd):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-9)
+    d = jnp.asarray(np.random.default_rng(3).normal(size=rest.shape))
+    e = 1e-6
+    fd = (loss(rest + e * d, ribbon64.x, "newton", iters=12) - loss(rest - e * d, ribbon64.x, "newton", iters=12))
+    np.testing.assert_allclose(float(gn[0] @ d), float(fd) / (2 * e), rtol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def phantom_problem():
+    from jaxmesh.gradfit import _prepare
+
+    ph = data.cc_phantom(7, dtype="float64")
+    cfg = GradientConfig(operators=(OperatorSpec("local_scale", 0.3), OperatorSpec("bend", 0.6, 0.3)))
+    prep = _prepare(ph.image, ph.mask, cfg, init_mesh=ph.mesh, dtype="float64")
+    return cfg, prep
+
+
+def test_energy_gradients_match_finite_differences(phantom_problem):
+    cfg, prep = phantom_problem
+    specs = tuple(cfg.operators)
+    prob = _problem(prep, 1.0)
+    energy = make_energy(cfg, specs)
+    theta = {"pose": jnp.asarray([1.0, -0.5, 0.02, 0.03]), "modes": jnp.zeros((0,)),
+             "ops": jnp.asarray([0.05, -0.04])}
+    x_warm = equilibrium(dataclasses.replace(prep["base"], x=prep["base"].x), iters=12)
+    f = lambda th: energy(th, prob, x_warm)[0]  # noqa: E731
+    g = jax.grad(f)(theta)
+    rng = np.random.default_rng(4)
+    for group in ("pose", "ops"):
+        d = jnp.asarray(rng.normal(size=theta[group].shape))
+        e = 1e-6
+        plus = {**theta, group: theta[group] + e * d}
+        minus = {**theta, group: theta[group] - e * d}
+        fd = (f(plus) - f(minus)) / (2 * e)
+        np.testing.assert_allclose(float(jnp.sum(g[group] * d)), float(fd), rtol=2e-4, atol=1e-6)
+
+
+def test_recovers_known_parameters_on_a_phantom():
+    ph = data.cc_phantom(11, vary=False)
+    specs = (OperatorSpec("local_scale", 0.5),)
+    cfg = GradientConfig(operators=specs, stages=(("pose", 60), ("pose+ops", 120)))
+    from jaxmesh.gradfit import _Problem, _shape
+
+    base = ph.mesh
+    c0 = jnp.mean(base.x, axis=0)
+    theta_true = {"pose": jnp.asarray([3.0, -2.0, 0.06, np.log(1.05)], base.x.dtype), "modes": jnp.zeros((0,)),
+                  "ops": jnp.asarray([np.log(1.3)], base.x.dtype)}
+    true_shape = _shape(theta_true, _Problem(base=base, c0=c0, term=None, shape=None, sqrt_lam=jnp.zeros(0)), specs)
+    x_true = equilibrium(true_shape, anchor=true_shape.x, iters=12)
+    mask_true = jm.rasterize(dataclasses.replace(true_shape, x=x_true), ph.image.shape)
+    img = np.where(mask_true, 0.9, 0.3) + 0.02 * np.random.default_rng(0).normal(size=mask_true.shape)
+    mask, mesh, info = fit_gradient(img, ph.mask, config=cfg, init_mesh=base)
+    pose = info.pose
+    assert abs(pose["translation"][0] - 3.0) < 0.7 and abs(pose["translation"][1] + 2.0) < 0.7, pose
+    assert abs(pose["angle"] - 0.06) < np.deg2rad(1.5) and abs(pose["scale"] - 1.05) < 0.03, pose
+    assert dice(mask, mask_true) >= 0.95
+    rms = float(np.sqrt(np.mean(np.sum((np.asarray(mesh.x) - np.asarray(x_true)) ** 2, axis=1))))
+    assert rms < 1.0, rms
+
+
+@pytest.mark.parametrize("how", ["far", "half", "double"])
+def test_extreme_starts_never_nan(how):
+    img, ref, _ = data.load_mni_slice(0)
+    if how == "far":
+        init = jm.transform_mask(ref, translation=(40.0, -45.0))
+    else:
+        init = jm.transform_mask(ref, scale=0.5 if how == "half" else 2.0)
+    try:
+        mask, mesh, info = fit_gradient(img, init)
+    except FloatingPointError as e:  # the documented, clear failure
+        assert "non-finite" in str(e)
+        return
+    assert np.all(np.isfinite(np.asarray(mesh.x)))
+    assert all(np.isfinite(s["energy"]) for s in info.stages)
+    assert mask.shape == img.shape
+
+
+def test_batch_equals_single_fits():
+    imgs, inits = [], []
+    for x in (0, 2):
+        img, ref, _ = data.load_mni_slice(x)
+        imgs.append(img)
+        inits.append(jm.transform_mask(data.load_mni_slice(6 - x)[1], translation=(2.0, 2.0)))
+    cfg = GradientConfig(stages=(("pose", 20), ("pose+ops", 20)))
+    batch = fit_batch(imgs, inits, config=cfg)
+    for (bm, bmesh), img, init in zip(batch, imgs, inits):
+        m, mesh, _ = fit_gradient(img, init, config=cfg)
+        np.testing.assert_allclose(np.asarray(bmesh.x), np.asarray(mesh.x), atol=1e-3)
+
+
+def test_lbfgs_option_runs():
+    img, ref, _ = data.load_mni_slice(0)
+    init = jm.transform_mask(data.load_mni_slice(6)[1], translation=(2.0, 2.0))
+    mask, mesh, info = fit_gradient(img, init, optimizer="lbfgs", stages=(("pose", 15), ("pose+ops", 15)))
+    assert dice(mask, ref) > 0.85 and np.all(np.isfinite(np.asarray(mesh.x)))
+
+
+def test_bad_gradient_options():
+    with pytest.raises(ValueError, match="equilibrium='euler' is unknown"):
+        GradientConfig(equilibrium="euler")
+    with pytest.raises(ValueError, match="must name pose/modes/ops"):
+        GradientConfig(stages=(("shape", 10),))
+    with pytest.raises(ValueError, match="OperatorSpec kind='twist'"):
+        OperatorSpec("twist", 0.5)
