@@ -45,22 +45,72 @@ def _cmd_segment(args) -> int:
     image = read_image(args.image, **kw)
     init = read_mask(args.init_mask, shape=image.shape, **kw)
     reference = read_mask(args.reference, shape=image.shape, **kw) if args.reference else None
-    options = dict(n_medial=args.n_medial)
+    model = _segment_model(args)
+    n_medial = args.n_medial if args.n_medial is not None else (model.n_medial if model is not None
+                                                                else DEFAULT_N_MEDIAL)
+    options = dict(n_medial=n_medial)
     if args.k_ext is not None:
         options["k_ext"] = args.k_ext
     t0 = time.perf_counter()
-    mask, mesh, info = jm.segment(image, init, method=args.method, **options)
+    mask, mesh, info = jm.segment(image, init, method=args.method, model=model, **options)
     elapsed = time.perf_counter() - t0
     line = f"jaxmesh segment: {args.method} fit in {elapsed:.2f} s ({info.seconds:.2f} s fitting), area {int(mask.sum())} px"
-    title = f"jaxmesh segment ({args.method})"
+    title = f"jaxmesh segment ({args.method}{', shape model' if model is not None else ''})"
     if reference is not None:
         s = summary(mask, reference, pixel_mm=args.pixel_mm)
         line += f", Dice {s['dice']:.3f}, HD95 {s['hd95_px']:.2f} px ({s['hd95_mm']:.2f} mm)"
         title += f": Dice {s['dice']:.3f}"
     out = Path(args.out)
     _write_outputs(out, image, mask, mesh, init=init, reference=reference, title=title,
-                   meta=dict(command="segment", method=args.method, image=Path(args.image).name))
+                   meta=dict(command="segment", method=args.method, image=Path(args.image).name,
+                             model=(Path(args.model).name if args.model else
+                                    f"trained from {args.training_masks}" if args.training_masks else None)))
     print(line + f"; wrote {out / 'mask.png'}, {out / 'mesh.json'}, {out / 'overlay.png'}")
+    return 0
+
+
+def _segment_model(args):
+    """The shape model of ``segment``: loaded from --model, trained from --training-masks, or None."""
+    from jaxmesh.shape_model import load_model, mask_files, train_from_masks
+
+    if args.model:
+        model = load_model(args.model)
+        if args.n_medial is not None and args.n_medial != model.n_medial:
+            raise CLIError(f"--n-medial {args.n_medial} does not match the model {args.model!r} (n_medial="
+                           f"{model.n_medial}); leave --n-medial out or retrain with --n-medial {args.n_medial}")
+        return model
+    if args.training_masks:
+        n = args.n_medial if args.n_medial is not None else DEFAULT_N_MEDIAL
+        model = train_from_masks(mask_files(args.training_masks), n_medial=n)
+        _report_skipped(model, "segment")
+        return model
+    return None
+
+
+def _report_skipped(model, command):
+    for name, reason in model.training.get("skipped", []):
+        print(f"jaxmesh {command}: skipped training mask {name}: {reason}", file=sys.stderr)
+
+
+def _cmd_train(args) -> int:
+    from jaxmesh.shape_model import mask_files, train_from_masks
+
+    out = Path(args.out)
+    if out.is_dir():
+        raise CLIError(f"--out {str(out)!r} is a folder; give the path of the model file to write")
+    files = mask_files(args.masks)
+    if any(f.resolve() == out.resolve() for f in files):
+        raise CLIError(f"--out {str(out)!r} would overwrite a training mask; write the model elsewhere")
+    if args.n_medial < 4:
+        raise CLIError(f"--n-medial {args.n_medial} is too small; a shape model needs n_medial >= 4")
+    t0 = time.perf_counter()
+    model = train_from_masks(files, n_medial=args.n_medial, strict=args.strict)
+    _report_skipped(model, "train")
+    model.save(out)
+    n_skip = len(model.training["skipped"])
+    print(f"jaxmesh train: {model.training['n']} of {len(files)} masks meshed"
+          + (f" ({n_skip} skipped, listed above)" if n_skip else "")
+          + f" in {time.perf_counter() - t0:.2f} s; wrote {out}\n" + model.summary())
     return 0
 
 
@@ -314,13 +364,32 @@ def build_parser() -> argparse.ArgumentParser:
     sg.add_argument("--out", required=True, help="output folder (created if missing)")
     sg.add_argument("--reference", help="reference mask: also print Dice and HD95")
     sg.add_argument("--method", default="dynamic", choices=["dynamic"], help="fitting method (default: dynamic)")
-    sg.add_argument("--n-medial", type=int, default=DEFAULT_N_MEDIAL, help=f"medial nodes (default {DEFAULT_N_MEDIAL})")
+    sg.add_argument("--n-medial", type=int, default=None,
+                    help=f"medial nodes (default {DEFAULT_N_MEDIAL}, or the model's with --model)")
+    src = sg.add_mutually_exclusive_group()
+    src.add_argument("--model", help="shape model file written by 'jaxmesh train': the fit follows the paper's "
+                                     "model-driven schedule (pose, projection onto the regional PCA, relaxation)")
+    src.add_argument("--training-masks", metavar="DIR",
+                     help="train a shape model on the fly from the masks in DIR (as 'jaxmesh train') and use it")
     sg.add_argument("--k-ext", type=float, default=None, help="image force strength (default: jm.DynamicConfig)")
     sg.add_argument("--pixel-mm", type=float, default=1.0, help="pixel size in mm, for HD95 in mm (default 1)")
     sg.add_argument("--slice", type=int, default=None, help="for volumes: slice index along --axis (default: middle)")
     sg.add_argument("--axis", type=int, default=0, help="for volumes: slicing axis (default 0, sagittal in RAS)")
     sg.add_argument("--rot90", type=int, default=1, help="for volumes: quarter turns applied to the slice (default 1)")
     sg.set_defaults(func=_cmd_segment)
+
+    t = sub.add_parser(
+        "train", help="fit a hierarchical regional PCA shape model to a folder of masks; write one model file",
+        description="Mesh every mask in DIR (as 'jaxmesh mesh') and fit the hierarchical regional PCA of the "
+                    "spring rest lengths (paper sec. 3.4). Writes exactly one file, the versioned model (.npz "
+                    "format, whatever its name), at MODEL; 'jaxmesh segment --model MODEL' reads it. A mask that "
+                    "cannot be read or meshed is reported by file name and skipped, and the others go on "
+                    "(--strict stops instead); at least 2 must mesh.")
+    t.add_argument("--masks", required=True, metavar="DIR", help="folder of training masks (nonzero = object)")
+    t.add_argument("--out", required=True, metavar="MODEL", help="model file to write")
+    t.add_argument("--n-medial", type=int, default=DEFAULT_N_MEDIAL, help=f"medial nodes (default {DEFAULT_N_MEDIAL})")
+    t.add_argument("--strict", action="store_true", help="stop at the first bad mask instead of skipping it")
+    t.set_defaults(func=_cmd_train)
 
     b = sub.add_parser("bench", help="dynamics speed/accuracy benchmark (tables to results/bench)", add_help=False)
     b.set_defaults(func=_cmd_bench)

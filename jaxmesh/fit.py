@@ -311,7 +311,7 @@ def _check_inputs(image, init_mask):
     return img, m
 
 
-def _segment_dynamic(image, init_mask, cfg: DynamicConfig, *, init_mesh=None, dtype=None):
+def _segment_dynamic(image, init_mask, cfg: DynamicConfig, *, init_mesh=None, dtype=None, deform=None):
     from .meshing import mesh_from_mask, rasterize
     from .pose import transform_mesh
 
@@ -370,8 +370,11 @@ def _segment_dynamic(image, init_mask, cfg: DynamicConfig, *, init_mesh=None, dt
         return out, e
 
     energy = stages[-1]["energy"]
-    for sigma in cfg.sigmas[1:] or cfg.sigmas[:1]:
-        mesh, energy = run(mesh, sigma, "deform")
+    if deform is not None:  # a replacement deformation stage (the model-driven one of jaxmesh.model_fit)
+        mesh, energy = deform(mesh, fields=fields, polarity=polarity, per_edge=per_edge, stages=stages)
+    else:
+        for sigma in cfg.sigmas[1:] or cfg.sigmas[:1]:
+            mesh, energy = run(mesh, sigma, "deform")
     # 5. relaxation: rest lengths relaxed to the current shape, springs softened
     if cfg.relax_ks is not None:
         ks0 = mesh.ks
@@ -408,8 +411,10 @@ def segment(image, init_mask, *, method: str = "dynamic", model=None, config=Non
         shifted several px, rotated several degrees, or 10% too small).
     method : str
         ``"dynamic"``: the physics of the paper (see the module docstring).
-    model : None
-        Reserved for a statistical shape model.
+    model : jm.ShapeModel, path or None
+        A statistical shape model (or its file): the fit then follows the
+        paper's model-driven schedule (:func:`jaxmesh.model_fit.segment_with_model`);
+        ``n_medial`` is the model's.
     config : DynamicConfig or None
         All options; ``**options`` override single fields (e.g. ``k_ext=30``).
     init_mesh : Mesh or None
@@ -432,7 +437,9 @@ def segment(image, init_mask, *, method: str = "dynamic", model=None, config=Non
     if method != "dynamic":
         raise ValueError(f"method={method!r} is not available; use method='dynamic'")
     if model is not None:
-        raise ValueError("model= is not supported by this version of segment(); pass model=None")
+        from .model_fit import segment_with_model
+
+        return segment_with_model(image, init_mask, model, config, init_mesh=init_mesh, dtype=dtype, **options)
     cfg = config if config is not None else DynamicConfig()
     if options:
         unknown = set(options) - {f.name for f in dataclasses.fields(DynamicConfig)}

@@ -1,0 +1,251 @@
+"""Segmentation by dynamics constrained by a statistical shape model (paper sec. 3.3-3.4).
+
+:func:`segment_with_model` (``jm.segment(image, init, model=model)``) follows the
+paper's schedule, reusing the stages of the dynamic fit (:mod:`jaxmesh.fit`):
+
+1. **Placement.** The init mask is meshed with the model's template and the
+   model's mean shape is placed on it by a least-squares similarity
+   (:meth:`jaxmesh.ShapeModel.place`); its rest lengths are the mean's times the
+   similarity's scale.
+2. **Pose** (sec. 3.3): the pose grid and the pose dynamics of the dynamic fit,
+   i.e. translation and rotation forces plus global-scale actuation, acting on
+   the placed mean shape.
+3. **Projected deformation** (sec. 3.4). Full mesh dynamics under the image
+   forces; every ``project_every`` steps the current spring lengths are
+   projected onto the active regional models (:func:`jaxmesh.shape_model.project`),
+   the weights clipped to ``+-bound sqrt(lambda)``, and the rest lengths set to
+   that projection (:func:`jaxmesh.shape_model.rest_lengths`, the scale being
+   the current medial length and the turn signs the current mesh's). One level
+   of the hierarchy is active at a time (``levels``, level 0 first: the whole
+   axis models of S, B, TL and TR); a level's clipped deviation is then frozen
+   into the offset of the next. Level 0 runs over the deformation sigmas
+   (``config.sigmas[1:]``, coarse to fine), finer levels at the finest sigma.
+4. **Relaxation** under the image forces (the dynamic fit's relaxation rounds):
+   rest lengths relaxed to the current lengths, springs softened, so the
+   boundary can follow the image where the subject leaves the model's span.
+
+Everything in the projected stage is one jitted ``lax.scan`` over the
+projections, each running ``jm.simulate`` for ``project_every`` steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .integrate import NonFiniteError, Status, simulate
+from .shape_model import (
+    DEFAULT_BOUND,
+    ShapeModel,
+    clip_weights,
+    load_model,
+    mahalanobis,
+    modelled_lengths,
+    project,
+    rest_lengths,
+    turn_signs,
+)
+
+RELAX_MODES = ("settle", "creep")
+
+__all__ = ["RELAX_MODES", "ModelSchedule", "as_model", "projected_dynamics", "segment_with_model"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelSchedule:
+    """Options of the model-driven stage of :func:`segment_with_model`.
+
+    Attributes
+    ----------
+    levels : tuple of int
+        Hierarchy levels activated in turn (each alone), coarse first.
+    project_every : int
+        Simulation steps between projections (k).
+    rounds : int
+        Projections per stage (a stage: one level at one sigma).
+    bound : float
+        Weight bound in standard deviations (``|w| <= bound sqrt(lambda)``).
+    modes : "kept", "all" or int
+        Modes of each active model (see :meth:`jaxmesh.ShapeModel.basis`).
+    relax : str
+        The closing relaxation under the image forces. ``"settle"`` (default):
+        the dynamics run to equilibrium (``config.tol``) with the last
+        projected rest lengths at full stiffness, so the shape stays near the
+        model's span. ``"creep"``: the dynamic fit's relaxation rounds (rest
+        lengths reset to the current lengths, springs softened by
+        ``config.relax_ks``), which lets the boundary leave the model's span;
+        on the MNI x = 0 slice with a model of x = 1..6 it follows the fornix
+        and lowers Dice by about 0.02 (``experiments/figures_pca.py``).
+    """
+
+    levels: tuple[int, ...] = (0, 1)
+    project_every: int = 40
+    rounds: int = 10
+    bound: float = DEFAULT_BOUND
+    modes: object = "kept"
+    relax: str = "settle"
+
+    def __post_init__(self):
+        if self.relax not in RELAX_MODES:
+            raise ValueError(f"ModelSchedule relax={self.relax!r} is unknown; choose one of {RELAX_MODES}")
+        for name in ("project_every", "rounds"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"ModelSchedule {name}={v!r} must be a positive int")
+        if not (np.isfinite(self.bound) and self.bound >= 0):
+            raise ValueError(f"ModelSchedule bound={self.bound!r} must be a finite number >= 0")
+        if not self.levels or any(int(v) < 0 for v in self.levels):
+            raise ValueError(f"ModelSchedule levels={self.levels!r} must be a non-empty tuple of levels >= 0")
+
+
+def as_model(model) -> ShapeModel:
+    """A :class:`ShapeModel` from a model or a model file path."""
+    if isinstance(model, ShapeModel):
+        return model
+    if isinstance(model, (str, Path)):
+        return load_model(model)
+    raise ValueError(f"model={model!r} must be a jm.ShapeModel or the path of a model file (jaxmesh train)")
+
+
+@functools.partial(jax.jit, static_argnames=("project_every", "rounds"))
+def projected_dynamics(mesh, term, basis, dt, kv, bound, *, project_every, rounds):
+    """Dynamics with periodic projection onto the active models (paper sec. 3.4), one jitted scan.
+
+    Each round simulates ``project_every`` steps (eq. 1-4 with ``term`` and
+    drag ``kv``), projects the current lengths on ``basis``, clips the weights
+    to ``+-bound sqrt(lambda)`` and sets the rest lengths to
+    ``rest_lengths(basis, w, log_scale, turn_signs(x))``.
+
+    Returns
+    -------
+    mesh : Mesh
+        At the end, with the last projected rest lengths.
+    w : (rounds, K) float
+        Clipped weights after each round.
+    log_scale : (rounds,) float
+    status : (rounds,) int
+        :class:`jaxmesh.Status` of each round's simulation.
+    """
+    m = basis.n_medial
+
+    def body(mesh, _):
+        out, info = simulate(mesh, dt=dt, steps=project_every, kv=kv, forces=(term,), return_info=True,
+                             raise_on_nonfinite=False, check_stability=False)
+        w, log_s = project(basis, out.lengths())
+        w = clip_weights(basis, w, bound)
+        rest = rest_lengths(basis, w, log_s, turn_signs(out.x, m))
+        return dataclasses.replace(out, rest=rest), (w, log_s, info.status)
+
+    mesh, (w, log_s, status) = jax.lax.scan(body, mesh, None, length=rounds)
+    return mesh, w, log_s, status
+
+
+def _model_stage(model: ShapeModel, schedule: ModelSchedule, cfg, mesh, *, fields, polarity, per_edge, stages):
+    from .fit import boundary_energy_fn
+
+    dtype = mesh.x.dtype
+    offset = model.mean_lengths
+    energy = stages[-1]["energy"] if stages else float("nan")
+    sigmas = tuple(cfg.sigmas[1:]) or tuple(cfg.sigmas[:1])
+    for i, level in enumerate(schedule.levels):
+        if int(level) >= model.n_levels:
+            raise ValueError(f"ModelSchedule level {level} does not exist; the model has levels 0..{model.n_levels - 1}")
+        basis = model.basis(int(level), modes=schedule.modes, offset=offset, dtype=dtype)
+        if basis.n_weights == 0:  # nothing to fit at this level (e.g. a tiny training set)
+            stages.append(dict(stage=f"model level {level}", sigma=sigmas[-1], steps=0, status="OK", energy=energy,
+                               modes=0))
+            continue
+        w = basis.zeros()
+        for sigma in sigmas if i == 0 else sigmas[-1:]:
+            term = fields.terms(sigma, mesh, polarity=polarity, per_edge=per_edge)
+            mesh, ws, log_s, status = projected_dynamics(
+                mesh, term, basis, jnp.asarray(cfg.dt, dtype), jnp.asarray(cfg.kv, dtype),
+                jnp.asarray(schedule.bound, dtype), project_every=schedule.project_every, rounds=schedule.rounds)
+            codes = np.asarray(status)
+            bad = codes[(codes == Status.NONFINITE) | (codes == Status.DIVERGED)]
+            if bad.size or not np.all(np.isfinite(np.asarray(mesh.x))):
+                raise NonFiniteError(f"the model-driven stage (level {level}, sigma {sigma}) became non-finite or "
+                                     f"diverged; lower dt (now {cfg.dt}) or k_ext (now {cfg.k_ext})")
+            w = ws[-1]
+            energy = float(boundary_energy_fn(term)(mesh.x))
+            lim = schedule.bound * np.sqrt(np.asarray(basis.lam))
+            stages.append(dict(
+                stage=f"model level {level}", sigma=float(sigma), steps=schedule.rounds * schedule.project_every,
+                status="OK", energy=energy, modes=int(basis.n_weights),
+                mahalanobis=float(mahalanobis(basis, w)), at_bound=int(np.sum(np.abs(np.asarray(w)) >= lim * 0.999)),
+                medial_length_px=float(np.exp(log_s[-1]))))
+        offset = np.asarray(modelled_lengths(basis, w), np.float64)  # freeze this level's deviation
+    if schedule.relax == "settle":
+        # relaxation under the image forces: the last projected rest lengths, dynamics to equilibrium
+        sigma = sigmas[-1]
+        term = fields.terms(sigma, mesh, polarity=polarity, per_edge=per_edge)
+        mesh, info = simulate(mesh, dt=cfg.dt, steps=cfg.steps, kv=cfg.kv, forces=(term,), tol=cfg.tol,
+                              return_info=True)
+        energy = float(boundary_energy_fn(term)(mesh.x))
+        stages.append(dict(stage="relax (model rest lengths)", sigma=float(sigma), steps=int(info.steps_taken),
+                           status=Status(int(info.status)).name, energy=energy))
+    return mesh, energy
+
+
+def segment_with_model(image, init_mask, model, config=None, *, schedule: ModelSchedule | None = None,
+                       init_mesh=None, dtype=None, **options):
+    """Segment with the paper's model-driven schedule (see the module docstring).
+
+    Parameters
+    ----------
+    image : (H, W) array-like
+    init_mask : (H, W) bool array-like
+        Rough initial outline (location, size, rough shape).
+    model : ShapeModel or path
+        The statistical shape model (``jaxmesh train`` writes one).
+    config : jm.DynamicConfig or None
+        Image terms, sigmas, dt, kv, pose grid and relaxation; ``**options``
+        override single fields. ``n_medial`` must be the model's (it is by default).
+    schedule : ModelSchedule or None
+    init_mesh : Mesh or None
+        A mesh to place the model on instead of the init mask's mesh.
+    dtype : floating dtype or None
+
+    Returns
+    -------
+    mask, mesh, info
+        As :func:`jaxmesh.segment`; ``info.method`` is ``"dynamic+model"``.
+    """
+    from .fit import DynamicConfig, _check_inputs, _segment_dynamic
+    from .meshing import mesh_from_mask
+
+    model = as_model(model)
+    schedule = schedule if schedule is not None else ModelSchedule()
+    cfg = config if config is not None else DynamicConfig(n_medial=model.n_medial)
+    if "n_medial" in options and int(options["n_medial"]) != model.n_medial:
+        raise ValueError(f"n_medial={options['n_medial']} does not match the shape model (n_medial="
+                         f"{model.n_medial}); pass n_medial={model.n_medial} or retrain the model")
+    if options:
+        unknown = set(options) - {f.name for f in dataclasses.fields(DynamicConfig)}
+        if unknown:
+            raise ValueError(f"unknown segment option(s) {sorted(unknown)}; see jm.DynamicConfig")
+        cfg = dataclasses.replace(cfg, **options)
+    if cfg.n_medial != model.n_medial:
+        if config is not None and config.n_medial != model.n_medial:
+            raise ValueError(f"config.n_medial={config.n_medial} does not match the shape model (n_medial="
+                             f"{model.n_medial}); use n_medial={model.n_medial} or retrain the model")
+        cfg = dataclasses.replace(cfg, n_medial=model.n_medial)
+    _, m = _check_inputs(image, init_mask)
+    if init_mesh is None:
+        meshing = model.template.get("meshing", {})
+        init_mesh = mesh_from_mask(m, n_medial=model.n_medial, sampling=meshing.get("sampling", "uniform"),
+                                   start=meshing.get("start", "max_col"), dtype=dtype)
+    if schedule.relax == "settle":
+        cfg = dataclasses.replace(cfg, relax_ks=None)
+    placed = model.place(init_mesh, dtype=dtype if dtype is not None else init_mesh.x.dtype)
+    deform = functools.partial(_model_stage, model, schedule, cfg)
+    mask, mesh, info = _segment_dynamic(image, m, cfg, init_mesh=placed.mesh, dtype=dtype, deform=deform)
+    info.method = "dynamic+model"
+    info.stages.insert(0, dict(stage="place model", sigma=float("nan"), steps=0, status="OK",
+                               energy=float("nan"), scale=placed.scale, angle=placed.angle, rms=placed.rms))
+    return mask, mesh, info
