@@ -77,5 +77,14 @@ from .pose import transform_by_forces as transform_by_forces
 from .pose import transform_mesh as transform_mesh
 from .pose import transform_points as transform_points
 from .pose import translate_by_forces as translate_by_forces
+# Hierarchical regional PCA of rest lengths (paper sec. 3.4, eq. 11-20), statistical actuation, model fit
+from . import shape_model as shape_model
+from .model_fit import ModelSchedule as ModelSchedule
+from .model_fit import segment_with_model as segment_with_model
+from .shape_model import ModeBasis as ModeBasis
+from .shape_model import RegionalModel as RegionalModel
+from .shape_model import ShapeModel as ShapeModel
+from .shape_model import load_model as load_model
+from .shape_model import train_from_masks as train_from_masks
 
 __version__ = "0.1.0"

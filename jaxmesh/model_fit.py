@@ -154,7 +154,8 @@ def _model_stage(model: ShapeModel, schedule: ModelSchedule, cfg, mesh, *, field
     sigmas = tuple(cfg.sigmas[1:]) or tuple(cfg.sigmas[:1])
     for i, level in enumerate(schedule.levels):
         if int(level) >= model.n_levels:
-            raise ValueError(f"ModelSchedule level {level} does not exist; the model has levels 0..{model.n_levels - 1}")
+            raise ValueError(f"ModelSchedule level {level} does not exist; the model has levels "
+                             f"0..{model.n_levels - 1}")
         basis = model.basis(int(level), modes=schedule.modes, offset=offset, dtype=dtype)
         if basis.n_weights == 0:  # nothing to fit at this level (e.g. a tiny training set)
             stages.append(dict(stage=f"model level {level}", sigma=sigmas[-1], steps=0, status="OK", energy=energy,

@@ -42,9 +42,10 @@ Statistics (eq. 18-20)
     ``N - 1`` (eq. 20) of the data it models, its eigenvectors and eigenvalues
     (eq. 19, descending) and the variance each explains (``lambda / trace C``).
     Modes with ``lambda <= 1e-6 lambda_max`` (``lambda_max`` the model's largest)
-    are dropped, and so are modes at the numerical noise floor
-    (``lambda <= 1e-12`` times the largest eigenvalue of the level-0 model of
-    the same def): every stored lambda is > 0, so ``sum w^2 / lambda`` never
+    are dropped, and so are modes at the numerical noise floor (a standard
+    deviation ``sqrt(lambda)`` below 1e-9 of the def's RMS mean normalised
+    length, e.g. the rounding left by the scale alignment of scaled copies of
+    one shape): every stored lambda is > 0, so ``sum w^2 / lambda`` never
     divides by zero. A model has at most ``N - 1`` modes; 2 training meshes are
     enough, 4 or more make sense.
 
@@ -149,7 +150,7 @@ MODEL_FORMAT = "jaxmesh.shape_model"
 MODEL_FORMAT_VERSION = 1
 
 _REL_DROP = 1e-6  # modes with lambda <= _REL_DROP * lambda_max are dropped (issue rule)
-_NOISE = 1e-12  # and those <= _NOISE * (largest level-0 lambda of the def): numerical zero
+_NOISE = 1e-9  # and those with sqrt(lambda) <= _NOISE * (RMS mean normalised length of the def): numerical zero
 _TINY = 1e-30
 _FULL_KINDS = tuple(int(k) for k in SpringKind)
 
@@ -607,7 +608,8 @@ class Placement:
     Attributes
     ----------
     mesh : Mesh
-        The mean shape at the fitted pose, rest lengths ``s * implied(rbar)`` px.
+        The mean shape (its rest geometry, :attr:`ShapeModel.rest_shape`) at the
+        fitted pose, at rest with rest lengths ``s * implied(rbar)`` px.
     scale : float
         The similarity's scale ``s``: the placed mean shape's medial length, px.
     log_scale : float
@@ -617,7 +619,7 @@ class Placement:
     translation : (2,) float
         ``(row, col)`` px: ``x = s R(angle) xbar + translation``.
     rms : float
-        RMS distance (px) between the placed mean shape and the target mesh's nodes.
+        RMS distance (px) between the similarity-mapped mean node positions and the target mesh's nodes.
     """
 
     mesh: Mesh
@@ -717,6 +719,7 @@ class ShapeModel:
         self.keep = float(keep)
         self.min_scale = int(min_scale)
         self._ref = _reference_angles(self.mean_shape, self.n_medial)
+        self._rest_shape = None
 
     # -- fitting -------------------------------------------------------------------------------
     @classmethod
@@ -769,16 +772,13 @@ class ShapeModel:
             block = data[:, sl[d]]
             resid = block - block.mean(axis=0)
             levels = hierarchy(block.shape[1], min_scale=min_scale, n_levels=n_levels)
-            floor = None
+            # numerical zero: a standard deviation below 1e-9 of the def's typical normalised length
+            floor = (_NOISE * float(np.sqrt(np.mean(block.mean(axis=0) ** 2)))) ** 2
             for level, regions in enumerate(levels):
                 recon = np.zeros_like(resid)
                 cover = np.zeros(block.shape[1])
                 for loc, scl in regions:
                     part = resid[:, loc:loc + scl]
-                    if floor is None:
-                        c0 = part - part.mean(axis=0)
-                        lmax0 = float(np.linalg.eigvalsh(c0.T @ c0 / (len(meshes) - 1)).max(initial=0.0))
-                        floor = _NOISE * lmax0
                     mu, lam, vec, expl, total = _pca(part, floor)
                     raw = block[:, loc:loc + scl]
                     raw_c = raw - raw.mean(axis=0)
@@ -859,6 +859,22 @@ class ShapeModel:
             raise ValueError(f"the model has no level {level} for {kind}; it has {self.n_levels} levels")
         n = def_sizes(self.n_medial)[kind]
         return min(keys, key=lambda k: abs((k[1] + 0.5 * k[2]) / n - float(fraction)))
+
+    @property
+    def rest_shape(self):
+        """The implied geometry of the mean lengths rbar, rigidly aligned to the mean shape, (3M, 2).
+
+        At rest with rest lengths ``rbar`` (boundary and shear re-derived), unit
+        medial length: the equilibrium of statistical actuation at w = 0. See
+        the notes of :meth:`place` for how it differs from the mean node positions.
+        """
+        if self._rest_shape is None:
+            sign, phl, phr = self._ref
+            x = np.asarray(implied_positions(jnp.asarray(self.mean_lengths), jnp.asarray(sign), jnp.asarray(phl),
+                                             jnp.asarray(phr)), np.float64)  # JAX's default float
+            _, rot, t, _ = similarity_fit(x, self.mean_shape, scale=False)
+            self._rest_shape = x @ rot.T + t
+        return self._rest_shape
 
     @property
     def reference_angles(self):
@@ -1013,7 +1029,7 @@ class ShapeModel:
                              f"meshes with n_medial={self.n_medial}, the mesh has {got}; mesh the image with "
                              f"n_medial={self.n_medial} or retrain the model")
 
-    def place(self, target, *, dtype=None) -> Placement:
+    def place(self, target, *, at_rest: bool = False, dtype=None) -> Placement:
         """Place the mean shape on a target by a least-squares similarity (Umeyama, no reflection).
 
         Parameters
@@ -1021,15 +1037,31 @@ class ShapeModel:
         target : Mesh or (H, W) mask
             A mesh with this model's template, or a mask (meshed with
             ``jm.mesh_from_mask(mask, n_medial=model.n_medial)``).
+        at_rest : bool
+            Place :attr:`rest_shape` (the geometry of the mean lengths, at rest)
+            instead of the mean node positions.
         dtype : floating dtype or None
             Of the placed mesh (default: the target mesh's, or JAX's default float).
 
         Returns
         -------
         Placement
-            ``mesh.x = s R xbar + t``; ``mesh.rest = s * implied(rbar)`` px
+            ``(s, R, t)`` is the least-squares similarity from the stored mean
+            node positions ``xbar`` onto the target's nodes; ``mesh.x = s R xbar
+            + t`` (or ``s R x_rest + t``) and ``mesh.rest = s * implied(rbar)`` px
             (:func:`rest_lengths` at w = 0), so rest lengths scale with the
             target's pixel size.
+
+        Notes
+        -----
+        The mean of the lengths (eq. 18) is not the lengths of the mean shape:
+        near a straight hinge a bend length carries the turn only to second
+        order (``B = S_k + S_{k+1} - O(tau^2)``) and training shapes differ in the
+        turn's sign there, so the geometry of ``rbar`` (:attr:`rest_shape`) is
+        more arched than the Procrustes mean (by about 3 % of the medial length,
+        RMS, on the bundled MNI slices). The fit starts from the mean node
+        positions, the closest to the data; with ``at_rest=True`` the placed
+        mesh is in equilibrium.
         """
         if not isinstance(target, Mesh):
             from .meshing import mesh_from_mask
@@ -1041,10 +1073,11 @@ class ShapeModel:
         dtype = jnp.dtype(dtype) if dtype is not None else target.x.dtype
         tx = np.asarray(target.x, np.float64)
         s, rot, t, angle = similarity_fit(self.mean_shape, tx)
-        x = s * self.mean_shape @ rot.T + t
-        rms = float(np.sqrt(np.mean(np.sum((x - tx) ** 2, axis=1))))
-        basis = self.basis((), dtype=jnp.float64 if jax.config.jax_enable_x64 else dtype)
-        rest = np.asarray(rest_lengths(basis, basis.zeros(), math.log(s)), np.float64)
+        rms = float(np.sqrt(np.mean(np.sum((s * self.mean_shape @ rot.T + t - tx) ** 2, axis=1))))
+        x_rest = s * self.rest_shape @ rot.T + t
+        sp = _ladder_table(self.n_medial, _FULL_KINDS)[0]
+        rest = np.linalg.norm(x_rest[sp[:, 0]] - x_rest[sp[:, 1]], axis=1)  # = s * implied(rbar)
+        x = x_rest if at_rest else s * self.mean_shape @ rot.T + t
         mesh = self.template_mesh(x, rest, dtype=dtype)
         return Placement(mesh=mesh, scale=s, log_scale=math.log(s), angle=angle, translation=t, rms=rms)
 
