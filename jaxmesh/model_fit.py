@@ -16,9 +16,9 @@ paper's schedule, reusing the stages of the dynamic fit (:mod:`jaxmesh.fit`):
    the weights clipped to ``+-bound sqrt(lambda)``, and the rest lengths set to
    that projection (:func:`jaxmesh.shape_model.rest_lengths`, the scale being
    the current medial length and the turn signs the current mesh's). One level
-   of the hierarchy is active at a time (``levels``, level 0 first: the whole
-   axis models of S, B, TL and TR); a level's clipped deviation is then frozen
-   into the offset of the next. Level 0 runs over the deformation sigmas
+   of the hierarchy is active at a time (``levels``; by default level 0 only,
+   the whole-axis models of S, B, TL and TR); a level's clipped deviation is
+   then frozen into the offset of the next. Level 0 runs over the deformation sigmas
    (``config.sigmas[1:]``, coarse to fine), finer levels at the finest sigma.
 4. **Relaxation** under the image forces (the dynamic fit's relaxation rounds):
    rest lengths relaxed to the current lengths, springs softened, so the
@@ -63,7 +63,12 @@ class ModelSchedule:
     Attributes
     ----------
     levels : tuple of int
-        Hierarchy levels activated in turn (each alone), coarse first.
+        Hierarchy levels activated in turn (each alone), coarse first. The
+        default is level 0 only (the whole-CC models of S, B, TL and TR): on
+        the MNI x = 0 slice with the model of x = 1..6 mm, ``(0,)`` reached Dice
+        0.953-0.957 from 16 far inits, while ``(0, 1)`` reached 0.952-0.955 on
+        15 of them and 0.874 on one (its level-1 stage pulled the rostrum tip
+        out); see ``experiments/figures_pca.py``.
     project_every : int
         Simulation steps between projections (k).
     rounds : int
@@ -83,7 +88,7 @@ class ModelSchedule:
         and lowers Dice by about 0.02 (``experiments/figures_pca.py``).
     """
 
-    levels: tuple[int, ...] = (0, 1)
+    levels: tuple[int, ...] = (0,)
     project_every: int = 40
     rounds: int = 10
     bound: float = DEFAULT_BOUND

@@ -20,13 +20,24 @@ Vectors (eq. 11-13)
     "modelled" vector, :data:`DEFS`).
 
 Scale alignment (sec. 3.4: "aligned only with respect to scale")
-    Every training sample is divided by its total medial length ``L_j`` (the sum
-    of its stretch rest lengths), so the normalised stretch lengths of every
-    sample, and of the mean, sum to 1. Lengths are rotation and translation
-    invariant, so nothing else is aligned. Actuation undoes it: rest lengths in
-    pixels are ``s * r`` with ``s = exp(log_scale)`` the medial length in px of
-    the mesh being driven (a fitted parameter: the scale of the similarity that
-    places the model, then the current medial length).
+    Stretch and thickness lengths of every training sample are divided by its
+    total medial length ``L_j`` (the sum of its stretch rest lengths), so the
+    normalised stretch lengths of every sample, and of the mean, sum to 1. Each
+    bend length is aligned by the local scale instead: divided by the two
+    stretch lengths its hinge spans, ``b_k = B_k / (S_k + S_{k+1})`` (1 for a
+    straight hinge, ``cos(tau/2)`` for equal halves turning by tau). A bend
+    spring spans two stretch springs, ``B_k = S_k + S_{k+1} - O(tau^2)``, so with
+    the global scale alone its length would carry the stretch variation: on a
+    population with a varying splenium length, 98 % of the bend variance was
+    that stretch, a bend mode alone stretched the mesh past the triangle
+    inequality and a stretch mode alone (bend lengths held) curled it up.
+    Lengths are rotation and translation invariant, so nothing else is aligned.
+    Actuation undoes it: rest lengths in pixels are ``S = s r_S``, ``TL = s r_TL``,
+    ``TR = s r_TR`` and ``B_k = b_k (S_k + S_{k+1})``, with ``s = exp(log_scale)``
+    the medial length in px of the mesh being driven (a fitted parameter: the
+    scale of the similarity that places the model, then the current medial
+    length). So an actuated stretch mode keeps the hinge ratios: the bend
+    springs follow the stretch springs they span, and the mesh stretches.
 
 Regions and levels (eq. 15-17)
     For each def with ``N_def`` springs the regions form a documented hierarchy
@@ -38,7 +49,7 @@ Regions and levels (eq. 15-17)
 
 Statistics (eq. 18-20)
     Each regional model ``(def, loc, scl)`` stores the mean of its springs'
-    normalised lengths over the training set (eq. 18), the covariance with
+    normalised lengths (``b`` for bend) over the training set (eq. 18), the covariance with
     ``N - 1`` (eq. 20) of the data it models, its eigenvectors and eigenvalues
     (eq. 19, descending) and the variance each explains (``lambda / trace C``).
     Modes with ``lambda <= 1e-6 lambda_max`` (``lambda_max`` the model's largest)
@@ -63,9 +74,10 @@ Combining levels (residual hierarchy)
 Statistical actuation and the combination rule
     :meth:`ShapeModel.basis` selects active models (a static choice) and
     returns a :class:`ModeBasis`, a pytree of constants. With weights ``w`` the
-    modelled lengths are ``r = offset + sum_models A_model M_model w_model``
-    (eq. 15 for one model: ``r = rbar + M w`` on that model's springs only,
-    every other modelled spring untouched). Springs shared by several active
+    normalised modelled lengths are ``r = offset + sum_models A_model M_model
+    w_model`` (eq. 15 for one model: ``r = rbar + M w`` on that model's springs
+    only, every other modelled spring untouched; in pixels a stretch model also
+    moves the bend springs that span its springs, at their unchanged hinge ratios). Springs shared by several active
     models of the same level get the *mean* of those models' deviations
     (``A`` holds ``1 / (number of active models of that level and def covering
     the spring)``); deviations of different levels add. Weights are bounded to
@@ -133,11 +145,14 @@ __all__ = [
     "load_model",
     "mahalanobis",
     "mask_files",
+    "modelled_lengths",
+    "normalise_lengths",
     "project",
     "rest_lengths",
     "similarity_fit",
     "train_from_masks",
     "turn_signs",
+    "unit_lengths",
 ]
 
 #: Deformation types (paper eq. 11-13), in the order of the modelled vector.
@@ -171,6 +186,43 @@ def def_slices(n_medial: int) -> dict:
         out[d] = slice(start, start + n)
         start += n
     return out
+
+
+def normalise_lengths(lengths, n_medial: int, log_scale=None):
+    """Scale-aligned modelled vector of a length vector (pure jnp or numpy; see the module docstring).
+
+    Parameters
+    ----------
+    lengths : (..., S) float, px
+        Lengths of a full ladder mesh (at least its first 4M-3 springs).
+    n_medial : int
+    log_scale : float or None
+        log of the scale s; by default the medial length (sum of the stretch lengths).
+
+    Returns
+    -------
+    r : (..., 4M-3) float
+        ``[S / s, B_k / (S_k + S_{k+1}), TL / s, TR / s]``.
+    log_scale : float
+    """
+    xp = jnp if isinstance(lengths, jax.Array) or not is_concrete(lengths) else np
+    m = int(n_medial)
+    r = lengths[..., : 4 * m - 3]
+    st = r[..., : m - 1]
+    if log_scale is None:
+        log_scale = xp.log(xp.maximum(xp.sum(st, axis=-1), _TINY))
+    inv = xp.exp(-xp.asarray(log_scale))[..., None]
+    span = st[..., :-1] + st[..., 1:]
+    b = r[..., m - 1: 2 * m - 3] / xp.where(span > _TINY, span, 1.0)
+    return xp.concatenate([st * inv, b, r[..., 2 * m - 3:] * inv], axis=-1), log_scale
+
+
+def unit_lengths(r, n_medial: int):
+    """Lengths at unit scale from a normalised modelled vector: bend ``B_k = b_k (S_k + S_{k+1})`` (pure jnp)."""
+    m = int(n_medial)
+    st = r[..., : m - 1]
+    b = r[..., m - 1: 2 * m - 3] * (st[..., :-1] + st[..., 1:])
+    return jnp.concatenate([st, b, r[..., 2 * m - 3:]], axis=-1)
 
 
 def hierarchy(n: int, *, min_scale: int = 4, n_levels: int | None = None) -> list[list[tuple[int, int]]]:
@@ -427,9 +479,15 @@ def _check_weights(basis: ModeBasis, w):
 
 
 def modelled_lengths(basis: ModeBasis, w):
-    """Normalised modelled lengths ``offset + modes @ w`` (eq. 15), clamped at 0, (4M-3,)."""
+    """Normalised modelled lengths ``offset + modes @ w`` (eq. 15), (4M-3,).
+
+    Clamped at 0, and the bend ratios at 1 (a hinge cannot be longer than the
+    two stretch springs it spans).
+    """
     w = _check_weights(basis, w)
-    return jnp.maximum(basis.offset + basis.modes @ w, 0.0)
+    r = jnp.maximum(basis.offset + basis.modes @ w, 0.0)
+    m = basis.n_medial
+    return jnp.concatenate([r[: m - 1], jnp.minimum(r[m - 1: 2 * m - 3], 1.0), r[2 * m - 3:]])
 
 
 def turn_signs(x, n_medial: int):
@@ -451,10 +509,11 @@ def turn_signs(x, n_medial: int):
 def rest_lengths(basis: ModeBasis, w, log_scale, turn_sign=None):
     """Rest lengths in px of every spring, from mode weights and a log scale (statistical actuation).
 
-    ``r = exp(log_scale) * [offset + modes @ w ; boundary and shear lengths of
-    implied_positions(...)]``: eq. 15 on the active models' springs, every
-    other modelled spring at the offset, boundary and shear springs re-derived
-    from the implied geometry (module docstring). Pure and differentiable in
+    ``r = exp(log_scale) * [unit_lengths(offset + modes @ w) ; boundary and
+    shear lengths of implied_positions(...)]``: eq. 15 on the active models'
+    springs, every other modelled spring at the offset (bend springs at their
+    hinge ratio times the stretch lengths they span), boundary and shear
+    springs re-derived from the implied geometry (module docstring). Pure and differentiable in
     ``w`` and ``log_scale`` (jit/vmap/grad).
 
     Parameters
@@ -476,7 +535,7 @@ def rest_lengths(basis: ModeBasis, w, log_scale, turn_sign=None):
     (S,) float
         Rest lengths, px, in the ladder's canonical spring order.
     """
-    r = modelled_lengths(basis, w)
+    r = unit_lengths(modelled_lengths(basis, w), basis.n_medial)
     sign = basis.turn_sign if turn_sign is None else jnp.asarray(turn_sign, r.dtype)
     if sign.shape != basis.turn_sign.shape:
         raise ValueError(f"turn_sign has shape {sign.shape}; expected {basis.turn_sign.shape} (one per interior "
@@ -499,8 +558,8 @@ def medial_log_scale(basis: ModeBasis, lengths):
 def project(basis: ModeBasis, lengths, log_scale=None):
     """Mode weights of spring lengths on the active models (orthogonal projection per model).
 
-    ``w = proj @ (lengths[:4M-3] / s - offset)`` with ``s = exp(log_scale)``,
-    by default the medial length of ``lengths``. Unclipped: see
+    ``w = proj @ (normalise_lengths(lengths) - offset)`` with the scale
+    ``s = exp(log_scale)``, by default the medial length of ``lengths``. Unclipped: see
     :func:`clip_weights`.
 
     Parameters
@@ -523,8 +582,8 @@ def project(basis: ModeBasis, lengths, log_scale=None):
     if log_scale is None:
         log_scale = medial_log_scale(basis, lengths)
     log_scale = jnp.asarray(log_scale, lengths.dtype)
-    d = lengths[:n_mod] * jnp.exp(-log_scale) - basis.offset
-    return basis.proj @ d, log_scale
+    r, _ = normalise_lengths(lengths, basis.n_medial, log_scale)
+    return basis.proj @ (r - basis.offset), log_scale
 
 
 def clip_weights(basis: ModeBasis, w, bound=DEFAULT_BOUND):
@@ -763,9 +822,10 @@ class ShapeModel:
         n_mod = 4 * m - 3
         rest = np.stack([np.asarray(mh.rest, np.float64)[:n_mod] for mh in meshes])
         lengths = rest[:, sl["S"]].sum(axis=1)
-        if np.any(lengths <= 0):
-            raise ValueError(f"training mesh {int(np.argmin(lengths))} has zero medial length")
-        data = rest / lengths[:, None]  # scale alignment: unit medial length
+        if np.any(lengths <= 0) or np.any(rest[:, sl["S"]] <= 0):
+            raise ValueError(f"training mesh {int(np.argmin(rest[:, sl['S']].min(axis=1)))} has a zero stretch "
+                             "length; remesh it")
+        data, _ = normalise_lengths(rest, m)  # scale alignment (eq. 11-13 vectors, module docstring)
         rbar = data.mean(axis=0)
         models: dict = {}
         for d in DEFS:
@@ -870,8 +930,9 @@ class ShapeModel:
         """
         if self._rest_shape is None:
             sign, phl, phr = self._ref
-            x = np.asarray(implied_positions(jnp.asarray(self.mean_lengths), jnp.asarray(sign), jnp.asarray(phl),
-                                             jnp.asarray(phr)), np.float64)  # JAX's default float
+            r = unit_lengths(jnp.asarray(self.mean_lengths), self.n_medial)
+            x = np.asarray(implied_positions(r, jnp.asarray(sign), jnp.asarray(phl), jnp.asarray(phr)),
+                           np.float64)  # JAX's default float
             _, rot, t, _ = similarity_fit(x, self.mean_shape, scale=False)
             self._rest_shape = x @ rot.T + t
         return self._rest_shape
@@ -889,8 +950,8 @@ class ShapeModel:
         if r.ndim != 1 or r.shape[0] < n_mod:
             raise ValueError(f"lengths have shape {r.shape}; expected (S,) springs of a ladder with "
                              f"n_medial={self.n_medial}")
-        s = float(r[: self.n_medial - 1].sum())
-        return r[:n_mod] / s, s
+        out, log_s = normalise_lengths(r, self.n_medial)
+        return out, float(np.exp(log_s))
 
     def encode(self, lengths, *, modes: str = "kept") -> dict:
         """Hierarchical weights of a length vector: level by level, each level on the previous residual.
@@ -1101,8 +1162,9 @@ class ShapeModel:
             "version": MODEL_FORMAT_VERSION,
             "n_medial": self.n_medial,
             "defs": list(DEFS),
-            "scale_alignment": "each sample divided by its total medial (stretch) rest length; rest px = "
-                               "exp(log_scale) * normalised",
+            "scale_alignment": "S, TL, TR divided by the total medial (stretch) rest length, bend by the two "
+                               "stretch lengths its hinge spans (b_k = B_k / (S_k + S_k+1)); rest px: "
+                               "exp(log_scale) * [S, b_k (S_k + S_k+1), TL, TR]",
             "combination": "mean over active models of the same level and def covering a spring; levels add",
             "default_bound": DEFAULT_BOUND,
             "keep": self.keep,

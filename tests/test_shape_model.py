@@ -35,24 +35,39 @@ def mni_model(mni_meshes):
 
 
 def np_normalised(mesh, m):
-    """Plain numpy eq. 11-13 plus the scale alignment: [S, B, TL, TR] rest lengths / total stretch length."""
+    """Plain numpy eq. 11-13 plus the scale alignment: S, TL, TR / total stretch length; B_k / (S_k + S_k+1)."""
     rest, kind = np.asarray(mesh.rest, np.float64), np.asarray(mesh.kind)
-    parts = [rest[kind == k] for k in (0, 1, 2, 3)]  # canonical ladder order is along the medial axis
+    s, b, tl, tr = [rest[kind == k] for k in (0, 1, 2, 3)]  # canonical ladder order is along the medial axis
     sp = np.asarray(mesh.springs)
     assert np.all(sp[kind == 1][:, 1] - sp[kind == 1][:, 0] == 2)  # one bend spring per (k, k+2), ordered by k
     assert np.all(np.diff(sp[kind == 1][:, 0]) == 1)
-    return np.concatenate(parts) / parts[0].sum()
+    ratio = np.array([b[k] / (s[k] + s[k + 1]) for k in range(m - 2)])
+    return np.concatenate([s / s.sum(), ratio, tl / s.sum(), tr / s.sum()])
+
+
+def np_unit_lengths(r, m):
+    """Plain numpy inverse of the alignment at unit scale: bend = ratio * (S_k + S_k+1)."""
+    s = r[:m - 1]
+    return np.concatenate([s, r[m - 1:2 * m - 3] * (s[:-1] + s[1:]), r[2 * m - 3:]])
 
 
 def ribbon_population(n, coeffs, patterns, m=17):
-    """Meshes of one ribbon whose rest lengths carry known variations: rest[def][idx] += c_j * pattern."""
+    """Meshes of one straight ribbon whose rest lengths carry known variations, ``c_j * pattern`` added to
+    ``S``, ``TL`` or ``TR`` lengths (px) or subtracted from the bend ratios ``B_k / (S_k + S_k+1)`` (1 when
+    straight); bend lengths are then ``ratio * (S_k + S_k+1)``, so a stretched straight hinge stays straight."""
     base = jm.ribbon(n_medial=m, length=160.0, width=30.0, center=(100.0, 100.0), dtype="float64")
     sl = sm.def_slices(m)
     out = []
     for j in range(n):
         r = np.asarray(base.rest, np.float64).copy()
+        ratio = np.ones(m - 2)
         for (d, start, pat), c in zip(patterns, coeffs[j]):
-            r[sl[d].start + start: sl[d].start + start + len(pat)] += c * np.asarray(pat)
+            if d == "B":
+                ratio[start:start + len(pat)] -= c * np.asarray(pat)
+            else:
+                r[sl[d].start + start: sl[d].start + start + len(pat)] += c * np.asarray(pat)
+        st = r[sl["S"]]
+        r[sl["B"]] = ratio * (st[:-1] + st[1:])
         out.append(dataclasses.replace(base, rest=jnp.asarray(r)))
     return base, out
 
@@ -135,7 +150,7 @@ def test_reconstruction_with_all_modes_is_exact_float64(mni_meshes, mni_model):
 def test_known_regional_variations_land_in_the_right_models():
     m, n = 17, 10
     tl_a, tl_b = (2, [1.0, 2.0, 2.0, 1.0]), (10, [0.5, 1.0, 1.5, 1.0])
-    bend = (4, [0.3, 0.6, 0.9, 0.6, 0.3])
+    bend = (4, [0.03, 0.06, 0.09, 0.06, 0.03])  # hinge ratios
     stretch0 = (8, [0.5, 0.5, 0.5, -0.5, -0.5, -0.5])  # zero sum: the medial length (the scale) is unchanged
     patterns = [("TL",) + tl_a, ("TL",) + tl_b, ("B",) + bend, ("S",) + stretch0]
     scales = [3.0, 2.0, 1.5, 1.0]
@@ -145,13 +160,14 @@ def test_known_regional_variations_land_in_the_right_models():
     varied = {"TL": [range(2, 6), range(10, 14)], "B": [range(4, 9)], "S": [range(8, 14)], "TR": []}
     for keep in (0.9, 0.5):
         model = jm.ShapeModel.fit(meshes, keep=keep)
-        # level 0: one mode per independent variation, each supported on its region, lambda = |c|^2 |p|^2 / (N-1) / L^2
+        # level 0: one mode per independent variation, each supported on its region,
+        # lambda = |c|^2 |p|^2 / (N - 1) / L^2 (the bend ratios are not divided by L)
         for d, (pats, scl) in {"TL": ([tl_a, tl_b], scales[:2]), "B": ([bend], scales[2:3]),
                                "S": ([stretch0], scales[3:]), "TR": ([], [])}.items():
             mdl = model[model.whole(d)]
             assert mdl.n_modes == len(pats), (d, mdl.eigenvalues)
             for (start, pat), c, k in zip(pats, scl, range(len(pats))):
-                want = c ** 2 * np.sum(np.square(pat)) / (n - 1) / length ** 2
+                want = c ** 2 * np.sum(np.square(pat)) / (n - 1) / (1.0 if d == "B" else length ** 2)
                 np.testing.assert_allclose(mdl.eigenvalues[k], want, rtol=1e-9)
                 mode = mdl.modes[:, k]
                 inside = np.zeros(mode.shape, bool)
@@ -234,7 +250,7 @@ def test_model_unchanged_when_the_masks_are_rotated_and_translated(angle, shift)
 
 def test_degenerate_modes_dropped_and_prior_never_divides_by_zero():
     # 4 samples whose TR lengths vary along one direction only, plus a tiny second direction
-    coeffs = orthogonal_coeffs(4, [1.0, 1e-4, 1.0])
+    coeffs = orthogonal_coeffs(4, [1.0, 1e-4, 1.0])  # TR, TR (1e-8 of the variance), TL
     _, meshes = ribbon_population(4, coeffs, [("TR", 3, [1.0, 1.0, 1.0]), ("TR", 9, [1.0, 1.0]),
                                               ("TL", 5, [1.0, 1.0])])
     model = jm.ShapeModel.fit(meshes)
@@ -259,7 +275,7 @@ def test_implied_geometry_matches_a_plain_numpy_construction(mni_model):
     sign, phl, phr = mni_model.reference_angles
     ms = mni_model.mean_shape
     sp = np.asarray(jm.from_medial(ms[:M], ms[M:2 * M], ms[2 * M:]).springs)
-    r = np.linalg.norm(ms[sp[:, 0]] - ms[sp[:, 1]], axis=1)[: 4 * M - 3]
+    r = np.linalg.norm(ms[sp[:, 0]] - ms[sp[:, 1]], axis=1)[: 4 * M - 3]  # lengths (not aligned)
     x = np.asarray(sm.implied_positions(jnp.asarray(r), jnp.asarray(sign), jnp.asarray(phl), jnp.asarray(phr)))
     # plain numpy, node by node: the law of cosines gives each turn, complex numbers place the nodes
     s, b, tl, tr = r[:M - 1], r[M - 1:2 * M - 3], r[2 * M - 3:3 * M - 3], r[3 * M - 3:]
@@ -280,26 +296,37 @@ def test_implied_geometry_matches_a_plain_numpy_construction(mni_model):
     np.testing.assert_allclose(x @ rot.T + t, ms, atol=1e-9)
 
 
-@pytest.mark.parametrize("kind, level", [("S", 1), ("TL", 1), ("TL", 0)])
+@pytest.mark.parametrize("kind, level", [("S", 1), ("B", 1), ("TL", 1), ("S", 0), ("TL", 0)])
 def test_mode_one_at_plus_two_sigma_changes_only_that_models_springs(mni_model, kind, level):
     key = mni_model.find(kind, level, 1.0)  # the model at the splenium end (level 0: the whole axis)
     b = mni_model.basis([key], dtype="float64")
     mdl = mni_model[key]
     amp = 2.0 * np.sqrt(mdl.eigenvalues[0])
     w = b.flatten({key: [amp]})
-    log_s = np.log(95.0)
-    r0 = np.asarray(sm.rest_lengths(b, b.zeros(), log_s))
-    r1 = np.asarray(sm.rest_lengths(b, w, log_s))
     n_mod = 4 * M - 3
     own = np.zeros(n_mod, bool)
     start = sm.def_slices(M)[kind].start + key[1]
     own[start:start + key[2]] = True
-    # eq. 15 in plain numpy: r = rbar + M w on the model's springs, times s
+    # eq. 15 in plain numpy: r = rbar + M w on the model's springs, every other modelled spring untouched
     want = mni_model.mean_lengths.copy()
     want[own] += mdl.modes[:, 0] * amp
-    np.testing.assert_allclose(r1[:n_mod], 95.0 * want, rtol=1e-12)
-    np.testing.assert_array_equal(r1[:n_mod][~own], r0[:n_mod][~own])  # every other modelled spring: untouched
-    assert np.all(r1[:n_mod][own] != r0[:n_mod][own])
+    want[M - 1:2 * M - 3] = np.minimum(want[M - 1:2 * M - 3], 1.0)  # a hinge is at most straight
+    r_norm = np.asarray(sm.modelled_lengths(b, w))
+    np.testing.assert_allclose(r_norm, want, rtol=1e-12)
+    np.testing.assert_array_equal(r_norm[~own], mni_model.mean_lengths[~own])
+    # in px: scale undone, bend springs at their hinge ratio times the stretch lengths they span
+    log_s = np.log(95.0)
+    r0 = np.asarray(sm.rest_lengths(b, b.zeros(), log_s))
+    r1 = np.asarray(sm.rest_lengths(b, w, log_s))
+    np.testing.assert_allclose(r1[:n_mod], 95.0 * np_unit_lengths(want, M), rtol=1e-12)
+    moved = own.copy()
+    if kind == "S":  # hinges k spanning a changed stretch spring (k or k + 1 in the region) follow it
+        k = np.arange(M - 2)
+        moved[M - 1:2 * M - 3] = ((k >= key[1] - 1) & (k < key[1] + key[2]))
+    np.testing.assert_array_equal(r1[:n_mod][~moved], r0[:n_mod][~moved])
+    expected = np.abs(np_unit_lengths(want, M) - np_unit_lengths(mni_model.mean_lengths, M)) > 1e-14
+    np.testing.assert_array_equal(np.abs(r1[:n_mod] - r0[:n_mod]) > 1e-12, expected)  # (a clamped hinge stays)
+    assert expected[own].mean() > 0.9
     # boundary and shear springs are re-derived from the implied geometry: changed only next to the region
     kind_all, sp = np.asarray(mni_model.template_mesh(mni_model.mean_shape, r0).kind), _springs()
     other = np.arange(n_mod, len(r0))
@@ -308,7 +335,7 @@ def test_mode_one_at_plus_two_sigma_changes_only_that_models_springs(mni_model, 
     assert changed.size and np.all(kind_all[changed] >= 4)
     lo, hi = (key[1] - 1, key[1] + key[2] + 1) if kind in ("S", "B") else (key[1] - 1, key[1] + key[2])
     assert along.min() >= lo and along.max() <= hi
-    if level == 0:
+    if (kind, level) == ("TL", 0):
         # so nothing fights the mode: actuation reaches a zero-energy equilibrium with exactly these rest lengths,
         # while keeping the mean's boundary and shear rest lengths would leave the springs strained
         sign, phl, phr = (jnp.asarray(a) for a in mni_model.reference_angles)
@@ -339,7 +366,7 @@ def test_bounds_are_enforced(mni_model):
     key = mni_model.whole("S")
     far = mni_model.mean_lengths.copy()
     far[: M - 1] += 10 * np.sqrt(mni_model[key].eigenvalues[0]) * mni_model[key].modes[:, 0]
-    full = np.concatenate([far, np.ones(len(_springs()) - len(far))]) * 90.0
+    full = np.concatenate([np_unit_lengths(far, M), np.ones(len(_springs()) - len(far))]) * 90.0
     proj, _ = sm.project(b, full)
     c = np.asarray(sm.clip_weights(b, proj))
     assert np.isclose(np.asarray(proj)[0], 10 * sig[0], rtol=1e-9) and np.isclose(c[0], 3 * sig[0], rtol=1e-12)
@@ -350,7 +377,23 @@ def test_bounds_are_enforced(mni_model):
 
 
 def test_rest_lengths_is_pure_jittable_and_differentiable(mni_model):
-    b = mni_model.basis(0, dtype="float64")
+    # arches of different curvature and thickness: every hinge turns, so the turn is a smooth function of the
+    # bend ratio (at an exactly straight hinge it is not differentiable: the guarded sqrt gives gradient 0)
+    rng = np.random.default_rng(5)
+    sl = sm.def_slices(M)
+    arches = []
+    for t, wd in ((3.0, 20.0), (3.3, 22.0), (2.7, 19.0), (3.1, 18.0), (2.9, 23.0), (3.2, 21.0)):
+        a = jm.arch(n_medial=M, length=120.0, width=wd, bend=t, dtype="float64")
+        r = np.asarray(a.rest).copy()
+        ratio = r[sl["B"]] / (r[sl["S"]][:-1] + r[sl["S"]][1:])
+        for d in ("S", "TL", "TR"):
+            r[sl[d]] *= 1 + 0.01 * rng.normal(size=r[sl[d]].shape)
+        ratio *= 1 - 1e-4 * np.abs(rng.normal(size=ratio.shape))  # every hinge keeps turning
+        r[sl["B"]] = ratio * (r[sl["S"]][:-1] + r[sl["S"]][1:])
+        arches.append(dataclasses.replace(a, rest=jnp.asarray(r)))
+    model = jm.ShapeModel.fit(arches)
+    b = model.basis(0, modes="all", dtype="float64")
+    assert set(b.keys) == {model.whole(d) for d in sm.DEFS} and b.n_weights > 8
     w0 = 0.5 * b.sigma()
 
     @jax.jit
@@ -366,6 +409,10 @@ def test_rest_lengths_is_pure_jittable_and_differentiable(mni_model):
         fd = (f(w0 + e, 4.5) - f(w0 - e, 4.5)) / (2 * h)
         np.testing.assert_allclose(float(g_w[k]), float(fd), rtol=1e-4)
     np.testing.assert_allclose(float(g_s), float((f(w0, 4.5 + 1e-6) - f(w0, 4.5 - 1e-6)) / 2e-6), rtol=1e-6)
+    # at a straight hinge (the MNI tips) the gradient stays finite
+    bm = mni_model.basis(0, dtype="float64")
+    g = jax.grad(lambda w: jnp.sum(sm.rest_lengths(bm, w, 4.5) ** 2))(bm.zeros())
+    assert np.all(np.isfinite(np.asarray(g)))
     # the basis is a pytree of constants: jit takes it as an argument and does not recompile for new values
     jf = jax.jit(sm.rest_lengths)
     r1 = jf(b, w0, 4.5)
@@ -377,7 +424,7 @@ def test_rest_lengths_is_pure_jittable_and_differentiable(mni_model):
     rs = jax.vmap(lambda w: sm.rest_lengths(b, w, 4.5))(ws)
     assert rs.shape == (2, len(_springs()))
     # float32 stays float32
-    b32 = mni_model.basis(0, dtype="float32")
+    b32 = model.basis(0, dtype="float32")
     assert sm.rest_lengths(b32, b32.zeros(), 4.5).dtype == jnp.float32
 
 
@@ -429,7 +476,8 @@ def test_placement_scales_rest_lengths_with_the_pixel_size(mni_model):
     np.testing.assert_allclose(ratio, p2.scale / p1.scale, rtol=1e-5)  # rest px = normalised rest x s
     assert abs(p2.scale / p1.scale - 0.5) < 0.03
     # rest lengths are the normalised mean (implied geometry) times s; the mesh is the mean shape at the pose
-    np.testing.assert_allclose(np.asarray(p1.mesh.rest)[: 4 * M - 3], p1.scale * mni_model.mean_lengths, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(p1.mesh.rest)[: 4 * M - 3],
+                               p1.scale * np_unit_lengths(mni_model.mean_lengths, M), rtol=1e-5)
     assert p1.rms / p1.scale < 0.01 and p2.rms / p2.scale < 0.03  # the 2 mm mesh is coarser
     x = np.asarray(mni_model.place(ref1, at_rest=True).mesh.x)
     assert np.isclose(np.sum(np.linalg.norm(np.diff(x[:M], axis=0), axis=1)), p1.scale, rtol=1e-5)
@@ -558,7 +606,7 @@ def test_segment_with_model_far_and_near_starts(mni0, mni_model):
     assert info.method == "dynamic+model"
     names = [st["stage"] for st in info.stages]
     assert names[:3] == ["place model", "pose grid", "pose dynamics"] and "model level 0" in names
-    assert "model level 1" in names and names[-1] == "relax (model rest lengths)"
+    assert names[-1] == "relax (model rest lengths)"
     np.testing.assert_array_equal(mask, jm.rasterize(mesh, img.shape))
     for st in info.stages:
         if st["stage"].startswith("model level") and st.get("modes"):
@@ -576,7 +624,10 @@ def test_projected_dynamics_projects_clips_and_sets_rest_lengths(mni_model):
                                                      dtype="float64"))
     tip = np.asarray(placed.mesh.x)[M - 1]
     pull = jm.user_force(M - 1, [tip + np.array([0.0, -25.0])], stiffness=2.0, dtype="float64")  # stretch it hard
-    b = mni_model.basis(0, dtype="float64")
+    # level 1 active, level 0's deviation (of the placed shape) frozen in the offset, as the fit does
+    w0 = mni_model.encode(np.asarray(placed.mesh.lengths()))
+    offset = mni_model.decode({k: v for k, v in w0.items() if mni_model[k].level == 0})
+    b = mni_model.basis(1, offset=offset, dtype="float64")
     out, ws, log_s, status = projected_dynamics(placed.mesh, pull, b, jnp.asarray(0.1), jnp.asarray(1.0),
                                                 jnp.asarray(3.0), project_every=10, rounds=5)
     assert ws.shape == (5, b.n_weights) and np.all(np.asarray(status) <= 1)
@@ -585,7 +636,8 @@ def test_projected_dynamics_projects_clips_and_sets_rest_lengths(mni_model):
     assert np.any(np.isclose(np.abs(np.asarray(ws[-1])), lim, rtol=1e-12))  # the pull drives weights to the bound
     w, ls = sm.project(b, out.lengths())
     want = sm.rest_lengths(b, sm.clip_weights(b, w), ls, sm.turn_signs(out.x, M))
-    np.testing.assert_allclose(np.asarray(out.rest), np.asarray(want), rtol=1e-10)
+    # (1e-7: the straight end hinge's turn ~ sqrt(1 - ratio) amplifies round-off between the jitted and eager paths)
+    np.testing.assert_allclose(np.asarray(out.rest), np.asarray(want), rtol=1e-7)
     np.testing.assert_allclose(float(log_s[-1]), np.log(np.asarray(out.lengths())[:M - 1].sum()), rtol=1e-12)
 
 
@@ -647,3 +699,22 @@ def test_cli_train_reports_bad_masks_and_segment_uses_the_model(tmp_path, capsys
     assert "--n-medial 20 does not match the model" in capsys.readouterr().err
     assert cli(["train", "--masks", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_figures_script_quick(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "figures_pca.py"
+    spec = importlib.util.spec_from_file_location("figures_pca", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    with jax.numpy_rank_promotion("allow"):  # jm.segment's pose stages (see segment() above)
+        assert module.main(["--quick", "--out", str(tmp_path)]) == 0
+    for name in ("fig12_pc1.png", "fig13_pc2.png", "fig14_splenium_stretch.png", "fig15_genu_bend.png",
+                 "mni_pcs.png", "segment_mni.png", "variance.md", "segment.md"):
+        assert (tmp_path / name).stat().st_size > 0
+    rows = json.loads((tmp_path / "segment.json").read_text())["rows"]
+    assert all(r["dice"] >= 0.90 for r in rows if r["method"] == "model (default)")
+    var = json.loads((tmp_path / "variance.json").read_text())
+    assert var["support"]["S_pc1_mass_in_last_third"] > 0.8  # the stretch mode lives in the splenium
