@@ -27,10 +27,11 @@ Scale alignment (sec. 3.4: "aligned only with respect to scale")
     stretch lengths its hinge spans, ``b_k = B_k / (S_k + S_{k+1})`` (1 for a
     straight hinge, ``cos(tau/2)`` for equal halves turning by tau). A bend
     spring spans two stretch springs, ``B_k = S_k + S_{k+1} - O(tau^2)``, so with
-    the global scale alone its length would carry the stretch variation: on a
-    population with a varying splenium length, 98 % of the bend variance was
-    that stretch, a bend mode alone stretched the mesh past the triangle
-    inequality and a stretch mode alone (bend lengths held) curled it up.
+    the global scale alone its length would carry the stretch variation: on the
+    phantom population of ``experiments/figures_pca.py`` (varying splenium
+    length) 98 % of the bend variance was that stretch, a bend mode alone
+    stretched the mesh past the triangle inequality, and a stretch mode alone
+    (bend lengths held) curled it up.
     Lengths are rotation and translation invariant, so nothing else is aligned.
     Actuation undoes it: rest lengths in pixels are ``S = s r_S``, ``TL = s r_TL``,
     ``TR = s r_TR`` and ``B_k = b_k (S_k + S_{k+1})``, with ``s = exp(log_scale)``
@@ -49,8 +50,8 @@ Regions and levels (eq. 15-17)
 
 Statistics (eq. 18-20)
     Each regional model ``(def, loc, scl)`` stores the mean of its springs'
-    normalised lengths (``b`` for bend) over the training set (eq. 18), the covariance with
-    ``N - 1`` (eq. 20) of the data it models, its eigenvectors and eigenvalues
+    normalised lengths (``b`` for bend) over the training set (eq. 18), the
+    covariance with ``N - 1`` (eq. 20) of the data it models, its eigenvectors and eigenvalues
     (eq. 19, descending) and the variance each explains (``lambda / trace C``).
     Modes with ``lambda <= 1e-6 lambda_max`` (``lambda_max`` the model's largest)
     are dropped, and so are modes at the numerical noise floor (a standard
@@ -66,8 +67,8 @@ Combining levels (residual hierarchy)
     ``n_keep`` modes (the fewest that explain ``keep`` = 90 % of the model's
     variance), the reconstruction of a spring being the mean over the level's
     regions that cover it. Deviations of different levels therefore add with
-    no double counting: level 0 with its kept modes plus level 1 with all of
-    its modes reproduces every training sample. A fit activates one level at a
+    no double counting: the coarser levels with their kept modes plus the
+    finest with all of its modes reproduce every training sample. A fit activates one level at a
     time (:mod:`jaxmesh.model_fit`), the coarser levels' deviations frozen in the
     basis offset.
 
@@ -77,8 +78,9 @@ Statistical actuation and the combination rule
     normalised modelled lengths are ``r = offset + sum_models A_model M_model
     w_model`` (eq. 15 for one model: ``r = rbar + M w`` on that model's springs
     only, every other modelled spring untouched; in pixels a stretch model also
-    moves the bend springs that span its springs, at their unchanged hinge ratios). Springs shared by several active
-    models of the same level get the *mean* of those models' deviations
+    moves the bend springs that span its springs, at their unchanged hinge
+    ratios). Springs shared by several active models of the same level get the
+    *mean* of those models' deviations
     (``A`` holds ``1 / (number of active models of that level and def covering
     the spring)``); deviations of different levels add. Weights are bounded to
     ``+-bound sqrt(lambda)``, ``bound = 3`` by default (:data:`DEFAULT_BOUND`;
@@ -95,9 +97,9 @@ Springs no model covers (boundary and shear)
     zero-energy equilibrium, the implied geometry. The turn signs are the mean
     shape's by default; a fit passes those of the mesh it drives, and a
     projected sample its own (:func:`turn_signs`), since at nearly straight
-    nodes samples differ in them. A bend length past the
-    triangle inequality is clamped (turn 0 or pi) for the geometry; the bend
-    spring itself keeps its modelled length.
+    nodes samples differ in them. Bend ratios are clamped at 1 (a straight
+    hinge); a ratio past the folded limit is clamped for the geometry (turn
+    pi), the bend spring keeping its modelled length.
 
 Placing the model on an image
     The model stores the mean node positions (generalised Procrustes mean of the
