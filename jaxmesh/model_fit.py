@@ -68,7 +68,7 @@ class ModelSchedule:
         the MNI x = 0 slice with the model of x = 1..6 mm, ``(0,)`` reached Dice
         0.953-0.957 from 16 far inits, while ``(0, 1)`` reached 0.952-0.955 on
         15 of them and 0.874 on one (its level-1 stage pulled the rostrum tip
-        out); see ``experiments/figures_pca.py``.
+        out); see ``results/pca/segment.md``.
     project_every : int
         Simulation steps between projections (k).
     rounds : int
