@@ -27,8 +27,8 @@ Schedule: pose grid (the global first step, as in the dynamic fit), then
 gradient stages ``pose -> modes -> operators`` (configurable); each stage
 updates only the parameters it names.
 
-Batched fits (:func:`fit_batch`) vmap the whole optimisation over images (or over
-several starts on one image), with a fixed iteration count.
+Batched fits (:func:`fit_batch`) run the whole optimisation over many images (or
+several starts on one image) in one compiled program, with a fixed iteration count.
 """
 
 from __future__ import annotations
@@ -103,6 +103,11 @@ class GradientConfig:
     operators : tuple of OperatorSpec
     prior_weight, op_weight : float
         Weights of ``sum z^2`` and ``sum (log K)^2``.
+    bound : float
+        Standardised mode weights are kept within ``+-bound`` (``|w| <= bound sqrt(lambda)``).
+    model_levels : tuple of int
+        Levels of the shape model's hierarchy whose regional models are fitted
+        (0: one model per spring type over the whole axis).
     tol : float
         Stop a stage when the relative energy change over 5 iterations is below ``tol``.
     """
@@ -132,6 +137,8 @@ class GradientConfig:
     operators: tuple[OperatorSpec, ...] = DEFAULT_OPERATORS
     prior_weight: float = 1.0
     op_weight: float = 50.0
+    bound: float = 3.0
+    model_levels: tuple[int, ...] = (0,)
     tol: float = 1e-5
 
     def __post_init__(self):
@@ -157,6 +164,46 @@ class GradientConfig:
 # ------------------------------------------------------------------------------------------
 # parametrisation
 # ------------------------------------------------------------------------------------------
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ModelShape:
+    """A shape model's active modes as the fit's rest-length map (statistical actuation, eq. 15).
+
+    ``rest(w, scale) = rest_lengths(basis, w, log_scale + log(scale), turn_sign)``
+    (:func:`jaxmesh.shape_model.rest_lengths`): the modelled springs from
+    ``r_bar + M w``, boundary and shear springs from the geometry they imply.
+    """
+
+    basis: Any
+    log_scale: Any
+    turn_sign: Any
+
+    @property
+    def n_modes(self) -> int:
+        return int(self.basis.lam.shape[-1])
+
+    @property
+    def eigenvalues(self):
+        return self.basis.lam
+
+    def rest(self, w, scale):
+        from .shape_model import rest_lengths
+
+        return rest_lengths(self.basis, w, self.log_scale + jnp.log(scale), turn_sign=self.turn_sign)
+
+
+def place_model(model, mask, *, levels=(0,), dtype=None):
+    """Place ``model`` on an init mask and build its :class:`ModelShape` (the active levels' models)."""
+    from .shape_model import turn_signs
+
+    placed = model.place(mask, dtype=dtype)
+    base = placed.mesh
+    keys = [k for lv in levels for k in model.keys(level=int(lv))]
+    basis = model.basis(keys, dtype=base.x.dtype)
+    shape = ModelShape(basis=basis, log_scale=jnp.asarray(placed.log_scale, base.x.dtype),
+                       turn_sign=turn_signs(base.x, model.n_medial).astype(base.x.dtype))
+    rest = shape.rest(jnp.zeros((shape.n_modes,), base.x.dtype), jnp.asarray(1.0, base.x.dtype))
+    return dataclasses.replace(base, rest=rest), shape
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class _Problem:
@@ -236,47 +283,61 @@ def _lr_tree(theta, cfg, group):
     }
 
 
-def _stage_runner(cfg, specs, iters):
-    """A pure function running ``iters`` Adam steps with a masked early stop (lax.scan)."""
+def _stage_runner(cfg, specs, iters, *, batched=False):
+    """A pure function running ``iters`` Adam steps with a masked early stop (one lax.scan).
+
+    With ``batched`` every input has a leading batch axis (``lr`` excepted):
+    ``"vmap"`` vectorises the whole run over the batch, ``True`` runs it for
+    one image after another inside the same compiled program (``lax.map``).
+    The default batch mode is ``lax.map``: on XLA's CPU runtime (jaxlib 0.10)
+    the vmapped run deadlocked intermittently (all threads idle), also with
+    ``--xla_cpu_multi_thread_eigen=false``, while the mapped run did not.
+    """
     energy = make_energy(cfg, specs)
     vg = jax.value_and_grad(energy, has_aux=True)
     adam = optax.scale_by_adam()
 
-    def run(theta, x_warm, prob, lr):
-        state = adam.init(theta)
+    def step_one(carry, k, prob, lr):
+        theta, state, x_warm, hist, done = carry
+        (e, x), g = vg(theta, prob, x_warm)
+        upd, state_new = adam.update(g, state, theta)
+        new = jax.tree_util.tree_map(lambda p, u, s: p - s * u, theta, upd, lr)
+        new = {**new, "modes": jnp.clip(new["modes"], -cfg.bound, cfg.bound)}
+        # early stop: relative change of E over the last 5 steps below tol
+        old = hist[k % 5]
+        conv = (k >= 5) & (jnp.abs(e - old) <= cfg.tol * jnp.maximum(jnp.abs(e), 1.0))
+        done_new = done | conv | ~jnp.isfinite(e)
+        keep = lambda a, b: jnp.where(done_new, a, b)  # noqa: E731
+        theta = jax.tree_util.tree_map(keep, theta, new)
+        state = jax.tree_util.tree_map(keep, state, state_new)
+        x_warm = jnp.where(done_new | ~jnp.all(jnp.isfinite(x)), x_warm, x)
+        hist = hist.at[k % 5].set(e)
+        return (theta, state, x_warm, hist, done_new), (e, done_new)
 
-        def step(carry, k):
-            theta, state, x_warm, hist, done = carry
-            (e, x), g = vg(theta, prob, x_warm)
-            upd, state_new = adam.update(g, state, theta)
-            new = jax.tree_util.tree_map(lambda p, u, s: p - s * u, theta, upd, lr)
-            # early stop: relative change of E over the last 5 steps below tol
-            old = hist[k % 5]
-            conv = (k >= 5) & (jnp.abs(e - old) <= cfg.tol * jnp.maximum(jnp.abs(e), 1.0))
-            done_new = done | conv | ~jnp.isfinite(e)
-            keep = lambda a, b: jnp.where(done_new, a, b)  # noqa: E731
-            theta = jax.tree_util.tree_map(keep, theta, new)
-            state = jax.tree_util.tree_map(keep, state, state_new)
-            x_warm = jnp.where(done_new | ~jnp.all(jnp.isfinite(x)), x_warm, x)
-            hist = hist.at[k % 5].set(e)
-            return (theta, state, x_warm, hist, done_new), (e, done_new)
+    def init_one(theta, x_warm):
+        return (theta, adam.init(theta), x_warm, jnp.full((5,), jnp.inf, x_warm.dtype), jnp.zeros((), bool))
 
-        init = (theta, state, x_warm, jnp.full((5,), jnp.inf, x_warm.dtype), jnp.zeros((), bool))
-        (theta, _, x_warm, _, _), (es, dones) = jax.lax.scan(step, init, jnp.arange(iters))
-        n_used = jnp.sum(~dones) + 1
+    def run_one(theta, x_warm, prob, lr):
+        carry = init_one(theta, x_warm)
+        (theta, _, x_warm, _, _), (es, dones) = jax.lax.scan(lambda c, k: step_one(c, k, prob, lr), carry,
+                                                             jnp.arange(iters))
         e_final, x = energy(theta, prob, x_warm)
-        return theta, x, e_final, n_used, es
+        return theta, x, e_final, jnp.sum(~dones) + 1, es
 
-    return run
+    if batched == "vmap":
+        return jax.vmap(run_one, in_axes=(0, 0, 0, None))
+    if batched:
+        return lambda theta, x_warm, prob, lr: jax.lax.map(lambda a: run_one(*a, lr), (theta, x_warm, prob))
+    return run_one
 
 
 _RUNNERS: dict = {}
 
 
-def _runner(cfg, specs, iters):
-    key = (cfg, specs, iters)
+def _runner(cfg, specs, iters, batched=False):
+    key = (cfg, specs, iters, batched)
     if key not in _RUNNERS:
-        _RUNNERS[key] = jax.jit(_stage_runner(cfg, specs, iters))
+        _RUNNERS[key] = jax.jit(_stage_runner(cfg, specs, iters, batched=batched))
     return _RUNNERS[key]
 
 
@@ -325,7 +386,7 @@ def _prepare(image, init_mask, cfg, *, model=None, init_mesh=None, dtype=None, p
     if init_mesh is not None:
         base, shape = init_mesh, None
     elif model is not None:
-        base, shape = model.place(m, dtype=dtype)
+        base, shape = place_model(model, m, levels=cfg.model_levels, dtype=dtype)
     else:
         base, shape = mesh_from_mask(m, n_medial=cfg.n_medial, dtype=dtype), None
     dt_ = base.x.dtype
@@ -433,13 +494,13 @@ def fit_gradient(image, init_mask, *, model=None, config: GradientConfig | None 
 
 
 def fit_batch(images, init_masks, *, model=None, config: GradientConfig | None = None, dtype=None, progress=None,
-              **options):
+              batch_mode: str = "map", **options):
     """Fit many images at once: one ``jax.vmap`` of the whole gradient fit.
 
     Every image must have the same shape; the per-image preparation (meshing
     the init, pose grid, fields) runs in numpy first, then each gradient stage
-    is one vmapped, compiled call with a fixed iteration count (converged
-    images are frozen by the masked early stop).
+    is one compiled call over the whole batch with a fixed iteration count
+    (converged images are frozen by the masked early stop).
 
     Parameters
     ----------
@@ -447,6 +508,10 @@ def fit_batch(images, init_masks, *, model=None, config: GradientConfig | None =
     progress : callable or None
         Called as ``progress(done, total, label)`` during the preparation and
         after each stage (e.g. to draw a progress bar).
+    batch_mode : str
+        ``"map"`` (default): one compiled program fits the images one after the
+        other (``lax.map``); ``"vmap"``: vectorised over the batch (faster when
+        it runs, but XLA's CPU runtime was seen to deadlock on it).
 
     Returns
     -------
@@ -482,10 +547,12 @@ def fit_batch(images, init_masks, *, model=None, config: GradientConfig | None =
         sigma = sig[min(k, len(sig) - 1)]
         probs = jax.tree_util.tree_map(stack, *[_problem(p, sigma) for p in preps])
         lr = _lr_tree(jax.tree_util.tree_map(lambda a: a[0], thetas), cfg, group)
-        run = jax.jit(jax.vmap(_stage_runner(cfg, specs, int(iters)), in_axes=(0, 0, 0, None)))
+        if batch_mode not in ("map", "vmap"):
+            raise ValueError(f"batch_mode={batch_mode!r} is unknown; use 'map' or 'vmap'")
+        run = _runner(cfg, specs, int(iters), batched="vmap" if batch_mode == "vmap" else True)
         thetas, x_warm, _, _, _ = run(thetas, x_warm, probs, lr)
-        jax.block_until_ready(x_warm)
         if progress:
+            jax.block_until_ready(x_warm)
             progress(k + 1, len(cfg.stages), f"stage {group}")
     out = []
     for b, p in enumerate(preps):
