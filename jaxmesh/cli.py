@@ -69,6 +69,43 @@ def _cmd_segment(args) -> int:
     return 0
 
 
+def _progress(done, total, label, width=30):
+    bar = "#" * int(width * done / max(total, 1))
+    print(f"\r[{bar:<{width}}] {done}/{total} {label}   ", end="" if done < total else "\n", file=sys.stderr,
+          flush=True)
+
+
+def _cmd_batch(args) -> int:
+    from jaxmesh.gradfit import fit_batch
+    from jaxmesh.io import IMAGE_SUFFIXES, read_image, read_mask
+
+    folder, masks = Path(args.images), Path(args.init_masks)
+    for f in (folder, masks):
+        if not f.is_dir():
+            raise CLIError(f"{str(f)!r} is not a folder; pass a folder of images and one of init masks")
+    images = sorted(p for p in folder.iterdir() if any(p.name.lower().endswith(s) for s in IMAGE_SUFFIXES))
+    if not images:
+        raise CLIError(f"no images in {str(folder)!r} (looked for {', '.join(IMAGE_SUFFIXES)})")
+    pairs = []
+    for p in images:
+        m = masks / p.name
+        if not m.exists():
+            raise CLIError(f"no init mask {str(m)!r} for image {p.name!r}; masks are matched by file name")
+        img = read_image(p)
+        pairs.append((p.stem.split(".")[0], img, read_mask(m, shape=img.shape)))
+    model = _segment_model(args)
+    t0 = time.perf_counter()
+    results = fit_batch([a for _, a, _ in pairs], [b for _, _, b in pairs], model=model, progress=_progress)
+    elapsed = time.perf_counter() - t0
+    out = Path(args.out)
+    for (name, img, init), (mask, mesh) in zip(pairs, results):
+        _write_outputs(out / name, img, mask, mesh, init=init, title=f"jaxmesh batch: {name}",
+                       meta=dict(command="batch", method="gradient", image=name))
+    print(f"jaxmesh batch: fitted {len(pairs)} images in {elapsed:.2f} s ({len(pairs) / elapsed:.2f} per s, "
+          f"including compilation); wrote {out}/<name>/{{mask.png,mesh.json,overlay.png}}")
+    return 0
+
+
 def _segment_model(args):
     """The shape model of ``segment``: loaded from --model, trained from --training-masks, or None."""
     from jaxmesh.shape_model import load_model, mask_files, train_from_masks
@@ -363,7 +400,8 @@ def build_parser() -> argparse.ArgumentParser:
     sg.add_argument("--init-mask", required=True, help="rough initial mask of the object (same shape as the image)")
     sg.add_argument("--out", required=True, help="output folder (created if missing)")
     sg.add_argument("--reference", help="reference mask: also print Dice and HD95")
-    sg.add_argument("--method", default="dynamic", choices=["dynamic"], help="fitting method (default: dynamic)")
+    sg.add_argument("--method", default="dynamic", choices=["dynamic", "gradient"],
+                    help="dynamic: the paper's physics (default); gradient: autodiff of the boundary energy (optax)")
     sg.add_argument("--n-medial", type=int, default=None,
                     help=f"medial nodes (default {DEFAULT_N_MEDIAL}, or the model's with --model)")
     src = sg.add_mutually_exclusive_group()
@@ -390,6 +428,18 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--n-medial", type=int, default=DEFAULT_N_MEDIAL, help=f"medial nodes (default {DEFAULT_N_MEDIAL})")
     t.add_argument("--strict", action="store_true", help="stop at the first bad mask instead of skipping it")
     t.set_defaults(func=_cmd_train)
+
+    bt = sub.add_parser("batch", help="gradient fits of a folder of images (one compiled program for all)",
+                        description="Fit every image in --images from the init mask of the same file name in "
+                                    "--init-masks (gradient method); writes OUT/<name>/mask.png, mesh.json, "
+                                    "overlay.png. Images must share one shape.")
+    bt.add_argument("--images", required=True, help="folder of images")
+    bt.add_argument("--init-masks", required=True, help="folder of init masks, matched by file name")
+    bt.add_argument("--out", required=True, help="output folder")
+    bt.add_argument("--model", help="shape model file from `jaxmesh train`")
+    bt.add_argument("--training-masks", help="folder of reference masks: train a shape model on the fly")
+    bt.add_argument("--n-medial", type=int, default=None, help=f"medial nodes (default {DEFAULT_N_MEDIAL})")
+    bt.set_defaults(func=_cmd_batch)
 
     b = sub.add_parser("bench", help="dynamics speed/accuracy benchmark (tables to results/bench)", add_help=False)
     b.set_defaults(func=_cmd_bench)

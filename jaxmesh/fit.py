@@ -411,7 +411,10 @@ def segment(image, init_mask, *, method: str = "dynamic", model=None, config=Non
         A rough initial outline: location, size and shape only (it may be
         shifted several px, rotated several degrees, or 10% too small).
     method : str
-        ``"dynamic"``: the physics of the paper (see the module docstring).
+        ``"dynamic"``: the physics of the paper (see the module docstring);
+        ``"gradient"``: autodiff of the boundary energy with optax
+        (:func:`jaxmesh.gradfit.fit_gradient`; ``config`` is then a
+        :class:`jaxmesh.GradientConfig`).
     model : jm.ShapeModel, path or None
         A statistical shape model (or its file): the fit then follows the
         paper's model-driven schedule (:func:`jaxmesh.model_fit.segment_with_model`);
@@ -435,8 +438,17 @@ def segment(image, init_mask, *, method: str = "dynamic", model=None, config=Non
         For bad images (NaN pixels, wrong dimensions), masks of another shape,
         empty masks, or bad options.
     """
-    if method != "dynamic":
-        raise ValueError(f"method={method!r} is not available; use method='dynamic'")
+    if method not in ("dynamic", "gradient"):
+        raise ValueError(f"method={method!r} is unknown; use method='dynamic' or 'gradient'")
+    if method == "gradient":
+        from .gradfit import fit_gradient
+
+        if model is not None and not hasattr(model, "basis"):
+            from .shape_model import load_model
+
+            model = load_model(model)
+        return fit_gradient(image, init_mask, model=model, config=config, init_mesh=init_mesh, dtype=dtype,
+                            **options)
     if model is not None:
         from .model_fit import segment_with_model
 
