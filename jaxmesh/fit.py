@@ -84,6 +84,8 @@ class DynamicConfig:
     dt, kv, steps, tol
         Time step, drag, maximum steps per stage, and the convergence tolerance
         on max |v| (px per time unit).
+    integrator : str
+        Integrator of the deformation stages (``"euler"``, paper eq. 4, by default).
     shift, shift_step : float
         Pose grid: translations in ``[-shift, shift]`` px every ``shift_step`` px.
     angles : tuple of float
@@ -108,6 +110,7 @@ class DynamicConfig:
     k_ext: float = 20.0
     k_reg: float = 0.05
     dt: float = 0.1
+    integrator: str = "euler"
     kv: float = 1.0
     steps: int = 400
     tol: float = 0.02
@@ -364,6 +367,7 @@ def _segment_dynamic(image, init_mask, cfg: DynamicConfig, *, init_mesh=None, dt
     def run(mesh, sigma, name):
         term = fields.terms(sigma, mesh, polarity=polarity, per_edge=per_edge)
         out, info = simulate(mesh, dt=cfg.dt, steps=cfg.steps, kv=cfg.kv, forces=(term,), tol=cfg.tol,
+                             integrator=cfg.integrator,
                              return_info=True)
         e = float(boundary_energy_fn(term)(out.x))
         stages.append(dict(stage=name, sigma=sigma, steps=int(info.steps_taken),

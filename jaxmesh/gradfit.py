@@ -108,6 +108,8 @@ class GradientConfig:
     model_levels : tuple of int
         Levels of the shape model's hierarchy whose regional models are fitted
         (0: one model per spring type over the whole axis).
+    model_modes : "kept", "all" or int
+        Modes per regional model (see :meth:`jaxmesh.ShapeModel.basis`).
     tol : float
         Stop a stage when the relative energy change over 5 iterations is below ``tol``.
     """
@@ -139,6 +141,7 @@ class GradientConfig:
     op_weight: float = 50.0
     bound: float = 3.0
     model_levels: tuple[int, ...] = (0,)
+    model_modes: Any = "kept"
     tol: float = 1e-5
 
     def __post_init__(self):
@@ -192,14 +195,14 @@ class ModelShape:
         return rest_lengths(self.basis, w, self.log_scale + jnp.log(scale), turn_sign=self.turn_sign)
 
 
-def place_model(model, mask, *, levels=(0,), dtype=None):
+def place_model(model, mask, *, levels=(0,), modes="kept", dtype=None):
     """Place ``model`` on an init mask and build its :class:`ModelShape` (the active levels' models)."""
     from .shape_model import turn_signs
 
     placed = model.place(mask, dtype=dtype)
     base = placed.mesh
     keys = [k for lv in levels for k in model.keys(level=int(lv))]
-    basis = model.basis(keys, dtype=base.x.dtype)
+    basis = model.basis(keys, modes=modes, dtype=base.x.dtype)
     shape = ModelShape(basis=basis, log_scale=jnp.asarray(placed.log_scale, base.x.dtype),
                        turn_sign=turn_signs(base.x, model.n_medial).astype(base.x.dtype))
     rest = shape.rest(jnp.zeros((shape.n_modes,), base.x.dtype), jnp.asarray(1.0, base.x.dtype))
@@ -275,7 +278,8 @@ def make_energy(cfg: GradientConfig, specs):
 
 def _lr_tree(theta, cfg, group):
     active = set(group.split("+"))
-    pose_lr = jnp.array([cfg.lr_pose, cfg.lr_pose, 0.02 * cfg.lr_pose, 0.02 * cfg.lr_pose])
+    dt = theta["pose"].dtype
+    pose_lr = jnp.array([cfg.lr_pose, cfg.lr_pose, 0.02 * cfg.lr_pose, 0.02 * cfg.lr_pose], dt)
     return {
         "pose": pose_lr * ("pose" in active),
         "modes": jnp.full_like(theta["modes"], cfg.lr_modes * ("modes" in active)),
@@ -386,7 +390,7 @@ def _prepare(image, init_mask, cfg, *, model=None, init_mesh=None, dtype=None, p
     if init_mesh is not None:
         base, shape = init_mesh, None
     elif model is not None:
-        base, shape = place_model(model, m, levels=cfg.model_levels, dtype=dtype)
+        base, shape = place_model(model, m, levels=cfg.model_levels, modes=cfg.model_modes, dtype=dtype)
     else:
         base, shape = mesh_from_mask(m, n_medial=cfg.n_medial, dtype=dtype), None
     dt_ = base.x.dtype
@@ -399,7 +403,8 @@ def _prepare(image, init_mask, cfg, *, model=None, init_mesh=None, dtype=None, p
     guess = estimate_polarity(img, m)
     best = None
     for pol in ([float(cfg.polarity)] if cfg.polarity is not None else [guess, -guess]):
-        term = fields.terms(cfg.sigmas[0], base, polarity=pol, per_edge=per_edge)
+        # the grid needs only a coarse view: half the boundary samples
+        term = fields.terms(cfg.sigmas[0], base, polarity=pol, per_edge=max(1, per_edge // 2))
         e = np.asarray(_grid_energies(term, base.x, c0, jnp.asarray(grid, dt_)))
         k = int(np.argmin(e))
         if best is None or e[k] < best[0]:

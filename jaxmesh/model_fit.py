@@ -191,6 +191,7 @@ def _model_stage(model: ShapeModel, schedule: ModelSchedule, cfg, mesh, *, field
         sigma = sigmas[-1]
         term = fields.terms(sigma, mesh, polarity=polarity, per_edge=per_edge)
         mesh, info = simulate(mesh, dt=cfg.dt, steps=cfg.steps, kv=cfg.kv, forces=(term,), tol=cfg.tol,
+                              integrator=cfg.integrator,
                               return_info=True)
         energy = float(boundary_energy_fn(term)(mesh.x))
         stages.append(dict(stage="relax (model rest lengths)", sigma=float(sigma), steps=int(info.steps_taken),
