@@ -1,0 +1,161 @@
+"""Is the boundary energy informative? E along lines in theta on a real slice, and the equilibrium paths.
+
+Usage::
+
+    python experiments/figures_gradfit.py [--quick] [--out results/gradfit]
+
+1. ``energy_lines.png``: the gradient fit's energy ``E(theta)`` on the MNI
+   mid-sagittal slice (model trained on x = 1..6 mm, its mean placed on the
+   reference) as the pose moves along a line: a horizontal shift, a vertical
+   shift, a rotation and a scaling, at each sigma of the schedule. A clear basin
+   at 0 means the gradient points the right way from several px off.
+2. ``equilibrium.md`` / ``.json``: the fast equilibrium path (Newton + implicit
+   gradient) against the reference (paper eq. 4 to convergence, gradient by
+   backpropagation through the scan): agreement of the equilibria and of the
+   gradients, and the time of each (medians, side by side in one process).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+import jaxmesh as jm  # noqa: E402
+from jaxmesh import data  # noqa: E402
+from jaxmesh.equilibrium import equilibrium  # noqa: E402
+from jaxmesh.gradfit import GradientConfig, _prepare, _problem, _theta0, make_energy  # noqa: E402
+from jaxmesh.io import atomic_write  # noqa: E402
+from jaxmesh.viz import save_figure  # noqa: E402
+
+
+def _median(fn, reps):
+    jax.block_until_ready(fn())
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def energy_lines(out: Path, quick: bool):
+    model = jm.ShapeModel.fit([jm.mesh_from_mask(data.load_mni_slice(x)[1], n_medial=30) for x in range(1, 7)])
+    img, ref, _ = data.load_mni_slice(0)
+    cfg = GradientConfig()
+    prep = _prepare(img, ref, cfg, model=model, dtype="float64")
+    energy = make_energy(cfg, tuple(cfg.operators))
+    theta = _theta0(prep, cfg, tuple(cfg.operators))
+    theta = {**theta, "pose": jnp.zeros(4)}  # the model's mean placed on the reference: the answer is pose 0
+    x0 = prep["base"].x
+    n = 17 if quick else 41
+    lines = {
+        "horizontal shift (px)": (np.linspace(-16, 16, n), 1),
+        "vertical shift (px)": (np.linspace(-16, 16, n), 0),
+        "rotation (degrees)": (np.linspace(-20, 20, n), 2),
+        "scale": (np.linspace(0.75, 1.3, n), 3),
+    }
+    fig, axes = plt.subplots(1, 4, figsize=(15, 3.4))
+    minima = {}
+    for sigma in cfg.sigmas:
+        prob = _problem(prep, sigma)
+        f = jax.jit(lambda th: energy(th, prob, x0)[0])
+        for ax, (label, (vals, k)) in zip(axes, lines.items()):
+            es = []
+            for v in vals:
+                q = np.zeros(4)
+                q[k] = np.deg2rad(v) if k == 2 else (np.log(v) if k == 3 else v)
+                es.append(float(f({**theta, "pose": jnp.asarray(q)})))
+            es = np.array(es)
+            ax.plot(vals, es - es.min(), label=f"sigma = {sigma:g} px")
+            minima[(label, sigma)] = float(vals[int(np.argmin(es))])
+            ax.set_xlabel(label)
+    for ax in axes:
+        ax.axvline(1.0 if "scale" in ax.get_xlabel() else 0.0, color="k", lw=0.6, ls=":")
+        ax.set_ylabel("E - min E")
+    axes[0].legend(fontsize=7)
+    fig.suptitle("Gradient-fit energy along lines in theta, MNI x = 0 (answer: dotted line)", fontsize=10)
+    save_figure(fig, out / "energy_lines.png")
+    return minima
+
+
+def equilibrium_paths(quick: bool):
+    rows = []
+    for dtype in ("float64", "float32"):
+        mesh = jm.mesh_from_mask(data.load_mni_slice(0)[1], n_medial=30, dtype=dtype)
+        c = jm.medial_point(mesh, 0.5)
+        rest = jm.bend(jm.local_scale(mesh, center=c, radius=15.0, amplitude=1.3), center=c, radius=20.0,
+                       amplitude=1.2).rest
+        w = jnp.asarray(np.random.default_rng(0).normal(size=mesh.x.shape), dtype)
+        steps = 400 if quick else 3000
+
+        def loss(r, method):
+            if method == "newton":
+                return jnp.sum(equilibrium(mesh, rest=r, method="newton", iters=8) * w)
+            return jnp.sum(equilibrium(mesh, rest=r, method="dynamics", steps=steps, dt=0.1, kv=1.0,
+                                       checkpoint=True) * w)
+
+        f_n = jax.jit(lambda r: equilibrium(mesh, rest=r, method="newton", iters=8))
+        f_d = jax.jit(lambda r: equilibrium(mesh, rest=r, method="dynamics", steps=steps, dt=0.1, kv=1.0))
+        g_n = jax.jit(jax.grad(lambda r: loss(r, "newton")))
+        g_d = jax.jit(jax.grad(lambda r: loss(r, "dynamics")))
+        reps = 3 if quick else 15
+        xn, xd = f_n(rest), f_d(rest)
+        gn, gd = g_n(rest), g_d(rest)
+        row = dict(dtype=dtype, nodes=mesh.n_nodes, springs=mesh.n_springs, eq4_steps=steps,
+                   max_x_diff_px=float(jnp.max(jnp.abs(xn - xd))),
+                   grad_rel_diff=float(jnp.linalg.norm(gn - gd) / jnp.linalg.norm(gd)),
+                   newton_forward_ms=1e3 * _median(lambda: f_n(rest), reps),
+                   newton_grad_ms=1e3 * _median(lambda: g_n(rest), reps),
+                   eq4_forward_ms=1e3 * _median(lambda: f_d(rest), reps),
+                   eq4_grad_ms=1e3 * _median(lambda: g_d(rest), reps))
+        row["implicit_ratio"] = row["newton_grad_ms"] / row["newton_forward_ms"]
+        row["bptt_ratio"] = row["eq4_grad_ms"] / row["eq4_forward_ms"]
+        row["speedup_forward"] = row["eq4_forward_ms"] / row["newton_forward_ms"]
+        row["speedup_grad"] = row["eq4_grad_ms"] / row["newton_grad_ms"]
+        rows.append(row)
+    return rows
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--out", default="results/gradfit")
+    a = p.parse_args(argv)
+    out = Path(a.out)
+    minima = energy_lines(out, a.quick)
+    rows = equilibrium_paths(a.quick)
+    lines = ["# Equilibrium paths: Newton + implicit gradient vs paper eq. 4 + backprop through the scan", "",
+             f"Command: `python experiments/figures_gradfit.py{' --quick' if a.quick else ''}`. The CC mesh of MNI "
+             "x = 0 (n_medial = 30), rest lengths from a local scale and a bend; loss = a random linear function of "
+             "the equilibrium. The equilibrium holds the springs and a weak tether (eps = 0.05), no image force.", "",
+             "| dtype | nodes | springs | eq. 4 steps | max x diff px | grad rel. diff | Newton fwd ms | "
+             "implicit grad ms | grad/fwd | eq. 4 fwd ms | BPTT grad ms | grad/fwd | speed-up fwd | speed-up grad |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['dtype']} | {r['nodes']} | {r['springs']} | {r['eq4_steps']} | {r['max_x_diff_px']:.2e} | "
+                     f"{r['grad_rel_diff']:.2e} | {r['newton_forward_ms']:.2f} | {r['newton_grad_ms']:.2f} | "
+                     f"{r['implicit_ratio']:.2f} | {r['eq4_forward_ms']:.1f} | {r['eq4_grad_ms']:.1f} | "
+                     f"{r['bptt_ratio']:.2f} | {r['speedup_forward']:.1f} | {r['speedup_grad']:.1f} |")
+    lines += ["", "Energy minima along the lines of `energy_lines.png` (the answer is 0, or 1 for the scale):", ""]
+    for (label, sigma), v in minima.items():
+        lines.append(f"- {label}, sigma {sigma:g}: minimum at {v:.3g}")
+    lines += ["", "![energy lines](energy_lines.png)"]
+    with atomic_write(out / "equilibrium.md", "w") as f:
+        f.write("\n".join(lines) + "\n")
+    with atomic_write(out / "equilibrium.json", "w") as f:
+        json.dump(dict(paths=rows, minima={f"{k[0]} @ sigma {k[1]}": v for k, v in minima.items()}), f, indent=1)
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
