@@ -208,6 +208,88 @@ def _pinned_child(m, quick):
 
 
 # ------------------------------------------------------------------------------------------
+# "model only what a scene requires"
+# ------------------------------------------------------------------------------------------
+def bench_scene_terms(quick):
+    """Cost per step as a scene names more force terms (CC mesh on the MNI slice, float32)."""
+    import jaxmesh as jm
+    from jaxmesh import data
+    from jaxmesh.image import PolarityEdgeForce, intensity_field
+
+    img, ref, _ = data.load_mni_slice(0)
+    mesh = jm.mesh_from_mask(ref, n_medial=30)
+    mesh = dataclasses.replace(mesh, x=mesh.x + 0.3)
+    image = PolarityEdgeForce.create(intensity_field(img, 2.0), mesh, polarity=1.0, k_ext=5.0, per_edge=2)
+    tip = int(mesh.medial[-1])
+    user = jm.user_force(tip, [np.asarray(mesh.x[tip]) + 5.0], stiffness=1.0)
+    steps = 500 if quick else 4000
+    scenes = [
+        ("springs only (kv=None)", dict(kv=None, forces=())),
+        ("springs + drag, kv=0.0 (traced)", dict(kv=0.0, forces=())),
+        ("springs + drag", dict(kv=0.5, forces=())),
+        ("springs + drag + image force", dict(kv=0.5, forces=(image,))),
+        ("springs + drag + image + user force", dict(kv=0.5, forces=(image, user))),
+        ("springs + user force (no drag, no image)", dict(kv=None, forces=(user,))),
+    ]
+    rows = []
+    for name, kw in scenes:
+        t = _median_time(lambda kw=kw: jm.simulate(mesh, dt=0.05, steps=steps, **kw).x.block_until_ready(),
+                         3 if quick else 9)
+        rows.append(dict(scene=name, steps=steps, us_per_step=1e6 * t / steps))
+    base = rows[0]["us_per_step"]
+    for r in rows:
+        r["x_springs_only"] = r["us_per_step"] / base
+    return rows
+
+
+def bench_regional_subsets(quick):
+    """Time of one energy + gradient evaluation of the gradient fit as more regional models are active."""
+    import jaxmesh as jm
+    from jaxmesh import data
+    from jaxmesh.gradfit import GradientConfig, _prepare, _problem, _theta0, make_energy
+
+    model = jm.ShapeModel.fit([jm.mesh_from_mask(data.load_mni_slice(x)[1], n_medial=30) for x in range(1, 7)])
+    img, ref, _ = data.load_mni_slice(0)
+    rows = []
+    subsets = [("1 model (S, whole axis)", None), ("level 0 (4 models)", (0,)), ("levels 0-1", (0, 1)),
+               ("all levels", tuple(range(model.n_levels)))]
+    for name, levels in subsets:
+        cfg = GradientConfig(model_levels=levels or (0,), operators=())
+        prep = _prepare(img, ref, cfg, model=model)
+        if levels is None:  # only the whole-axis stretch model
+            from jaxmesh.gradfit import ModelShape
+
+            basis = model.basis([model.whole("S")], dtype=prep["base"].x.dtype)
+            prep["shape"] = ModelShape(basis=basis, log_scale=prep["shape"].log_scale,
+                                       turn_sign=prep["shape"].turn_sign)
+        energy = make_energy(cfg, ())
+        theta = _theta0(prep, cfg, ())
+        prob = _problem(prep, 1.0)
+        vg = jax.jit(jax.value_and_grad(lambda th: energy(th, prob, prep["base"].x)[0]))
+        t = _median_time(lambda: vg(theta)[0].block_until_ready(), 5 if quick else 21)
+        row = dict(active=name, models=len(prep["shape"].basis.keys), modes=prep["shape"].n_modes,
+                   ms_per_value_and_grad=1e3 * t)
+        if levels is not None:  # the whole fit (pose and modes), with its early stop
+            from jaxmesh.gradfit import fit_gradient
+            from jaxmesh.metrics import dice
+
+            init = jm.transform_mask(ref, translation=(2.0, 2.0), angle=0.05)
+            fcfg = dataclasses.replace(cfg, stages=(("pose", 30), ("pose+modes", 60)))
+            fit_gradient(img, init, model=model, config=fcfg)
+            t0 = time.perf_counter()
+            mask, _, info = fit_gradient(img, init, model=model, config=fcfg)
+            row.update(fit_s=time.perf_counter() - t0, fit_iterations=sum(st["steps"] for st in info.stages),
+                       fit_dice=dice(mask, ref))
+        else:
+            row.update(fit_s=float("nan"), fit_iterations=float("nan"), fit_dice=float("nan"))
+        rows.append(row)
+    base = rows[-1]["ms_per_value_and_grad"]
+    for r in rows:
+        r["fraction_of_all"] = r["ms_per_value_and_grad"] / base
+    return rows
+
+
+# ------------------------------------------------------------------------------------------
 # speed / accuracy
 # ------------------------------------------------------------------------------------------
 def _scene(dtype):
@@ -310,10 +392,22 @@ def main(argv=None):
                 ["M", "steps", "checkpoint", "forward s", "grad s", "grad/forward", "forward temp MiB",
                  "grad temp MiB"])
     print("## gradient through the scan\n\n" + t3 + "\n")
-    result = dict(info=info, sizes=sz, batch=bt, grad=gr)
+    sc = bench_scene_terms(quick)
+    t6 = _table(sc, ["scene", "steps", "us_per_step", "x_springs_only"],
+                ["scene (CC mesh, 90 nodes)", "steps", "us per step", "x springs only"])
+    print("## model only what a scene requires: cost per step by the terms named\n\n" + t6 + "\n")
+    rs = bench_regional_subsets(quick)
+    t7 = _table(rs, ["active", "models", "modes", "ms_per_value_and_grad", "fraction_of_all", "fit_s", "fit_iterations",
+                     "fit_dice"],
+                ["active regional models", "models", "modes", "ms per E + grad", "fraction of all", "whole fit s",
+                 "fit iterations", "fit Dice"])
+    print("## fitting a subset of the regional models\n\n" + t7 + "\n")
+    result = dict(info=info, sizes=sz, batch=bt, grad=gr, scene_terms=sc, regional_subsets=rs)
     md = [f"# jaxmesh dynamics benchmark\n\nCommand: `jaxmesh bench{' --quick' if quick else ''}`. {info}\n",
           "## ns per spring update (full eq. 2 + drag + eq. 4 step, float32)\n", t1,
-          "\n## vmap batch throughput\n", t2, "\n## gradient through the scan\n", t3]
+          "\n## vmap batch throughput\n", t2, "\n## gradient through the scan\n", t3,
+          "\n## model only what a scene requires: cost per step by the terms named\n", t6,
+          "\n## fitting a subset of the regional models\n", t7]
     if not a.skip_accuracy:
         acc, cheapest = bench_accuracy(quick)
         t4 = _table(acc, ["integrator", "dtype", "dt", "steps", "seconds", "rms_px", "status"],
