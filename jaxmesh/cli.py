@@ -28,8 +28,13 @@ def _write_outputs(out: Path, image, mask, mesh, *, init=None, reference=None, t
     from jaxmesh.io import save_mesh, write_mask
     from jaxmesh.viz import overlay_figure, save_figure
 
-    if not np.all(np.isfinite(np.asarray(mesh.x))):
-        raise CLIError("the fitted mesh has NaN/inf positions; nothing was written")
+    # every check before the first file, so that the outputs are written whole or not at all
+    bad = [n for n in ("x", "v", "mass", "rest", "ks", "kd") if not np.all(np.isfinite(np.asarray(getattr(mesh, n))))]
+    if bad:
+        raise CLIError(f"the fitted mesh has NaN/inf in {', '.join(bad)}; nothing was written")
+    if not np.asarray(mask).any():
+        raise CLIError("the fitted mesh covers no pixel of the image (it left the image or collapsed); nothing was "
+                       "written; try a smaller --k-ext or a closer --init-mask")
     out.mkdir(parents=True, exist_ok=True)
     write_mask(out / "mask.png", mask)
     save_mesh(out / "mesh.json", mesh, meta=meta)
@@ -380,7 +385,7 @@ def main(argv=None) -> int:
     except CLIError as e:
         print(f"jaxmesh {args.command}: error: {e}", file=sys.stderr)
         return 2
-    except (ValueError, FileNotFoundError, OSError) as e:
+    except (ValueError, FileNotFoundError, OSError, FloatingPointError) as e:  # FloatingPointError: jm.NonFiniteError
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         print(f"jaxmesh {args.command}: error: {msg}", file=sys.stderr)
         return 2

@@ -207,6 +207,10 @@ class UserForce:
         f = self.stiffness * (p - x[:, self.node]) - self.damping * v[:, self.node]
         return jnp.zeros_like(x).at[:, self.node].add(f.astype(x.dtype))
 
+    def max_stiffness(self, mesh):
+        """The mouse spring's stiffness ``|stiffness|`` (force per px), for the stability bound."""
+        return jnp.abs(self.stiffness)
+
 
 def user_force(node, points, *, times=None, stiffness=1.0, damping=0.0, dtype=None) -> UserForce:
     """Build a :class:`UserForce` from array-likes; ``times`` default to 0, 1, 2, ..."""

@@ -143,6 +143,60 @@ def _keys_weights(t):
     return jnp.stack([w0, w1, w2, w3], axis=-1)
 
 
+def _keys_derivatives(t):
+    """First and second derivatives in t of the Keys weights, (..., 4) each."""
+    t2 = t * t
+    d1 = jnp.stack([-1.5 * t2 + 2.0 * t - 0.5, 4.5 * t2 - 5.0 * t, -4.5 * t2 + 4.0 * t + 0.5, 1.5 * t2 - t], axis=-1)
+    d2 = jnp.stack([-3.0 * t + 2.0, 9.0 * t - 5.0, -9.0 * t + 4.0, 3.0 * t - 1.0], axis=-1)
+    return d1, d2
+
+
+#: Sub-pixel lattice (per axis, in each cell) on which :meth:`ImageField.derivative_bounds` samples.
+_BOUND_LATTICE = 5
+
+#: Image force terms bound their stiffness by the field's curvature within this many px of the
+#: mesh's bounding box (the region the mesh can reach in a simulation), not over the whole image.
+STIFFNESS_REACH = 8.0
+
+
+@jax.jit
+def _derivative_bounds(data, box):
+    """Max of ``|grad u|`` and ``||Hessian u||_2`` of each channel's interpolant ``u`` over the cells in ``box``."""
+    h, w = data.shape[-2] - 4, data.shape[-1] - 4
+    rows = jnp.arange(h, dtype=data.dtype)[:, None]
+    cols = jnp.arange(w, dtype=data.dtype)[None, :]
+    # a cell (row, col) covers [row, row + 1] x [col, col + 1]
+    inside = (rows + 1 >= box[0]) & (rows <= box[1]) & (cols + 1 >= box[2]) & (cols <= box[3])
+    t = jnp.linspace(0.0, 1.0, _BOUND_LATTICE).astype(data.dtype)
+    ts = jnp.stack(jnp.meshgrid(t, t, indexing="ij"), -1).reshape(-1, 2)
+
+    def at(tt):
+        w0r, w0c = _keys_weights(tt[0]), _keys_weights(tt[1])
+        (w1r, w2r), (w1c, w2c) = _keys_derivatives(tt[0]), _keys_derivatives(tt[1])
+        acc = {k: 0.0 for k in ("r", "c", "rr", "cc", "rc")}
+        for a in range(4):
+            for b in range(4):
+                f = data[:, 1 + a:1 + a + h, 1 + b:1 + b + w]  # f at (row + a - 1, col + b - 1)
+                acc["r"] = acc["r"] + w1r[a] * w0c[b] * f
+                acc["c"] = acc["c"] + w0r[a] * w1c[b] * f
+                acc["rr"] = acc["rr"] + w2r[a] * w0c[b] * f
+                acc["cc"] = acc["cc"] + w0r[a] * w2c[b] * f
+                acc["rc"] = acc["rc"] + w1r[a] * w1c[b] * f
+        grad = jnp.sqrt(acc["r"] ** 2 + acc["c"] ** 2)
+        hess = jnp.abs(0.5 * (acc["rr"] + acc["cc"])) + jnp.sqrt(0.25 * (acc["rr"] - acc["cc"]) ** 2 + acc["rc"] ** 2)
+        return (jnp.max(jnp.where(inside[None], grad, 0.0), axis=(1, 2)),
+                jnp.max(jnp.where(inside[None], hess, 0.0), axis=(1, 2)))
+
+    grads, hessians = jax.lax.map(at, ts)
+    return jnp.max(grads, axis=0), jnp.max(hessians, axis=0)
+
+
+def _reach_box(x, reach=STIFFNESS_REACH):
+    """(row_min, row_max, col_min, col_max) of (N, 2) positions, widened by ``reach`` px."""
+    lo, hi = jnp.min(x, axis=0), jnp.max(x, axis=0)
+    return jnp.stack([lo[0] - reach, hi[0] + reach, lo[1] - reach, hi[1] + reach])
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class ImageField:
@@ -199,6 +253,37 @@ class ImageField:
     def value(self, pts, channel: int = 0):
         """One channel at ``pts`` (..., 2) -> (...)."""
         return self.sample(pts)[channel]
+
+    def derivative_bounds(self, box=None):
+        """Largest gradient norm and Hessian norm of every interpolated channel.
+
+        The exact first and second derivatives of the cubic-convolution
+        interpolant, taken on a 5 x 5 lattice of every pixel cell (the second
+        derivative jumps at pixel boundaries: each cell's own polynomial is
+        used up to its edges). They give the stiffness of the image force
+        terms (``max_stiffness``), which :func:`jaxmesh.simulate` adds to its
+        stability bound. Pure JAX: works on concrete and traced fields.
+
+        Parameters
+        ----------
+        box : (4,) float or None
+            ``(row_min, row_max, col_min, col_max)`` pixels: only cells meeting
+            this box count; None takes the whole image.
+
+        Returns
+        -------
+        grad : (C,) float
+            ``max |grad u|``, channel units per px.
+        hess : (C,) float
+            ``max ||Hessian u||_2``, channel units per px^2.
+        """
+        if box is None:
+            box = jnp.asarray([-jnp.inf, jnp.inf, -jnp.inf, jnp.inf], self.data.dtype)
+        return _derivative_bounds(self.data, jnp.asarray(box, self.data.dtype))
+
+    def reach_bounds(self, mesh):
+        """:meth:`derivative_bounds` within :data:`STIFFNESS_REACH` px of the mesh's bounding box."""
+        return self.derivative_bounds(_reach_box(jnp.asarray(mesh.x, self.data.dtype)))
 
     def gradient(self, pts, channel: int = 0):
         """Spatial gradient ``(d/drow, d/dcol)`` of one channel at ``pts`` (..., 2) -> (..., 2).
@@ -353,6 +438,30 @@ class EdgeForce:
         f = image_force(self.field, pts, self.k_ext).astype(x.dtype)
         return jnp.zeros_like(x).at[:, self.nodes].add(f.T)
 
+    def energy(self, x):
+        """The potential of the force, ``E = -k_ext sum_i P(x_i)`` over ``nodes``, for (2, N) positions."""
+        return -self.k_ext * jnp.sum(self.field.value(x[:, self.nodes].T))
+
+    def max_stiffness(self, mesh):
+        """Bound of the force's Jacobian norm, ``|k_ext| max ||Hessian P||`` (force per px).
+
+        The max is taken within :data:`STIFFNESS_REACH` px of the mesh's bounding box.
+        :func:`jaxmesh.simulate` adds it to the stiffest spring mode in its stability bound.
+        """
+        return jnp.abs(self.k_ext) * self.field.reach_bounds(mesh)[1][0]
+
+
+def _node_load(mesh, a, b, tau, w):
+    """Largest ``sum_s w_s c_i(s)`` over nodes i, c = 1 - tau at node a_s and tau at b_s.
+
+    With the per-sample Hessians bounded by ``h``, the Jacobian of a polygon
+    term ``sum_s w_s F(p_s)`` is bounded by ``h`` times this (block Gershgorin,
+    since the two coefficients of a sample sum to 1).
+    """
+    n = mesh.x.shape[-2]
+    load = jnp.zeros((n,), w.dtype).at[a].add(w * (1 - tau)).at[b].add(w * tau)
+    return jnp.max(load)
+
 
 def _polygon_points(x, a, b, tau):
     """(2, N) positions -> (P, 2) sample points on the polygon edges."""
@@ -390,6 +499,14 @@ class PolygonEdgeForce:
 
     def __call__(self, x, v, t, mesh):
         return -jax.grad(self.energy)(x).astype(x.dtype)
+
+    def max_stiffness(self, mesh):
+        """Bound of the force's Jacobian norm, ``|k_ext| max ||Hessian P|| max_i load_i`` (force per px).
+
+        The max is taken within :data:`STIFFNESS_REACH` px of the mesh's bounding box.
+        """
+        load = _node_load(mesh, self.a, self.b, self.tau, self.w)
+        return jnp.abs(self.k_ext) * self.field.reach_bounds(mesh)[1][0] * load
 
 
 @jax.tree_util.register_dataclass
@@ -435,6 +552,20 @@ class PolarityEdgeForce:
     def __call__(self, x, v, t, mesh):
         return -jax.grad(self.energy)(x).astype(x.dtype)
 
+    def max_stiffness(self, mesh):
+        """The field part of the force's Jacobian norm: ``|k_ext| max ||Hessian (n . grad I_s)|| max_i load_i``.
+
+        The max is taken within :data:`STIFFNESS_REACH` px of the mesh's bounding
+        box. This is the part that grows with ``k_ext`` and as ``sigma`` shrinks.
+        The part from turning the edge normals (about ``k_ext |grad I_s| /
+        |edge|``) is left out: it is large on very short edges, yet bounded
+        in force (normals are unit vectors), so it does not make the
+        dynamics diverge, and counting it would reject time steps that work.
+        """
+        hess = self.field.reach_bounds(mesh)[1]
+        load = _node_load(mesh, self.a, self.b, self.tau, self.w)
+        return jnp.abs(self.k_ext * self.polarity) * jnp.sqrt(hess[1] ** 2 + hess[2] ** 2) * load
+
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
@@ -462,6 +593,14 @@ class MedialRidgeForce:
     def __call__(self, x, v, t, mesh):
         g = self.field.sample(x[:, self.nodes].T)[1:]  # (2, K)
         return jnp.zeros_like(x).at[:, self.nodes].add((self.k_med * self.polarity * g).astype(x.dtype))
+
+    def max_stiffness(self, mesh):
+        """Bound of the force's Jacobian norm, ``|k_med| max ||d(grad I_s)/dx||_F`` (force per px).
+
+        The max is taken within :data:`STIFFNESS_REACH` px of the mesh's bounding box.
+        """
+        grad = self.field.reach_bounds(mesh)[0]
+        return jnp.abs(self.k_med * self.polarity) * jnp.sqrt(grad[1] ** 2 + grad[2] ** 2)
 
 
 def region_field(image, sigma: float, init_mask, *, polarity: float = 1.0, window: int = 12, dtype=None):

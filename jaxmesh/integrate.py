@@ -27,11 +27,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .forces import Drag, safe_norm, spring_forces, spring_pair_force
+from .forces import Drag, kinetic_energy, safe_norm, spring_energy, spring_forces, spring_pair_force
 from .mesh import Ladder, Mesh, is_concrete, ladder_groups
 
 __all__ = [
     "DIVERGENCE_FACTOR",
+    "ENERGY_GAIN_RTOL",
     "Euler",
     "ForwardEuler",
     "INTEGRATORS",
@@ -49,6 +50,7 @@ __all__ = [
     "simulate",
     "stability_bound",
     "stiffness_mode",
+    "terms_stiffness",
 ]
 
 
@@ -60,11 +62,19 @@ class Status(enum.IntEnum):
     NONFINITE = 2  #: the state became NaN or inf (see ``first_nonfinite_step``)
     UNSTABLE_DT = 3  #: dt exceeds the stability bound (in-graph check under a transformation)
     DIVERGED = 4  #: finite, but a spring ended stretched past ``DIVERGENCE_FACTOR`` x the longest rest length
+    ENERGY_GAIN = 5  #: finite, but the total energy of a conservative, damped scene grew (implicit integrators)
 
 
 class NonFiniteError(FloatingPointError):
     """The simulated state became NaN or inf, or diverged (see :class:`Status`)."""
 
+
+#: An implicit integrator's run of a scene whose forces are all conservative (springs and
+#: terms with an ``energy``) or damping reports ``Status.ENERGY_GAIN`` when the total energy
+#: ends higher than it started by more than this fraction of the starting energies
+#: (``|spring| + |external| + kinetic``). Such a scene cannot gain energy; a linearly implicit
+#: step that overshoots a strongly nonlinear force (an image edge, a huge strain) can.
+ENERGY_GAIN_RTOL = 0.05
 
 #: A final state with some ``| |x_i - x_j| - r_ij |`` above this factor times
 #: ``max(max r, 1 px)`` counts as diverged: far beyond any deformation a mesh
@@ -415,11 +425,40 @@ def stability_bound(integrator, w2, g):
     return jnp.where(w > 0, lo, jnp.inf)
 
 
+def terms_stiffness(terms, mesh):
+    """Summed stiffness bound of the force terms, force per px (0 when none declares one).
+
+    A term declares how stiff it is with a method ``max_stiffness(mesh)``: an
+    upper bound of the norm of its Jacobian ``df/dx`` (image forces: ``k_ext``
+    times the largest curvature of the field; a user force: its spring
+    constant). A term holding other terms in a ``terms`` tuple (a sum of terms)
+    contributes theirs. Terms without it (translation, rotation, drag) add 0.
+    """
+    total = jnp.zeros((), mesh.x.dtype)
+    for term in terms:
+        fn = getattr(term, "max_stiffness", None)
+        if callable(fn):
+            total = total + jnp.asarray(fn(mesh), mesh.x.dtype)
+        elif isinstance(getattr(term, "terms", None), (tuple, list)):
+            total = total + terms_stiffness(term.terms, mesh)
+    return total
+
+
+def _with_terms(w2, k_terms, inv_mass):
+    """Stiffest mode with the force terms' stiffness added: ``lambda_max(A + B) <= lambda_max(A) + ||B||``."""
+    return w2 + k_terms * jnp.max(inv_mass, initial=0.0)
+
+
 @functools.partial(jax.jit, static_argnums=0)
-def _dt_bound(integ, mesh, kv, inv_mass):
-    """(bound, w2, g) in one compiled call (the guard runs on every concrete simulate call)."""
+def _dt_bound(integ, mesh, kv, inv_mass, terms=()):
+    """(bound, w2, g, k_terms) in one compiled call (the guard runs on every concrete simulate call).
+
+    ``w2`` includes the force terms' stiffness ``k_terms`` (see :func:`terms_stiffness`).
+    """
     w2, g = stiffness_mode(mesh, kv=kv, inv_mass=inv_mass)
-    return stability_bound(integ, w2, g), w2, g
+    k_terms = terms_stiffness(terms, mesh)
+    w2 = _with_terms(w2, k_terms, inv_mass)
+    return stability_bound(integ, w2, g), w2, g, k_terms
 
 
 # -----------------------------------------------------------------------------------------
@@ -446,6 +485,9 @@ class SimulationInfo:
         Largest node speed ``|v_i|`` at the end.
     dt_bound : float
         The integrator's stability bound for this mesh (inf for implicit ones).
+    energy : (2,) float or None
+        Total energy (springs + kinetic + external potentials) at the start and at the
+        end, when it was checked (implicit integrators on conservative scenes), else None.
     """
 
     trajectory: Any
@@ -455,6 +497,7 @@ class SimulationInfo:
     first_nonfinite_step: Any
     max_speed: Any
     dt_bound: Any
+    energy: Any = None
 
 
 @jax.tree_util.register_dataclass
@@ -495,10 +538,11 @@ def _max_speed(v):
 
 @functools.partial(
     jax.jit,
-    static_argnames=("integ", "steps", "record_every", "checkpoint", "use_tol", "want_bound", "structured"),
+    static_argnames=("integ", "steps", "record_every", "checkpoint", "use_tol", "want_bound", "structured",
+                     "check_energy"),
 )
 def _simulate_core(mesh, dt, terms, inv_mass, tol, kv_bound, actuation, *, integ, steps, record_every,
-                   checkpoint, use_tol, want_bound, structured):
+                   checkpoint, use_tol, want_bound, structured, check_energy=False):
     dtype = mesh.x.dtype
     dt = jnp.asarray(dt, dtype)
 
@@ -558,20 +602,37 @@ def _simulate_core(mesh, dt, terms, inv_mass, tol, kv_bound, actuation, *, integ
     rest_end = mesh.rest if actuation is None else actuation.rest(k.astype(dtype) * dt)
     d_end = state.x[:, mesh.springs[:, 0]] - state.x[:, mesh.springs[:, 1]]
     strain = jnp.max(jnp.abs(safe_norm(d_end, axis=0) - rest_end)) if mesh.springs.shape[0] else jnp.zeros((), dtype)
-    diverged = strain > DIVERGENCE_FACTOR * jnp.maximum(jnp.max(rest_end, initial=0.0), 1.0)
+    # the mesh's own scale: its longest rest or starting length (a mesh that starts far from
+    # its rest lengths, e.g. after jm.scale(mesh, factor=0.01), has not diverged at step 1)
+    size = jnp.maximum(jnp.max(rest_end, initial=0.0), jnp.max(mesh.lengths(), initial=0.0))
+    diverged = strain > DIVERGENCE_FACTOR * jnp.maximum(size, 1.0)
     if want_bound:
-        frozen = jax.lax.stop_gradient((mesh, kv_bound, inv_mass))
+        frozen = jax.lax.stop_gradient((mesh, kv_bound, inv_mass, terms))
         w2, g = stiffness_mode(frozen[0], kv=frozen[1], inv_mass=frozen[2])
+        w2 = _with_terms(w2, terms_stiffness(frozen[3], frozen[0]), frozen[2])
         bound = jax.lax.stop_gradient(stability_bound(integ, w2, g))
     else:
         bound = jnp.asarray(jnp.nan, dtype)
+    gained = jnp.zeros((), bool)
+    energy = None
+    if check_energy:
+        frozen = jax.lax.stop_gradient((mesh, terms, x0, v0, state.x, state.v))
+        (e0, scale), (e1, _) = (_scene_energy(frozen[0], frozen[1], a, b) for a, b in
+                                ((frozen[2], frozen[3]), (frozen[4], frozen[5])))
+        gained = e1 - e0 > ENERGY_GAIN_RTOL * scale
+        energy = jnp.stack([e0, e1])
     status = jnp.where(
         bad >= 0,
         Status.NONFINITE,
         jnp.where(
             diverged,
             Status.DIVERGED,
-            jnp.where(want_bound & (dt > bound), Status.UNSTABLE_DT, jnp.where(done, Status.CONVERGED, Status.OK)),
+            jnp.where(
+                gained,
+                Status.ENERGY_GAIN,
+                jnp.where(want_bound & (dt > bound), Status.UNSTABLE_DT,
+                          jnp.where(done, Status.CONVERGED, Status.OK)),
+            ),
         ),
     ).astype(jnp.int32)
     out = dataclasses.replace(mesh, x=state.x.T, v=state.v.T)
@@ -583,8 +644,25 @@ def _simulate_core(mesh, dt, terms, inv_mass, tol, kv_bound, actuation, *, integ
         first_nonfinite_step=bad,
         max_speed=_max_speed(state.v),
         dt_bound=bound,
+        energy=energy,
     )
     return out, info
+
+
+def _conservative(terms) -> bool:
+    """True when every term is drag or has an ``energy(x)`` (a potential, time-independent)."""
+    return all(isinstance(t, Drag) or callable(getattr(t, "energy", None)) for t in terms)
+
+
+def _scene_energy(mesh, terms, x, v):
+    """(total energy, scale) of (2, N) positions/velocities: springs + kinetic + the terms' potentials.
+
+    ``scale`` is ``|spring| + |external| + kinetic``, the size the energy check is relative to.
+    """
+    m = dataclasses.replace(mesh, x=x.T, v=v.T)
+    us, ke = spring_energy(m), kinetic_energy(m)
+    ue = sum((t.energy(x) for t in terms if not isinstance(t, Drag)), jnp.zeros((), x.dtype))
+    return us + ke + ue, jnp.abs(us) + jnp.abs(ue) + ke + jnp.finfo(x.dtype).tiny
 
 
 def _is_number_like(a) -> bool:
@@ -730,14 +808,15 @@ def simulate(
 
     bound = None
     if check_stability and concrete and integ.explicit:
-        bound, w2, g = _dt_bound(integ, mesh, kv_b, inv_mass)
+        bound, w2, g, k_terms = _dt_bound(integ, mesh, kv_b, inv_mass, terms)
         bound = float(bound)
         dtv = float(np.asarray(dt))
         if dtv > bound:
             w = math.sqrt(max(float(w2), 0.0))
+            extra = f"; the force terms add stiffness {float(k_terms):.3g}/px" if float(k_terms) else ""
             raise ValueError(
                 f"dt={dtv:.4g} exceeds the stability bound {bound:.4g} of integrator '{integ.name}' "
-                f"for this mesh (stiffest mode w={w:.4g}/time, damping {float(g):.3g}/time); "
+                f"for this mesh (stiffest mode w={w:.4g}/time, damping {float(g):.3g}/time{extra}); "
                 f"lower dt below {bound:.4g}, choose integrator='implicit_euler', "
                 "or pass check_stability=False to override"
             )
@@ -757,6 +836,7 @@ def simulate(
         use_tol=tol is not None,
         want_bound=want_bound,
         structured=structured,
+        check_energy=bool(not integ.explicit and actuation is None and _conservative(terms)),
     )
     if bound is not None:
         info = dataclasses.replace(info, dt_bound=jnp.asarray(bound, dtype))
@@ -777,5 +857,12 @@ def simulate(
                 f"simulate: the mesh diverged (a spring ended more than {DIVERGENCE_FACTOR:g}x the longest rest "
                 f"length away from its rest length) with integrator '{integ.name}', dt={float(np.asarray(dt)):.4g}; "
                 "lower dt, add damping (kv), or weaken the external forces (k_ext)"
+            )
+        if int(info.status) == Status.ENERGY_GAIN:
+            e0, e1 = (float(e) for e in np.asarray(info.energy))
+            raise NonFiniteError(
+                f"simulate: the total energy grew from {e0:.4g} to {e1:.4g} although every force in the scene is "
+                f"conservative or damping, with integrator '{integ.name}', dt={float(np.asarray(dt)):.4g}: its "
+                "steps overshoot the nonlinear forces; lower dt, or weaken the external forces (k_ext)"
             )
     return (out, info) if return_info else out

@@ -297,5 +297,13 @@ def write_png(path, array) -> Path:
 
 
 def write_mask(path, mask) -> Path:
-    """Write a boolean mask as a 0/255 uint8 PNG, atomically."""
-    return write_png(path, np.asarray(mask).astype(bool).astype(np.uint8) * 255)
+    """Write a boolean mask as a 0/255 uint8 PNG, atomically.
+
+    Raises ValueError (and writes nothing) if ``mask`` holds NaN or inf, which a cast to bool
+    would silently turn into object pixels.
+    """
+    a = np.asarray(mask)
+    if np.issubdtype(a.dtype, np.inexact) and not np.all(np.isfinite(a)):
+        raise ValueError(f"refusing to write a mask with {int(np.sum(~np.isfinite(a)))} NaN/inf values to "
+                         f"{str(path)!r}; pass a boolean mask")
+    return write_png(path, a.astype(bool).astype(np.uint8) * 255)

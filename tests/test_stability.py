@@ -1,0 +1,315 @@
+"""Numerical stability at the extremes: the study's quick mode, the stiffness the guard sees, the checks
+after the scan, and that no NaN (or empty result) reaches an output file."""
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmesh as jm
+from jaxmesh.image import EdgeForce, ImageField, image_potential
+from jaxmesh.io import write_mask
+
+ROOT = Path(__file__).resolve().parents[1]
+CAUGHT = {"guard", "guard°", "NaN", "div", "gain"}
+
+
+def _study():
+    sys.path.insert(0, str(ROOT / "experiments"))
+    try:
+        import stability
+    finally:
+        sys.path.pop(0)
+    return stability
+
+
+# ---------------------------------------------------------------------------------------------
+# The study (experiments/stability.py --quick)
+# ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def quick_study(tmp_path_factory):
+    out = tmp_path_factory.mktemp("stability")
+    rc = _study().main(["--quick", "--out", str(out)])
+    # a JSON NaN would be a silent NaN in an output file: refuse to parse one
+    data = json.loads((out / "stability.json").read_text(), parse_constant=lambda c: pytest.fail(f"JSON has {c}"))
+    return rc, data, (out / "stability.md").read_text()
+
+
+def _cells(data):
+    for row in data["rows"]:
+        for integ, per in row["cells"].items():
+            for dtype, cell in per.items():
+                yield row, integ, dtype, cell
+
+
+def test_study_every_divergence_is_caught(quick_study):
+    rc, data, _ = quick_study
+    assert rc == 0
+    seen = set()
+    for row, integ, dtype, cell in _cells(data):
+        where = (row["label"], integ, dtype)
+        seen.add(cell["code"])
+        assert cell["code"] not in ("SILENT", "alarm"), (where, cell)
+        truth = cell.get("truth")
+        if truth is None:
+            continue
+        if truth["diverged"]:
+            # the run diverged: the library refused dt beforehand or reported it afterwards
+            assert cell["code"] in CAUGHT - {"guard°"}, (where, cell)
+            assert cell["library"] in ("guard", "nonfinite", "diverged", "energy"), (where, cell)
+        else:
+            assert cell["code"] in ("ok", "ok~", "guard°"), (where, cell)
+        if cell["code"] in ("ok", "ok~"):
+            assert truth["finite"] and truth["status"] in ("OK", "CONVERGED"), (where, cell)
+    # the quick grid reaches every kind of outcome, so the assertions above are not vacuous
+    assert {"ok", "guard", "gain"} <= seen and seen & {"NaN", "div"}, seen
+
+
+def test_study_messages_name_the_value_and_the_fix(quick_study):
+    _, data, _ = quick_study
+    for row, integ, dtype, cell in _cells(data):
+        msg = cell.get("message", "")
+        if cell["code"].startswith("guard"):
+            assert "exceeds the stability bound" in msg and f"integrator '{integ}'" in msg and "lower dt" in msg, msg
+        elif cell["code"] == "NaN":
+            assert "NaN/inf at step" in msg and "lower dt" in msg, msg
+        elif cell["code"] == "div":
+            assert "diverged" in msg and "lower dt" in msg, msg
+        elif cell["code"] == "gain":
+            assert "total energy grew" in msg and "lower dt" in msg, msg
+        if msg:
+            assert len(msg.splitlines()) == 1, msg
+
+
+def test_study_covers_the_axes_and_writes_tables(quick_study):
+    _, data, md = quick_study
+    axes = {r["axis"] for r in data["rows"]}
+    for word in ("stiffness", "time step", "mass", "operator", "degenerate", "mesh size", "images", "image force",
+                 "rollouts"):
+        assert any(word in a for a in axes), word
+    for integ in jm.INTEGRATORS:
+        assert integ in md
+    assert "| k_ext \\\\ sigma (px) |" in md and "**Messages**" in md
+    roll = [c for r, i, d, c in _cells(data) if "rollout" in r["axis"]]
+    assert roll and all(c["truth"]["frames"] == 1001 and c["truth"]["trajectory_finite"] for c in roll)
+
+
+# ---------------------------------------------------------------------------------------------
+# Image stiffness enters the stability bound
+# ---------------------------------------------------------------------------------------------
+def _well(k_ext, b=0.01, a=12.0, shape=(40, 64), c0=32.0):
+    """P = |grad I| exactly a downward parabola in col, P = a - b/3 - b (c - c0)^2 > 0: a harmonic well."""
+    cols = np.arange(shape[1], dtype=np.float64)
+    profile = a * cols - b * (cols - c0) ** 3 / 3.0  # dI/dc = a - b (c - c0)^2 > 0
+    img = np.broadcast_to(profile, shape).copy()
+    field = image_potential(img, sigma=0.0, normalize=False, dtype="float64")
+    # a two-node mesh joined by a negligible spring; both nodes feel the image force
+    x = np.array([[20.0, c0 + 2.0], [20.0, c0 - 3.0]])
+    mesh = jm.make_mesh(x, [[0, 1]], kind=jm.SpringKind.STRETCH, ks=1e-9, kd=0.0, medial=[0, 1], dtype="float64")
+    return mesh, EdgeForce.create(field, mesh, k_ext=k_ext, nodes=[0, 1])
+
+
+def test_image_stiffness_bound_matches_a_harmonic_well():
+    k_ext, b, c0 = 25.0, 0.01, 32.0
+    mesh, term = _well(k_ext, b, c0=c0)
+    # np.gradient of the cubic is a parabola and the Keys kernel reproduces it: curvature exactly 2b
+    np.testing.assert_allclose(float(term.max_stiffness(mesh)), 2 * b * k_ext, rtol=1e-6)
+    _, info = jm.simulate(mesh, dt=1e-3, steps=1, forces=(term,), return_info=True)
+    w = np.sqrt(2 * b * k_ext)  # f = k_ext dP/dc = -2 b k_ext (c - c0): w^2 = 2 b k_ext / m
+    np.testing.assert_allclose(float(info.dt_bound), 2.0 / w, rtol=1e-4)  # eq. 4, undamped: dt < 2 / w
+
+    def peaks(dt):
+        _, inf = jm.simulate(mesh, dt=dt, steps=600, forces=(term,), return_info=True, record_every=1,
+                             check_stability=False, raise_on_nonfinite=False)
+        return np.max(np.abs(np.asarray(inf.trajectory)[:, :, 1] - c0), axis=0)
+
+    # eq. 4 conserves v^2 + w^2 x^2 - dt w^2 x v, an ellipse reaching |x0| / sqrt(1 - (w dt / 2)^2)
+    h = 0.98 * 2 / w
+    reach = np.array([2.0, 3.0]) / np.sqrt(1 - (w * h / 2) ** 2)
+    got = peaks(h)
+    assert np.all(got <= 1.001 * reach) and np.all(got >= 0.95 * reach), (got, reach)
+    assert np.all(peaks(1.02 * 2 / w) > 3 * reach)  # past the bound the oscillation grows
+    with pytest.raises(ValueError, match=r"exceeds the stability bound .* the force terms add stiffness 0\.5/px"):
+        jm.simulate(mesh, dt=1.02 * 2 / w, steps=10, forces=(term,))
+
+
+def test_derivative_bounds_bound_the_interpolant():
+    from scipy.ndimage import gaussian_filter
+
+    img = gaussian_filter(np.random.default_rng(0).normal(size=(24, 30)), 1.5)
+    field = ImageField.from_arrays(img, dtype="float64")
+    grad, hess = (float(v[0]) for v in field.derivative_bounds())
+    # independent estimate: central finite differences of the sampled values at many points
+    pts = np.random.default_rng(1).uniform([0.0, 0.0], [23.0, 29.0], size=(4000, 2))
+    h = 1e-4
+    value = jax.jit(lambda p: field.value(p))
+
+    def f(dr, dc):
+        return np.asarray(value(jnp.asarray(pts + np.array([dr, dc]))))
+
+    f0 = f(0.0, 0.0)
+    gr, gc = (f(h, 0) - f(-h, 0)) / (2 * h), (f(0, h) - f(0, -h)) / (2 * h)
+    frr, fcc = (f(h, 0) - 2 * f0 + f(-h, 0)) / h**2, (f(0, h) - 2 * f0 + f(0, -h)) / h**2
+    frc = (f(h, h) - f(h, -h) - f(-h, h) + f(-h, -h)) / (4 * h * h)
+    sampled_grad = np.sqrt(gr**2 + gc**2).max()
+    sampled_hess = (np.abs(frr + fcc) / 2 + np.sqrt((frr - fcc) ** 2 / 4 + frc**2)).max()
+    assert sampled_grad <= grad * (1 + 1e-6) and sampled_hess <= hess * (1 + 1e-4)
+    assert sampled_grad >= 0.9 * grad and sampled_hess >= 0.7 * hess  # and they are not loose
+
+
+def _bar_scene(k_ext, sigma, dtype="float64"):
+    img = np.zeros((128, 128))
+    img[54:75, 23:106] = 1.0
+    mesh = jm.ribbon(n_medial=9, length=80.0, width=20.0, center=(64.0, 64.0), dtype=dtype)
+    mesh = dataclasses.replace(mesh, x=mesh.x + jnp.asarray(np.random.default_rng(0).normal(size=mesh.x.shape),
+                                                            dtype))
+    return mesh, EdgeForce.create(image_potential(img, sigma, dtype=dtype), mesh, k_ext=k_ext)
+
+
+def _total_energy(mesh, term):
+    return float(jm.spring_energy(mesh) + jm.kinetic_energy(mesh) + term.energy(mesh.x.T))
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_stiff_image_force_is_refused_not_silent(dtype):
+    mesh, term = _bar_scene(1e4, 0.5, dtype)
+    # without the guard this run gains energy in a damped scene: a silent divergence
+    out, info = jm.simulate(mesh, dt=0.05, steps=2000, kv=1.0, forces=(term,), return_info=True,
+                            check_stability=False)
+    assert int(info.status) == jm.Status.OK and _total_energy(out, term) > _total_energy(mesh, term) + 100.0
+    with pytest.raises(ValueError, match=r"dt=0\.05 exceeds the stability bound .* the force terms add stiffness"):
+        jm.simulate(mesh, dt=0.05, steps=2000, kv=1.0, forces=(term,))
+    # under a transformation the guard is an in-graph status
+    st = jax.jit(lambda m: jm.simulate(m, dt=0.05, steps=20, kv=1.0, forces=(term,), return_info=True)[1].status)
+    assert int(st(mesh)) == jm.Status.UNSTABLE_DT
+    # a moderate k_ext is accepted, and settles
+    mesh, term = _bar_scene(10.0, 2.0, dtype)
+    out, info = jm.simulate(mesh, dt=0.05, steps=2000, kv=1.0, forces=(term,), return_info=True)
+    assert int(info.status) == jm.Status.OK and float(info.max_speed) < 1e-3
+
+
+def test_composite_terms_contribute_their_parts():
+    mesh, term = _bar_scene(10.0, 2.0)
+
+    @jax.tree_util.register_dataclass
+    @dataclasses.dataclass(frozen=True)
+    class Pair:
+        terms: tuple
+
+        def __call__(self, x, v, t, m):
+            return sum(s(x, v, t, m) for s in self.terms)
+
+    one = float(jm.integrate.terms_stiffness((term,), mesh))
+    assert one > 0
+    np.testing.assert_allclose(float(jm.integrate.terms_stiffness((Pair((term, term)),), mesh)), 2 * one, rtol=1e-12)
+    assert float(jm.integrate.terms_stiffness((jm.TranslationForce(jnp.zeros(2)),), mesh)) == 0.0
+
+
+def test_user_force_stiffness_enters_the_bound():
+    ks, ku = 4.0, 50.0
+    mesh = jm.make_mesh([[0.0, 0.0], [0.0, 10.0]], [[0, 1]], kind=jm.SpringKind.STRETCH, ks=ks, kd=0.0,
+                        medial=[0, 1], dtype="float64")
+    drag = jm.user_force(1, [0.0, 30.0], stiffness=ku, dtype="float64")
+    _, info = jm.simulate(mesh, dt=1e-3, steps=1, fixed=[0], forces=(drag,), return_info=True)
+    # node 1 alone (node 0 fixed): w^2 = (ks + ku) / m along the spring; eq. 4 undamped: dt < 2 / w
+    np.testing.assert_allclose(float(info.dt_bound), 2.0 / np.sqrt(ks + ku), rtol=1e-4)
+    with pytest.raises(ValueError, match="the force terms add stiffness 50/px"):
+        jm.simulate(mesh, dt=0.3, steps=10, fixed=[0], forces=(drag,))
+
+
+# ---------------------------------------------------------------------------------------------
+# Checks after the scan
+# ---------------------------------------------------------------------------------------------
+def test_implicit_euler_energy_gain_is_reported():
+    img = np.zeros((128, 128), np.uint16)
+    img[54:75, 23:106] = 60000
+    mesh = jm.ribbon(n_medial=9, length=80.0, width=20.0, center=(64.0, 64.0), dtype="float64")
+    term = EdgeForce.create(image_potential(img, 2.0, normalize=False, dtype="float64"), mesh, k_ext=10.0)
+    with pytest.raises(jm.NonFiniteError, match=r"total energy grew from .* integrator 'implicit_euler'.*lower dt"):
+        jm.simulate(mesh, dt=0.05, steps=50, kv=1.0, forces=(term,), integrator="implicit_euler")
+    _, info = jm.simulate(mesh, dt=0.05, steps=50, kv=1.0, forces=(term,), integrator="implicit_euler",
+                          return_info=True, raise_on_nonfinite=False)
+    e0, e1 = np.asarray(info.energy)
+    assert int(info.status) == jm.Status.ENERGY_GAIN and e1 > e0
+    # an independent count of the energies agrees with the reported ones
+    np.testing.assert_allclose(e0, _total_energy(mesh, term), rtol=1e-9)
+    # a spring scene at a large step stays quiet, its energy reported and falling
+    shaken = dataclasses.replace(mesh, x=mesh.x + 1.0)
+    _, ok = jm.simulate(jm.bulge(shaken, center=(64.0, 64.0), radius=30.0, amplitude=2.0), dt=1.0, steps=50,
+                        kv=0.5, integrator="implicit_euler", return_info=True)
+    assert int(ok.status) == jm.Status.OK and np.asarray(ok.energy)[1] < np.asarray(ok.energy)[0]
+    # explicit integrators are not energy-checked (they have the stability guard)
+    _, ex = jm.simulate(mesh, dt=0.05, steps=5, kv=1.0, return_info=True)
+    assert ex.energy is None
+
+
+def test_divergence_check_is_relative_to_the_starting_size():
+    mesh = jm.ribbon(n_medial=7, length=60.0, width=16.0, dtype="float64")
+    tiny = jm.scale(mesh, factor=0.01)  # rest lengths 1% of the lengths: far from rest, not diverged
+    out, info = jm.simulate(tiny, dt=0.05, steps=1, kv=0.5, return_info=True)
+    assert int(info.status) == jm.Status.OK
+    # it shrinks toward its rest lengths (crumpling, as any 100x shrink does), and is not flagged on the way
+    out, info = jm.simulate(tiny, dt=0.05, steps=3000, kv=0.5, return_info=True)
+    assert int(info.status) == jm.Status.OK
+    assert float(jm.spring_energy(out)) < 1e-3 * float(jm.spring_energy(tiny))
+
+
+# ---------------------------------------------------------------------------------------------
+# No NaN and no empty result reaches an output file
+# ---------------------------------------------------------------------------------------------
+def test_write_mask_refuses_nan(tmp_path):
+    m = np.zeros((8, 8))
+    m[2, 2] = np.nan
+    with pytest.raises(ValueError, match="NaN/inf"):
+        write_mask(tmp_path / "m.png", m)
+    assert not any(tmp_path.iterdir())
+
+
+def test_cli_outputs_are_checked_before_writing(tmp_path):
+    from jaxmesh.cli import CLIError, _write_outputs
+
+    mesh = jm.ribbon(n_medial=5, length=40.0, width=10.0, center=(20.0, 30.0))
+    img = np.zeros((40, 60))
+    mask = jm.rasterize(mesh, img.shape)
+    for bad, match in ((dataclasses.replace(mesh, v=mesh.v.at[0, 0].set(jnp.nan)), "NaN/inf in v"),
+                       (mesh, "covers no pixel")):
+        out = tmp_path / match.replace(" ", "_").replace("/", "")
+        with pytest.raises(CLIError, match=match):
+            _write_outputs(out, img, mask if "NaN" in match else np.zeros_like(mask), bad)
+        assert not out.exists()
+    _write_outputs(tmp_path / "good", img, mask, mesh)
+    assert sorted(p.name for p in (tmp_path / "good").iterdir()) == ["mask.png", "mesh.json", "overlay.png"]
+
+
+def test_cli_deform_past_the_bound_writes_nothing(tmp_path, capsys):
+    from jaxmesh.cli import main
+
+    out = tmp_path / "deform"
+    rc = main(["deform", "--op", "bulge at=0.5 radius=40 amplitude=1.5", "--dt", "5", "--steps", "10",
+               "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "exceeds the stability bound" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("k_ext", ["1e4", "1e6"])
+def test_cli_segment_extreme_k_ext_fails_cleanly(tmp_path, k_ext):
+    from jaxmesh import data
+    from jaxmesh.io import write_png
+
+    img, ref, _ = data.load_mni_slice(0)
+    write_png(tmp_path / "img.png", np.round(img * 65535).astype(np.uint16))
+    write_mask(tmp_path / "init.png", jm.transform_mask(data.load_mni_slice(6)[1], translation=(2.0, 2.0)))
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "jaxmesh", "segment", "--image", str(tmp_path / "img.png"),
+                        "--init-mask", str(tmp_path / "init.png"), "--out", str(out), "--k-ext", k_ext],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert len(r.stderr.strip().splitlines()) == 1 and "error:" in r.stderr, r.stderr
+    assert not out.exists() or not any(out.iterdir())  # neither a NaN nor an empty mask was written
