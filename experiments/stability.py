@@ -216,7 +216,9 @@ def scenes_size(quick):
             steps = STEPS if n <= 300 else (100 if i == "implicit_euler" or quick else 400)
             return Spec(ribbon(d, n_medial=m, length=10.0 * (m - 1), center=(64.0, 5.0 * (m - 1))),
                         base_kw(steps=steps))
-        yield Scene("mesh size (nodes)", f"N = {n}", build)
+        # quick: the large mesh with two integrators only (each new mesh size compiles every program anew)
+        yield Scene("mesh size (nodes)", f"N = {n}", build,
+                    integrators=("euler", "implicit_euler") if quick and n > 5 else INTEGRATORS)
 
 
 # -- images ------------------------------------------------------------------------------
@@ -460,8 +462,9 @@ def markdown(rows, quick, seconds, dtypes):
              "still moving at the end, max |v| > 1e-2 px/time); `guard` dt refused by the stability guard "
              "(ValueError) and the run would have diverged; `guard°` refused although it would have stayed "
              "stable (the bound is conservative); `NaN` / `div` / `gain` the run diverged and NonFiniteError "
-             "reported it (non-finite / finite but torn / energy grew, implicit integrators); `rej` input rejected with a ValueError; `SILENT` diverged "
-             "without a report (none may appear); `alarm` a reported divergence that did not happen.", "",
+             "reported it (non-finite / finite but torn / energy grew, implicit integrators); `rej` input "
+             "rejected with a ValueError; `SILENT` diverged without a report (none may appear); `alarm` a "
+             "reported divergence that did not happen.", "",
              "Ground truth (the same run with every check off, judged by the script): diverged = non-finite, "
              f"or the total energy (springs + kinetic + image potential) grew by more than {GAIN_RTOL:g} of "
              "the start's energies, although every scene is conservative with damping (for eq. 4 and Verlet "
@@ -482,8 +485,8 @@ def markdown(rows, quick, seconds, dtypes):
     counts = {}
     messages = {}
     for row in rows:
-        for integ, per in row["cells"].items():
-            for d, r in per.items():
+        for per in row["cells"].values():
+            for r in per.values():
                 counts[r["code"]] = counts.get(r["code"], 0) + 1
                 if r.get("message"):
                     messages.setdefault(r["code"], {}).setdefault(template(r["message"]), r["message"])

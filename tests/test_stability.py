@@ -73,7 +73,7 @@ def test_study_every_divergence_is_caught(quick_study):
 
 def test_study_messages_name_the_value_and_the_fix(quick_study):
     _, data, _ = quick_study
-    for row, integ, dtype, cell in _cells(data):
+    for _, integ, _, cell in _cells(data):
         msg = cell.get("message", "")
         if cell["code"].startswith("guard"):
             assert "exceeds the stability bound" in msg and f"integrator '{integ}'" in msg and "lower dt" in msg, msg
@@ -95,7 +95,7 @@ def test_study_covers_the_axes_and_writes_tables(quick_study):
         assert any(word in a for a in axes), word
     for integ in jm.INTEGRATORS:
         assert integ in md
-    assert "| k_ext \\\\ sigma (px) |" in md and "**Messages**" in md
+    assert "| k_ext \\ sigma (px) |" in md and "**Messages**" in md
     roll = [c for r, i, d, c in _cells(data) if "rollout" in r["axis"]]
     assert roll and all(c["truth"]["frames"] == 1001 and c["truth"]["trajectory_finite"] for c in roll)
 
