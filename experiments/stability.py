@@ -20,9 +20,11 @@ Each cell is one scene (a mesh, its forces, dt, steps) run twice:
 Ground truth. Every scene here is conservative plus dissipative (springs with damping, drag, image
 potentials, a fixed user spring): its total energy ``E = spring + kinetic + image`` cannot grow. A
 run *diverged* when its final state is NaN/inf, or when ``E`` grew by more than
-``GAIN_RTOL * (|spring| + |image| + kinetic)`` of the start. For eq. 4 and Verlet the kinetic part
-includes the integrator's modified-energy term (see :func:`energies`), which a stable run conserves
-exactly on linear forces, so a stable run near the bound does not look like a gain. A numerically
+``GAIN_RTOL * (|spring| + |image| + kinetic)`` of the start (``GAIN_RTOL_UNDAMPED`` for the one
+undamped scene). For eq. 4 and Verlet the kinetic part includes the integrator's modified-energy
+term (see :func:`energies`), which a stable run conserves exactly on linear forces, so a stable run
+near the bound does not look like a gain; on nonlinear springs it still oscillates by O((w dt)^2),
+which only matters without damping. A numerically
 unstable run gains energy: a silent one is a run the library returned as OK although it diverged.
 
 Cell codes: ``ok`` stable (``ok~``: not at rest at the end, max |v| > 1e-2 px/time); ``guard`` the
@@ -59,6 +61,7 @@ from jaxmesh.io import atomic_write  # noqa: E402
 INTEGRATORS = ("euler", "forward_euler", "verlet", "rk4", "implicit_euler")
 DTYPES = ("float32", "float64")
 GAIN_RTOL = 1e-3
+GAIN_RTOL_UNDAMPED = 0.05  # an undamped symplectic run: its modified energy still oscillates by O((w dt)^2)
 SETTLED_SPEED = 1e-2  # px per time unit
 STEPS = 2000
 CENTER = (64.0, 64.0)
@@ -361,7 +364,9 @@ def judge(spec, out, info, integrator):
         us1, ke1, ue1 = energies(spec.mesh, x1, v1, forces, integrator, dt)
     e1 = us1 + ke1 + ue1
     gain = e1 - res["E0"]
-    allowed = GAIN_RTOL * (abs(us0) + abs(ue0) + abs(ke0)) + 1e-9
+    damped = bool(np.max(np.asarray(spec.mesh.kd), initial=0.0) > 0 or (spec.kw.get("kv") or 0.0) > 0)
+    rtol = GAIN_RTOL if damped else GAIN_RTOL_UNDAMPED
+    allowed = rtol * (abs(us0) + abs(ue0) + abs(ke0)) + 1e-9
     res.update(E1=e1, gain=gain, allowed_gain=allowed, diverged=bool(not np.isfinite(e1) or gain > allowed),
                settled=bool(res["max_speed"] <= SETTLED_SPEED))
     return res
@@ -467,8 +472,11 @@ def markdown(rows, quick, seconds, dtypes):
              "reported divergence that did not happen.", "",
              "Ground truth (the same run with every check off, judged by the script): diverged = non-finite, "
              f"or the total energy (springs + kinetic + image potential) grew by more than {GAIN_RTOL:g} of "
-             "the start's energies, although every scene is conservative with damping (for eq. 4 and Verlet "
-             "the energy includes their modified-energy term, which a stable run conserves).", ""]
+             f"the start's energies ({GAIN_RTOL_UNDAMPED:g} for the undamped rollout), although every scene "
+             "is conservative with damping (for eq. 4 and Verlet the energy includes their modified-energy "
+             "term, which a stable run conserves). The library's own check after the scan "
+             "(`Status.ENERGY_GAIN`, damped scenes whose forces all have an energy) uses the same "
+             f"principle in the run's dtype with tolerance {jm.integrate.ENERGY_GAIN_RTOL:g}.", ""]
     head = "| scene | " + " | ".join(INTEGRATORS) + " |"
     sep = "|---" * (len(INTEGRATORS) + 1) + "|"
     axis = None

@@ -62,19 +62,22 @@ class Status(enum.IntEnum):
     NONFINITE = 2  #: the state became NaN or inf (see ``first_nonfinite_step``)
     UNSTABLE_DT = 3  #: dt exceeds the stability bound (in-graph check under a transformation)
     DIVERGED = 4  #: finite, but a spring ended stretched past ``DIVERGENCE_FACTOR`` x the longest rest length
-    ENERGY_GAIN = 5  #: finite, but the total energy of a conservative, damped scene grew (implicit integrators)
+    ENERGY_GAIN = 5  #: finite, but the total energy grew in a scene of conservative and damping forces only
 
 
 class NonFiniteError(FloatingPointError):
     """The simulated state became NaN or inf, or diverged (see :class:`Status`)."""
 
 
-#: An implicit integrator's run of a scene whose forces are all conservative (springs and
-#: terms with an ``energy``) or damping reports ``Status.ENERGY_GAIN`` when the total energy
-#: ends higher than it started by more than this fraction of the starting energies
-#: (``|spring| + |external| + kinetic``). Such a scene cannot gain energy; a linearly implicit
-#: step that overshoots a strongly nonlinear force (an image edge, a huge strain) can.
-ENERGY_GAIN_RTOL = 0.05
+#: A run of a scene whose forces are all conservative (springs and terms with an ``energy``)
+#: or damping reports ``Status.ENERGY_GAIN`` when its total energy (springs + kinetic +
+#: potentials, plus the integrator's :meth:`Integrator.energy_offset`) ends higher than it
+#: started by more than this fraction of the starting energies (``|spring| + |external| +
+#: kinetic``). Such a scene cannot gain energy; a step past a stiffness the stability bound
+#: does not see (the turning normals of an edge term, a huge strain), or a linearly implicit
+#: step that overshoots a strongly nonlinear force, can. Explicit integrators are checked
+#: when the scene is damped (some kd > 0 or kv > 0); implicit ones always.
+ENERGY_GAIN_RTOL = 1e-3
 
 #: A final state with some ``| |x_i - x_j| - r_ij |`` above this factor times
 #: ``max(max r, 1 px)`` counts as diverged: far beyond any deformation a mesh
@@ -120,6 +123,16 @@ class Integrator:
     def amplification(self, w2, g, dt):  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def energy_offset(self, f, v, inv_mass, dt):
+        """Correction that turns the energy into the quantity a stable step keeps.
+
+        ``f`` (2, N) is the conservative force. The total energy plus this is conserved
+        exactly on linear forces by the symplectic integrators (Euler, Verlet), so that an
+        energy check is not fooled by their O(dt) oscillation of the plain energy. 0 for
+        the others (on linear forces their energy does not grow when they are stable).
+        """
+        return jnp.zeros((), f.dtype)
+
 
 @dataclasses.dataclass(frozen=True)
 class Euler(Integrator):
@@ -139,6 +152,10 @@ class Euler(Integrator):
 
     def amplification(self, w2, g, dt):
         return jnp.array([[1 - w2 * dt * dt, dt * (1 - g * dt)], [-w2 * dt, 1 - g * dt]])
+
+    def energy_offset(self, f, v, inv_mass, dt):
+        # eq. 4 keeps v^2 + w^2 x^2 - dt w^2 x v, i.e. E + (dt/2) f . v
+        return 0.5 * dt * jnp.sum(f * v)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -181,6 +198,10 @@ class Verlet(Integrator):
         x1 = x + v * dt + (0.5 * dt * dt) * a
         a1 = accel(x1, v + a * dt, t + dt)
         return State(x1, v + (0.5 * dt) * (a + a1), a1)
+
+    def energy_offset(self, f, v, inv_mass, dt):
+        # velocity Verlet keeps v^2 + w^2 x^2 (1 - w^2 dt^2 / 4), i.e. E - (dt^2/8) sum |f|^2 / m
+        return -0.125 * dt * dt * jnp.sum(f * f * inv_mass[None, :])
 
     def amplification(self, w2, g, dt):
         h = dt
@@ -237,7 +258,11 @@ class ImplicitEuler(Integrator):
     Cost: one linearisation plus ``maxiter`` Jacobian-vector products per step
     (about 2-3 force evaluations each), so 10-50x an eq. 4 step. Accuracy:
     first order, and numerically damped: it loses energy at large dt, so it is
-    for reaching equilibria quickly, not for accurate transients.
+    for reaching equilibria quickly, not for accurate transients. It has no
+    time-step bound on linear forces, but one linearised step can overshoot a
+    strongly nonlinear force (a steep image edge, a huge strain) and gain
+    energy; :func:`simulate` checks the energy after the scan
+    (``Status.ENERGY_GAIN``).
     """
 
     name: ClassVar[str] = "implicit_euler"
@@ -486,8 +511,9 @@ class SimulationInfo:
     dt_bound : float
         The integrator's stability bound for this mesh (inf for implicit ones).
     energy : (2,) float or None
-        Total energy (springs + kinetic + external potentials) at the start and at the
-        end, when it was checked (implicit integrators on conservative scenes), else None.
+        Total energy (springs + kinetic + external potentials + the integrator's
+        ``energy_offset``) at the start and at the end, when it was checked (scenes of
+        conservative and damping forces, no actuation), else None.
     """
 
     trajectory: Any
@@ -616,10 +642,13 @@ def _simulate_core(mesh, dt, terms, inv_mass, tol, kv_bound, actuation, *, integ
     gained = jnp.zeros((), bool)
     energy = None
     if check_energy:
-        frozen = jax.lax.stop_gradient((mesh, terms, x0, v0, state.x, state.v))
-        (e0, scale), (e1, _) = (_scene_energy(frozen[0], frozen[1], a, b) for a, b in
-                                ((frozen[2], frozen[3]), (frozen[4], frozen[5])))
+        frozen = jax.lax.stop_gradient((mesh, terms, x0, v0, state.x, state.v, inv_mass, dt))
+        m0, tt, xa, va, xb, vb, im, h = frozen
+        (e0, scale), (e1, _) = (_scene_energy(integ, m0, tt, x_, v_, im, h) for x_, v_ in ((xa, va), (xb, vb)))
         gained = e1 - e0 > ENERGY_GAIN_RTOL * scale
+        if integ.explicit:
+            drag = kv_bound if kv_bound is not None else jnp.zeros((), dtype)
+            gained = gained & ((jnp.max(mesh.kd, initial=0.0) > 0) | (drag > 0))
         energy = jnp.stack([e0, e1])
     status = jnp.where(
         bad >= 0,
@@ -654,15 +683,22 @@ def _conservative(terms) -> bool:
     return all(isinstance(t, Drag) or callable(getattr(t, "energy", None)) for t in terms)
 
 
-def _scene_energy(mesh, terms, x, v):
-    """(total energy, scale) of (2, N) positions/velocities: springs + kinetic + the terms' potentials.
+def _scene_energy(integ, mesh, terms, x, v, inv_mass, dt):
+    """(energy, scale) of (2, N) positions/velocities: springs + kinetic + the terms' potentials,
+    plus the integrator's :meth:`Integrator.energy_offset`.
 
     ``scale`` is ``|spring| + |external| + kinetic``, the size the energy check is relative to.
     """
     m = dataclasses.replace(mesh, x=x.T, v=v.T)
     us, ke = spring_energy(m), kinetic_energy(m)
-    ue = sum((t.energy(x) for t in terms if not isinstance(t, Drag)), jnp.zeros((), x.dtype))
-    return us + ke + ue, jnp.abs(us) + jnp.abs(ue) + ke + jnp.finfo(x.dtype).tiny
+    potentials = [t for t in terms if not isinstance(t, Drag)]
+    ue = sum((t.energy(x) for t in potentials), jnp.zeros((), x.dtype))
+    zero = jnp.zeros_like(v)
+    f = spring_forces(x, zero, mesh.springs, mesh.rest, mesh.ks, jnp.zeros_like(mesh.kd))
+    for t in potentials:
+        f = f + t(x, zero, jnp.zeros((), x.dtype), mesh)
+    offset = integ.energy_offset(f, v, inv_mass, dt)
+    return us + ke + ue + offset, jnp.abs(us) + jnp.abs(ue) + ke + jnp.finfo(x.dtype).tiny
 
 
 def _is_number_like(a) -> bool:
@@ -730,12 +766,16 @@ def simulate(
         With concrete inputs, raise a ValueError when ``dt`` exceeds the explicit
         integrator's stability bound; under a caller's jit/vmap/grad, compute
         the bound in the graph and report ``Status.UNSTABLE_DT`` in the info.
-        ``False`` is the explicit override.
+        The bound is that of the stiffest spring mode plus the stiffness the
+        force terms declare (``max_stiffness``: image forces, ``k_ext`` times the
+        field's curvature near the mesh; user forces, their spring constant; see
+        :func:`terms_stiffness`). ``False`` is the explicit override.
     raise_on_nonfinite : bool
         With concrete inputs, raise :class:`NonFiniteError` (naming the first bad
-        step) if the state becomes NaN or inf, or diverges while finite
-        (``Status.DIVERGED``). ``False`` reports it only in the info's status
-        (requires ``return_info=True``).
+        step) if the state becomes NaN or inf, diverges while finite
+        (``Status.DIVERGED``), or, on a damped scene whose forces all have an
+        energy, gains energy (``Status.ENERGY_GAIN``, see :data:`ENERGY_GAIN_RTOL`).
+        ``False`` reports it only in the info's status (requires ``return_info=True``).
     structured : bool or None
         Force the ladder slice path (True) or the general scatter path (False);
         None picks the faster one for the mesh (see :func:`internal_forces`).
@@ -836,7 +876,7 @@ def simulate(
         use_tol=tol is not None,
         want_bound=want_bound,
         structured=structured,
-        check_energy=bool(not integ.explicit and actuation is None and _conservative(terms)),
+        check_energy=bool(actuation is None and _conservative(terms)),
     )
     if bound is not None:
         info = dataclasses.replace(info, dt_bound=jnp.asarray(bound, dtype))
@@ -862,7 +902,7 @@ def simulate(
             e0, e1 = (float(e) for e in np.asarray(info.energy))
             raise NonFiniteError(
                 f"simulate: the total energy grew from {e0:.4g} to {e1:.4g} although every force in the scene is "
-                f"conservative or damping, with integrator '{integ.name}', dt={float(np.asarray(dt)):.4g}: its "
-                "steps overshoot the nonlinear forces; lower dt, or weaken the external forces (k_ext)"
+                f"conservative or damping, with integrator '{integ.name}', dt={float(np.asarray(dt)):.4g}: the "
+                "steps overshoot a nonlinear force; lower dt, or weaken the external forces (k_ext)"
             )
     return (out, info) if return_info else out

@@ -179,15 +179,19 @@ def _total_energy(mesh, term):
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_stiff_image_force_is_refused_not_silent(dtype):
     mesh, term = _bar_scene(1e4, 0.5, dtype)
-    # without the guard this run gains energy in a damped scene: a silent divergence
+    # past the guard, the run gains energy in a damped scene (counted independently here), and the
+    # check after the scan reports it: both layers see it
     out, info = jm.simulate(mesh, dt=0.05, steps=2000, kv=1.0, forces=(term,), return_info=True,
-                            check_stability=False)
-    assert int(info.status) == jm.Status.OK and _total_energy(out, term) > _total_energy(mesh, term) + 100.0
+                            check_stability=False, raise_on_nonfinite=False)
+    assert _total_energy(out, term) > _total_energy(mesh, term) + 100.0
+    assert int(info.status) == jm.Status.ENERGY_GAIN
     with pytest.raises(ValueError, match=r"dt=0\.05 exceeds the stability bound .* the force terms add stiffness"):
         jm.simulate(mesh, dt=0.05, steps=2000, kv=1.0, forces=(term,))
-    # under a transformation the guard is an in-graph status
-    st = jax.jit(lambda m: jm.simulate(m, dt=0.05, steps=20, kv=1.0, forces=(term,), return_info=True)[1].status)
-    assert int(st(mesh)) == jm.Status.UNSTABLE_DT
+    # under a transformation the bound (with the image stiffness) is computed in the graph, and the
+    # status says so (or, when the energy has already grown, that symptom, as NONFINITE would be)
+    info = jax.jit(lambda m: jm.simulate(m, dt=0.05, steps=20, kv=1.0, forces=(term,), return_info=True)[1])(mesh)
+    assert float(info.dt_bound) < 0.05
+    assert int(info.status) in (jm.Status.UNSTABLE_DT, jm.Status.ENERGY_GAIN)
     # a moderate k_ext is accepted, and settles
     mesh, term = _bar_scene(10.0, 2.0, dtype)
     out, info = jm.simulate(mesh, dt=0.05, steps=2000, kv=1.0, forces=(term,), return_info=True)
@@ -244,8 +248,8 @@ def test_implicit_euler_energy_gain_is_reported():
     _, ok = jm.simulate(jm.bulge(shaken, center=(64.0, 64.0), radius=30.0, amplitude=2.0), dt=1.0, steps=50,
                         kv=0.5, integrator="implicit_euler", return_info=True)
     assert int(ok.status) == jm.Status.OK and np.asarray(ok.energy)[1] < np.asarray(ok.energy)[0]
-    # explicit integrators are not energy-checked (they have the stability guard)
-    _, ex = jm.simulate(mesh, dt=0.05, steps=5, kv=1.0, return_info=True)
+    # a scene with a force that has no energy (a user force) is not energy-checked
+    _, ex = jm.simulate(mesh, dt=0.05, steps=5, kv=1.0, forces=(jm.user_force(0, [60.0, 20.0]),), return_info=True)
     assert ex.energy is None
 
 
