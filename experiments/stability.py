@@ -219,9 +219,9 @@ def scenes_size(quick):
             steps = STEPS if n <= 300 else (100 if i == "implicit_euler" or quick else 400)
             return Spec(ribbon(d, n_medial=m, length=10.0 * (m - 1), center=(64.0, 5.0 * (m - 1))),
                         base_kw(steps=steps))
-        # quick: the large mesh with two integrators only (each new mesh size compiles every program anew)
+        # quick: two integrators only (each new mesh size compiles every program anew)
         yield Scene("mesh size (nodes)", f"N = {n}", build,
-                    integrators=("euler", "implicit_euler") if quick and n > 5 else INTEGRATORS)
+                    integrators=("euler", "implicit_euler") if quick else INTEGRATORS)
 
 
 # -- images ------------------------------------------------------------------------------
@@ -412,8 +412,8 @@ def run_cell(scene, integ, dtype):
 
 
 def template(message):
-    """A message with its numbers replaced by '#', to list each kind of message once."""
-    return re.sub(r"-?\d+(\.\d+)?(e[-+]?\d+)?", "#", message)
+    """A message with its numbers and integrator names replaced, to list each kind of message once."""
+    return re.sub(r"'\w+'", "'#'", re.sub(r"-?\d+(\.\d+)?(e[-+]?\d+)?", "#", message))
 
 
 # -----------------------------------------------------------------------------------------
@@ -529,7 +529,7 @@ def main(argv=None):
         fh.write(text)
     with atomic_write(out / "stability.json", "w") as fh:
         json.dump(_finite(dict(quick=args.quick, integrators=INTEGRATORS, dtypes=dtypes, gain_rtol=GAIN_RTOL,
-                               rows=rows, seconds=seconds)), fh, indent=1, allow_nan=False)
+                               rows=rows, seconds=seconds)), fh, separators=(",", ":"), allow_nan=False)
     silent = [(r["label"], i, d) for r in rows for i, per in r["cells"].items() for d, c in per.items()
               if c["code"] in ("SILENT", "alarm")]
     print(text)
@@ -539,15 +539,16 @@ def main(argv=None):
 
 
 def _finite(o):
-    """JSON-safe copy: numpy scalars made Python, non-finite floats written as the strings 'inf', 'nan'."""
+    """JSON-safe copy: numpy scalars made Python, floats to 6 significant digits, non-finite floats
+    written as the strings 'inf', 'nan' (a JSON NaN would be a silent NaN in an output file)."""
     if isinstance(o, dict):
         return {k: _finite(v) for k, v in o.items()}
     if isinstance(o, (list, tuple)):
         return [_finite(v) for v in o]
     if isinstance(o, (np.floating, np.integer, np.bool_)):
         o = o.item()
-    if isinstance(o, float) and not np.isfinite(o):
-        return str(o)
+    if isinstance(o, float):
+        return float(f"{o:.6g}") if np.isfinite(o) else str(o)
     return o
 
 

@@ -302,8 +302,10 @@ def test_cli_deform_past_the_bound_writes_nothing(tmp_path, capsys):
     assert not out.exists()
 
 
-@pytest.mark.parametrize("k_ext", ["1e4", "1e6"])
-def test_cli_segment_extreme_k_ext_fails_cleanly(tmp_path, k_ext):
+def test_cli_segment_extreme_k_ext_fails_cleanly(tmp_path):
+    # k_ext = 1e4 flings the mesh off the image in the pose stage (1e6 makes it NaN there, which
+    # fails earlier with a ValueError); before, an empty mask.png and that mesh.json were written
+    k_ext = "1e4"
     from jaxmesh import data
     from jaxmesh.io import write_png
 
