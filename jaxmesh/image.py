@@ -155,7 +155,9 @@ def _keys_derivatives(t):
 _BOUND_LATTICE = 5
 
 #: Image force terms bound their stiffness by the field's curvature within this many px of the
-#: mesh's bounding box (the region the mesh can reach in a simulation), not over the whole image.
+#: mesh's bounding box (where the mesh is and moves in a typical run), not over the whole image,
+#: whose strongest edges may lie far away. A mesh that travels further can meet stiffer edges
+#: than the bound saw; :func:`jaxmesh.simulate`'s energy check after the scan covers that.
 STIFFNESS_REACH = 8.0
 
 
@@ -258,9 +260,10 @@ class ImageField:
         """Largest gradient norm and Hessian norm of every interpolated channel.
 
         The exact first and second derivatives of the cubic-convolution
-        interpolant, taken on a 5 x 5 lattice of every pixel cell (the second
-        derivative jumps at pixel boundaries: each cell's own polynomial is
-        used up to its edges). They give the stiffness of the image force
+        interpolant, maximised over a 5 x 5 lattice of every pixel cell (the
+        second derivative jumps at pixel boundaries: each cell's own polynomial
+        is used up to its edges); a sampled maximum, tight in practice rather
+        than a proof. They give the stiffness of the image force
         terms (``max_stiffness``), which :func:`jaxmesh.simulate` adds to its
         stability bound. Pure JAX: works on concrete and traced fields.
 

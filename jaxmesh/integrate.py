@@ -61,7 +61,7 @@ class Status(enum.IntEnum):
     CONVERGED = 1  #: stopped early: max |v| fell below ``tol``
     NONFINITE = 2  #: the state became NaN or inf (see ``first_nonfinite_step``)
     UNSTABLE_DT = 3  #: dt exceeds the stability bound (in-graph check under a transformation)
-    DIVERGED = 4  #: finite, but a spring ended stretched past ``DIVERGENCE_FACTOR`` x the longest rest length
+    DIVERGED = 4  #: finite, but a spring ended stretched past ``DIVERGENCE_FACTOR`` x the mesh's size
     ENERGY_GAIN = 5  #: finite, but the total energy grew in a scene of conservative and damping forces only
 
 
@@ -79,10 +79,11 @@ class NonFiniteError(FloatingPointError):
 #: when the scene is damped (some kd > 0 or kv > 0); implicit ones always.
 ENERGY_GAIN_RTOL = 1e-3
 
-#: A final state with some ``| |x_i - x_j| - r_ij |`` above this factor times
-#: ``max(max r, 1 px)`` counts as diverged: far beyond any deformation a mesh
-#: survives, so normal scenes never trip it, while an explosion that stays
-#: finite (image forces are bounded, so nodes can be flung off the image) does.
+#: A final state with some ``| |x_i - x_j| - r_ij |`` above this factor times the mesh's
+#: size, ``max(longest rest length, longest starting length, 1 px)``, counts as diverged:
+#: far beyond any deformation a mesh survives, so normal scenes never trip it, while an
+#: explosion that stays finite (image forces are bounded, so nodes can be flung off the
+#: image) does.
 DIVERGENCE_FACTOR = 10.0
 
 
@@ -894,8 +895,8 @@ def simulate(
             )
         if int(info.status) == Status.DIVERGED:
             raise NonFiniteError(
-                f"simulate: the mesh diverged (a spring ended more than {DIVERGENCE_FACTOR:g}x the longest rest "
-                f"length away from its rest length) with integrator '{integ.name}', dt={float(np.asarray(dt)):.4g}; "
+                f"simulate: the mesh diverged (a spring ended more than {DIVERGENCE_FACTOR:g}x the mesh's size away "
+                f"from its rest length) with integrator '{integ.name}', dt={float(np.asarray(dt)):.4g}; "
                 "lower dt, add damping (kv), or weaken the external forces (k_ext)"
             )
         if int(info.status) == Status.ENERGY_GAIN:
