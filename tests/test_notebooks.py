@@ -2,10 +2,9 @@
 
 from pathlib import Path
 
+import nbclient  # the dev extra brings nbclient, nbformat and ipykernel
+import nbformat
 import pytest
-
-nbformat = pytest.importorskip("nbformat", reason="executing notebooks needs the dev extra (nbformat, nbclient)")
-nbclient = pytest.importorskip("nbclient", reason="executing notebooks needs the dev extra (nbformat, nbclient)")
 
 NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
 
