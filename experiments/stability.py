@@ -413,7 +413,7 @@ def run_cell(scene, integ, dtype):
 
 def template(message):
     """A message with its numbers and integrator names replaced, to list each kind of message once."""
-    return re.sub(r"'\w+'", "'#'", re.sub(r"-?\d+(\.\d+)?(e[-+]?\d+)?", "#", message))
+    return re.sub(r"-?\d+(\.\d+)?(e[-+]?\d+)?", "#", re.sub(r"'\w+'", "'#'", message))
 
 
 # -----------------------------------------------------------------------------------------
