@@ -27,11 +27,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .forces import Drag, safe_norm, spring_forces, spring_pair_force
+from .forces import Drag, kinetic_energy, safe_norm, spring_energy, spring_forces, spring_pair_force
 from .mesh import Ladder, Mesh, is_concrete, ladder_groups
 
 __all__ = [
     "DIVERGENCE_FACTOR",
+    "ENERGY_GAIN_RTOL",
     "Euler",
     "ForwardEuler",
     "INTEGRATORS",
@@ -49,6 +50,7 @@ __all__ = [
     "simulate",
     "stability_bound",
     "stiffness_mode",
+    "terms_stiffness",
 ]
 
 
@@ -59,17 +61,29 @@ class Status(enum.IntEnum):
     CONVERGED = 1  #: stopped early: max |v| fell below ``tol``
     NONFINITE = 2  #: the state became NaN or inf (see ``first_nonfinite_step``)
     UNSTABLE_DT = 3  #: dt exceeds the stability bound (in-graph check under a transformation)
-    DIVERGED = 4  #: finite, but a spring ended stretched past ``DIVERGENCE_FACTOR`` x the longest rest length
+    DIVERGED = 4  #: finite, but a spring ended stretched past ``DIVERGENCE_FACTOR`` x the mesh's size
+    ENERGY_GAIN = 5  #: finite, but the total energy grew in a scene of conservative and damping forces only
 
 
 class NonFiniteError(FloatingPointError):
     """The simulated state became NaN or inf, or diverged (see :class:`Status`)."""
 
 
-#: A final state with some ``| |x_i - x_j| - r_ij |`` above this factor times
-#: ``max(max r, 1 px)`` counts as diverged: far beyond any deformation a mesh
-#: survives, so normal scenes never trip it, while an explosion that stays
-#: finite (image forces are bounded, so nodes can be flung off the image) does.
+#: A run of a scene whose forces are all conservative (springs and terms with an ``energy``)
+#: or damping reports ``Status.ENERGY_GAIN`` when its total energy (springs + kinetic +
+#: potentials, plus the integrator's :meth:`Integrator.energy_offset`) ends higher than it
+#: started by more than this fraction of the starting energies (``|spring| + |external| +
+#: kinetic``). Such a scene cannot gain energy; a step past a stiffness the stability bound
+#: does not see (the turning normals of an edge term, a huge strain), or a linearly implicit
+#: step that overshoots a strongly nonlinear force, can. Explicit integrators are checked
+#: when the scene is damped (some kd > 0 or kv > 0); implicit ones always.
+ENERGY_GAIN_RTOL = 1e-3
+
+#: A final state with some ``| |x_i - x_j| - r_ij |`` above this factor times the mesh's
+#: size, ``max(longest rest length, longest starting length, 1 px)``, counts as diverged:
+#: far beyond any deformation a mesh survives, so normal scenes never trip it, while an
+#: explosion that stays finite (image forces are bounded, so nodes can be flung off the
+#: image) does.
 DIVERGENCE_FACTOR = 10.0
 
 
@@ -110,6 +124,16 @@ class Integrator:
     def amplification(self, w2, g, dt):  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def energy_offset(self, f, v, inv_mass, dt):
+        """Correction that turns the energy into the quantity a stable step keeps.
+
+        ``f`` (2, N) is the conservative force. The total energy plus this is conserved
+        exactly on linear forces by the symplectic integrators (Euler, Verlet), so that an
+        energy check is not fooled by their O(dt) oscillation of the plain energy. 0 for
+        the others (on linear forces their energy does not grow when they are stable).
+        """
+        return jnp.zeros((), f.dtype)
+
 
 @dataclasses.dataclass(frozen=True)
 class Euler(Integrator):
@@ -129,6 +153,10 @@ class Euler(Integrator):
 
     def amplification(self, w2, g, dt):
         return jnp.array([[1 - w2 * dt * dt, dt * (1 - g * dt)], [-w2 * dt, 1 - g * dt]])
+
+    def energy_offset(self, f, v, inv_mass, dt):
+        # eq. 4 keeps v^2 + w^2 x^2 - dt w^2 x v, i.e. E + (dt/2) f . v
+        return 0.5 * dt * jnp.sum(f * v)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -171,6 +199,10 @@ class Verlet(Integrator):
         x1 = x + v * dt + (0.5 * dt * dt) * a
         a1 = accel(x1, v + a * dt, t + dt)
         return State(x1, v + (0.5 * dt) * (a + a1), a1)
+
+    def energy_offset(self, f, v, inv_mass, dt):
+        # velocity Verlet keeps v^2 + w^2 x^2 (1 - w^2 dt^2 / 4), i.e. E - (dt^2/8) sum |f|^2 / m
+        return -0.125 * dt * dt * jnp.sum(f * f * inv_mass[None, :])
 
     def amplification(self, w2, g, dt):
         h = dt
@@ -227,7 +259,11 @@ class ImplicitEuler(Integrator):
     Cost: one linearisation plus ``maxiter`` Jacobian-vector products per step
     (about 2-3 force evaluations each), so 10-50x an eq. 4 step. Accuracy:
     first order, and numerically damped: it loses energy at large dt, so it is
-    for reaching equilibria quickly, not for accurate transients.
+    for reaching equilibria quickly, not for accurate transients. It has no
+    time-step bound on linear forces, but one linearised step can overshoot a
+    strongly nonlinear force (a steep image edge, a huge strain) and gain
+    energy; :func:`simulate` checks the energy after the scan
+    (``Status.ENERGY_GAIN``).
     """
 
     name: ClassVar[str] = "implicit_euler"
@@ -415,11 +451,40 @@ def stability_bound(integrator, w2, g):
     return jnp.where(w > 0, lo, jnp.inf)
 
 
+def terms_stiffness(terms, mesh):
+    """Summed stiffness bound of the force terms, force per px (0 when none declares one).
+
+    A term declares how stiff it is with a method ``max_stiffness(mesh)``: an
+    upper bound of the norm of its Jacobian ``df/dx`` (image forces: ``k_ext``
+    times the largest curvature of the field; a user force: its spring
+    constant). A term holding other terms in a ``terms`` tuple (a sum of terms)
+    contributes theirs. Terms without it (translation, rotation, drag) add 0.
+    """
+    total = jnp.zeros((), mesh.x.dtype)
+    for term in terms:
+        fn = getattr(term, "max_stiffness", None)
+        if callable(fn):
+            total = total + jnp.asarray(fn(mesh), mesh.x.dtype)
+        elif isinstance(getattr(term, "terms", None), (tuple, list)):
+            total = total + terms_stiffness(term.terms, mesh)
+    return total
+
+
+def _with_terms(w2, k_terms, inv_mass):
+    """Stiffest mode with the force terms' stiffness added: ``lambda_max(A + B) <= lambda_max(A) + ||B||``."""
+    return w2 + k_terms * jnp.max(inv_mass, initial=0.0)
+
+
 @functools.partial(jax.jit, static_argnums=0)
-def _dt_bound(integ, mesh, kv, inv_mass):
-    """(bound, w2, g) in one compiled call (the guard runs on every concrete simulate call)."""
+def _dt_bound(integ, mesh, kv, inv_mass, terms=()):
+    """(bound, w2, g, k_terms) in one compiled call (the guard runs on every concrete simulate call).
+
+    ``w2`` includes the force terms' stiffness ``k_terms`` (see :func:`terms_stiffness`).
+    """
     w2, g = stiffness_mode(mesh, kv=kv, inv_mass=inv_mass)
-    return stability_bound(integ, w2, g), w2, g
+    k_terms = terms_stiffness(terms, mesh)
+    w2 = _with_terms(w2, k_terms, inv_mass)
+    return stability_bound(integ, w2, g), w2, g, k_terms
 
 
 # -----------------------------------------------------------------------------------------
@@ -446,6 +511,10 @@ class SimulationInfo:
         Largest node speed ``|v_i|`` at the end.
     dt_bound : float
         The integrator's stability bound for this mesh (inf for implicit ones).
+    energy : (2,) float or None
+        Total energy (springs + kinetic + external potentials + the integrator's
+        ``energy_offset``) at the start and at the end, when it was checked (scenes of
+        conservative and damping forces, no actuation), else None.
     """
 
     trajectory: Any
@@ -455,6 +524,7 @@ class SimulationInfo:
     first_nonfinite_step: Any
     max_speed: Any
     dt_bound: Any
+    energy: Any = None
 
 
 @jax.tree_util.register_dataclass
@@ -495,10 +565,11 @@ def _max_speed(v):
 
 @functools.partial(
     jax.jit,
-    static_argnames=("integ", "steps", "record_every", "checkpoint", "use_tol", "want_bound", "structured"),
+    static_argnames=("integ", "steps", "record_every", "checkpoint", "use_tol", "want_bound", "structured",
+                     "check_energy"),
 )
 def _simulate_core(mesh, dt, terms, inv_mass, tol, kv_bound, actuation, *, integ, steps, record_every,
-                   checkpoint, use_tol, want_bound, structured):
+                   checkpoint, use_tol, want_bound, structured, check_energy=False):
     dtype = mesh.x.dtype
     dt = jnp.asarray(dt, dtype)
 
@@ -558,20 +629,40 @@ def _simulate_core(mesh, dt, terms, inv_mass, tol, kv_bound, actuation, *, integ
     rest_end = mesh.rest if actuation is None else actuation.rest(k.astype(dtype) * dt)
     d_end = state.x[:, mesh.springs[:, 0]] - state.x[:, mesh.springs[:, 1]]
     strain = jnp.max(jnp.abs(safe_norm(d_end, axis=0) - rest_end)) if mesh.springs.shape[0] else jnp.zeros((), dtype)
-    diverged = strain > DIVERGENCE_FACTOR * jnp.maximum(jnp.max(rest_end, initial=0.0), 1.0)
+    # the mesh's own scale: its longest rest or starting length (a mesh that starts far from
+    # its rest lengths, e.g. after jm.scale(mesh, factor=0.01), has not diverged at step 1)
+    size = jnp.maximum(jnp.max(rest_end, initial=0.0), jnp.max(mesh.lengths(), initial=0.0))
+    diverged = strain > DIVERGENCE_FACTOR * jnp.maximum(size, 1.0)
     if want_bound:
-        frozen = jax.lax.stop_gradient((mesh, kv_bound, inv_mass))
+        frozen = jax.lax.stop_gradient((mesh, kv_bound, inv_mass, terms))
         w2, g = stiffness_mode(frozen[0], kv=frozen[1], inv_mass=frozen[2])
+        w2 = _with_terms(w2, terms_stiffness(frozen[3], frozen[0]), frozen[2])
         bound = jax.lax.stop_gradient(stability_bound(integ, w2, g))
     else:
         bound = jnp.asarray(jnp.nan, dtype)
+    gained = jnp.zeros((), bool)
+    energy = None
+    if check_energy:
+        frozen = jax.lax.stop_gradient((mesh, terms, x0, v0, state.x, state.v, inv_mass, dt))
+        m0, tt, xa, va, xb, vb, im, h = frozen
+        (e0, scale), (e1, _) = (_scene_energy(integ, m0, tt, x_, v_, im, h) for x_, v_ in ((xa, va), (xb, vb)))
+        gained = e1 - e0 > ENERGY_GAIN_RTOL * scale
+        if integ.explicit:
+            drag = kv_bound if kv_bound is not None else jnp.zeros((), dtype)
+            gained = gained & ((jnp.max(mesh.kd, initial=0.0) > 0) | (drag > 0))
+        energy = jnp.stack([e0, e1])
     status = jnp.where(
         bad >= 0,
         Status.NONFINITE,
         jnp.where(
             diverged,
             Status.DIVERGED,
-            jnp.where(want_bound & (dt > bound), Status.UNSTABLE_DT, jnp.where(done, Status.CONVERGED, Status.OK)),
+            jnp.where(
+                gained,
+                Status.ENERGY_GAIN,
+                jnp.where(want_bound & (dt > bound), Status.UNSTABLE_DT,
+                          jnp.where(done, Status.CONVERGED, Status.OK)),
+            ),
         ),
     ).astype(jnp.int32)
     out = dataclasses.replace(mesh, x=state.x.T, v=state.v.T)
@@ -583,8 +674,32 @@ def _simulate_core(mesh, dt, terms, inv_mass, tol, kv_bound, actuation, *, integ
         first_nonfinite_step=bad,
         max_speed=_max_speed(state.v),
         dt_bound=bound,
+        energy=energy,
     )
     return out, info
+
+
+def _conservative(terms) -> bool:
+    """True when every term is drag or has an ``energy(x)`` (a potential, time-independent)."""
+    return all(isinstance(t, Drag) or callable(getattr(t, "energy", None)) for t in terms)
+
+
+def _scene_energy(integ, mesh, terms, x, v, inv_mass, dt):
+    """(energy, scale) of (2, N) positions/velocities: springs + kinetic + the terms' potentials,
+    plus the integrator's :meth:`Integrator.energy_offset`.
+
+    ``scale`` is ``|spring| + |external| + kinetic``, the size the energy check is relative to.
+    """
+    m = dataclasses.replace(mesh, x=x.T, v=v.T)
+    us, ke = spring_energy(m), kinetic_energy(m)
+    potentials = [t for t in terms if not isinstance(t, Drag)]
+    ue = sum((t.energy(x) for t in potentials), jnp.zeros((), x.dtype))
+    zero = jnp.zeros_like(v)
+    f = spring_forces(x, zero, mesh.springs, mesh.rest, mesh.ks, jnp.zeros_like(mesh.kd))
+    for t in potentials:
+        f = f + t(x, zero, jnp.zeros((), x.dtype), mesh)
+    offset = integ.energy_offset(f, v, inv_mass, dt)
+    return us + ke + ue + offset, jnp.abs(us) + jnp.abs(ue) + ke + jnp.finfo(x.dtype).tiny
 
 
 def _is_number_like(a) -> bool:
@@ -652,12 +767,16 @@ def simulate(
         With concrete inputs, raise a ValueError when ``dt`` exceeds the explicit
         integrator's stability bound; under a caller's jit/vmap/grad, compute
         the bound in the graph and report ``Status.UNSTABLE_DT`` in the info.
-        ``False`` is the explicit override.
+        The bound is that of the stiffest spring mode plus the stiffness the
+        force terms declare (``max_stiffness``: image forces, ``k_ext`` times the
+        field's curvature near the mesh; user forces, their spring constant; see
+        :func:`terms_stiffness`). ``False`` is the explicit override.
     raise_on_nonfinite : bool
         With concrete inputs, raise :class:`NonFiniteError` (naming the first bad
-        step) if the state becomes NaN or inf, or diverges while finite
-        (``Status.DIVERGED``). ``False`` reports it only in the info's status
-        (requires ``return_info=True``).
+        step) if the state becomes NaN or inf, diverges while finite
+        (``Status.DIVERGED``), or, on a damped scene whose forces all have an
+        energy, gains energy (``Status.ENERGY_GAIN``, see :data:`ENERGY_GAIN_RTOL`).
+        ``False`` reports it only in the info's status (requires ``return_info=True``).
     structured : bool or None
         Force the ladder slice path (True) or the general scatter path (False);
         None picks the faster one for the mesh (see :func:`internal_forces`).
@@ -730,14 +849,15 @@ def simulate(
 
     bound = None
     if check_stability and concrete and integ.explicit:
-        bound, w2, g = _dt_bound(integ, mesh, kv_b, inv_mass)
+        bound, w2, g, k_terms = _dt_bound(integ, mesh, kv_b, inv_mass, terms)
         bound = float(bound)
         dtv = float(np.asarray(dt))
         if dtv > bound:
             w = math.sqrt(max(float(w2), 0.0))
+            extra = f"; the force terms add stiffness {float(k_terms):.3g}/px" if float(k_terms) else ""
             raise ValueError(
                 f"dt={dtv:.4g} exceeds the stability bound {bound:.4g} of integrator '{integ.name}' "
-                f"for this mesh (stiffest mode w={w:.4g}/time, damping {float(g):.3g}/time); "
+                f"for this mesh (stiffest mode w={w:.4g}/time, damping {float(g):.3g}/time{extra}); "
                 f"lower dt below {bound:.4g}, choose integrator='implicit_euler', "
                 "or pass check_stability=False to override"
             )
@@ -757,6 +877,7 @@ def simulate(
         use_tol=tol is not None,
         want_bound=want_bound,
         structured=structured,
+        check_energy=bool(actuation is None and _conservative(terms)),
     )
     if bound is not None:
         info = dataclasses.replace(info, dt_bound=jnp.asarray(bound, dtype))
@@ -774,8 +895,15 @@ def simulate(
             )
         if int(info.status) == Status.DIVERGED:
             raise NonFiniteError(
-                f"simulate: the mesh diverged (a spring ended more than {DIVERGENCE_FACTOR:g}x the longest rest "
-                f"length away from its rest length) with integrator '{integ.name}', dt={float(np.asarray(dt)):.4g}; "
+                f"simulate: the mesh diverged (a spring ended more than {DIVERGENCE_FACTOR:g}x the mesh's size away "
+                f"from its rest length) with integrator '{integ.name}', dt={float(np.asarray(dt)):.4g}; "
                 "lower dt, add damping (kv), or weaken the external forces (k_ext)"
+            )
+        if int(info.status) == Status.ENERGY_GAIN:
+            e0, e1 = (float(e) for e in np.asarray(info.energy))
+            raise NonFiniteError(
+                f"simulate: the total energy grew from {e0:.4g} to {e1:.4g} although every force in the scene is "
+                f"conservative or damping, with integrator '{integ.name}', dt={float(np.asarray(dt)):.4g}: the "
+                "steps overshoot a nonlinear force; lower dt, or weaken the external forces (k_ext)"
             )
     return (out, info) if return_info else out
