@@ -40,6 +40,7 @@ from .integrate import SimulationInfo as SimulationInfo
 from .integrate import Status as Status
 from .integrate import Verlet as Verlet
 from .integrate import internal_forces as internal_forces
+from .integrate import max_stable_dt as max_stable_dt
 from .integrate import simulate as simulate
 from .integrate import stability_bound as stability_bound
 from .integrate import stiffness_mode as stiffness_mode

@@ -52,7 +52,7 @@ from .image import (
     image_potential,
     intensity_field,
 )
-from .integrate import simulate
+from .integrate import max_stable_dt, simulate
 from .mesh import Mesh
 
 __all__ = ["DynamicConfig", "SegmentInfo", "boundary_energy_fn", "segment", "transform_mask"]
@@ -82,8 +82,9 @@ class DynamicConfig:
     k_reg : float
         Strength of the region term (:class:`jaxmesh.image.RegionForce`); 0 turns it off.
     dt, kv, steps, tol
-        Time step, drag, maximum steps per stage, and the convergence tolerance
-        on max |v| (px per time unit).
+        Time step (the largest used: each stage takes at most 90% of its
+        scene's stability bound), drag, maximum steps per stage, and the
+        convergence tolerance on max |v| (px per time unit).
     integrator : str
         Integrator of the deformation stages (``"euler"``, paper eq. 4, by default).
     shift, shift_step : float
@@ -356,21 +357,29 @@ def _segment_dynamic(image, init_mask, cfg: DynamicConfig, *, init_mesh=None, dt
 
     # 3. pose dynamics: translation and rotation forces plus global scale actuation
     if cfg.pose_steps:
-        q = np.asarray(_pose_dynamics(coarse, x0, c0, mesh0.mass, jnp.asarray(q, dt_), jnp.asarray(0.5, dt_),
-                                      jnp.asarray(0.5, dt_), jnp.zeros(cfg.pose_steps)), np.float64)
-        e = float(boundary_energy_fn(coarse)(_similarity(x0, c0, jnp.asarray(q, dt_))))
-        stages.append(dict(stage="pose dynamics", sigma=cfg.sigmas[0], steps=cfg.pose_steps, status="OK", energy=e))
+        e_grid = stages[-1]["energy"]
+        q_dyn = np.asarray(_pose_dynamics(coarse, x0, c0, mesh0.mass, jnp.asarray(q, dt_), jnp.asarray(0.5, dt_),
+                                          jnp.asarray(0.5, dt_), jnp.zeros(cfg.pose_steps)), np.float64)
+        e = float(boundary_energy_fn(coarse)(_similarity(x0, c0, jnp.asarray(q_dyn, dt_))))
+        # the pose dynamics must not undo the grid: a non-finite or higher-energy pose (very strong image
+        # forces make the rigid-body dynamics unstable) is reported and the grid's pose kept
+        ok = bool(np.all(np.isfinite(q_dyn))) and np.isfinite(e) and e <= e_grid
+        if ok:
+            q = q_dyn
+        stages.append(dict(stage="pose dynamics", sigma=cfg.sigmas[0], steps=cfg.pose_steps,
+                           status="OK" if ok else "REVERTED to the grid pose", energy=e if ok else e_grid))
     mesh = transform_mesh(mesh0, angle=float(q[2]), scale=float(np.exp(q[3])), translation=tuple(q[:2]),
                           center=tuple(np.asarray(c0)))
 
     # 4. deformation, coarse to fine
     def run(mesh, sigma, name):
         term = fields.terms(sigma, mesh, polarity=polarity, per_edge=per_edge)
-        out, info = simulate(mesh, dt=cfg.dt, steps=cfg.steps, kv=cfg.kv, forces=(term,), tol=cfg.tol,
-                             integrator=cfg.integrator,
-                             return_info=True)
+        # dt is at most 90% of the scene's stability bound (strong image forces lower it)
+        dt = min(cfg.dt, 0.9 * max_stable_dt(mesh, integrator=cfg.integrator, kv=cfg.kv, forces=(term,)))
+        out, info = simulate(mesh, dt=dt, steps=cfg.steps, kv=cfg.kv, forces=(term,), tol=cfg.tol,
+                             integrator=cfg.integrator, return_info=True)
         e = float(boundary_energy_fn(term)(out.x))
-        stages.append(dict(stage=name, sigma=sigma, steps=int(info.steps_taken),
+        stages.append(dict(stage=name, sigma=sigma, steps=int(info.steps_taken), dt=dt,
                            status=_status_name(int(info.status)), energy=e))
         return out, e
 

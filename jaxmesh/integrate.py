@@ -47,6 +47,7 @@ __all__ = [
     "Verlet",
     "get_integrator",
     "internal_forces",
+    "max_stable_dt",
     "simulate",
     "stability_bound",
     "stiffness_mode",
@@ -485,6 +486,24 @@ def _dt_bound(integ, mesh, kv, inv_mass, terms=()):
     k_terms = terms_stiffness(terms, mesh)
     w2 = _with_terms(w2, k_terms, inv_mass)
     return stability_bound(integ, w2, g), w2, g, k_terms
+
+
+def max_stable_dt(mesh: Mesh, *, integrator="euler", kv=None, forces=(), fixed=None) -> float:
+    """The explicit integrator's stability bound for this scene (what :func:`simulate` checks dt against).
+
+    The stiffest spring mode (:func:`stiffness_mode`) plus the force terms'
+    stiffness (:func:`terms_stiffness`); ``inf`` for implicit integrators.
+    Concrete inputs only (it returns a Python float).
+    """
+    integ = get_integrator(integrator)
+    if not integ.explicit:
+        return float("inf")
+    dtype = mesh.x.dtype
+    inv_mass = 1.0 / mesh.mass
+    if fixed is not None:
+        inv_mass = inv_mass.at[jnp.asarray(fixed, jnp.int32).reshape(-1)].set(0.0)
+    kv_b = None if kv is None else jnp.asarray(kv, dtype)
+    return float(_dt_bound(integ, mesh, kv_b, inv_mass, tuple(forces))[0])
 
 
 # -----------------------------------------------------------------------------------------
