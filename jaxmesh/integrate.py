@@ -77,7 +77,8 @@ class NonFiniteError(FloatingPointError):
 #: kinetic``). Such a scene cannot gain energy; a step past a stiffness the stability bound
 #: does not see (the turning normals of an edge term, a huge strain), or a linearly implicit
 #: step that overshoots a strongly nonlinear force, can. Explicit integrators are checked
-#: when the scene is damped (some kd > 0 or kv > 0); implicit ones always.
+#: when the scene is damped (some kd > 0 or kv > 0); implicit ones always. A floor of 1000x
+#: the energies' rounding noise (``sum ks (eps |x|)^2``) keeps a mesh at rest from tripping it.
 ENERGY_GAIN_RTOL = 1e-3
 
 #: A final state with some ``| |x_i - x_j| - r_ij |`` above this factor times the mesh's
@@ -665,7 +666,11 @@ def _simulate_core(mesh, dt, terms, inv_mass, tol, kv_bound, actuation, *, integ
         frozen = jax.lax.stop_gradient((mesh, terms, x0, v0, state.x, state.v, inv_mass, dt))
         m0, tt, xa, va, xb, vb, im, h = frozen
         (e0, scale), (e1, _) = (_scene_energy(integ, m0, tt, x_, v_, im, h) for x_, v_ in ((xa, va), (xb, vb)))
-        gained = e1 - e0 > ENERGY_GAIN_RTOL * scale
+        # plus a floor at the energies' rounding noise: a spring's length is known to about
+        # eps * |x|, so near rest the energies differ by noise of order sum ks (eps |x|)^2
+        big = jnp.max(jnp.abs(xa)) + jnp.max(m0.rest, initial=0.0) + 1.0
+        noise = jnp.sum(m0.ks) * (jnp.finfo(dtype).eps * big) ** 2
+        gained = e1 - e0 > ENERGY_GAIN_RTOL * scale + 1e3 * noise
         if integ.explicit:
             drag = kv_bound if kv_bound is not None else jnp.zeros((), dtype)
             gained = gained & ((jnp.max(mesh.kd, initial=0.0) > 0) | (drag > 0))

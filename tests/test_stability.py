@@ -319,3 +319,16 @@ def test_cli_segment_extreme_k_ext_fails_cleanly(tmp_path):
     assert r.returncode == 2, (r.stdout, r.stderr)
     assert len(r.stderr.strip().splitlines()) == 1 and "error:" in r.stderr, r.stderr
     assert not out.exists() or not any(out.iterdir())  # neither a NaN nor an empty mask was written
+
+
+def test_energy_check_ignores_rounding_noise_at_rest():
+    import dataclasses
+
+    import jaxmesh as jm
+
+    # a mesh at rest, moved rigidly far from the origin: its energy is pure float32 rounding noise
+    mesh = jm.ribbon(n_medial=30, length=290.0, width=30.0, center=(128.0, 128.0), dtype="float32")
+    mesh = dataclasses.replace(mesh, x=mesh.x + 0.3)
+    for kv in (None, 0.0, 0.5):
+        _, info = jm.simulate(mesh, dt=0.05, steps=2000, kv=kv, return_info=True)
+        assert int(info.status) in (jm.Status.OK, jm.Status.CONVERGED)
