@@ -167,7 +167,8 @@ def report(rows, out: Path, quick):
              "| configuration | method | n_medial | dtype | model | mean Dice | near | far | min | median HD95 px | "
              "median s |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['config']} | {r['method']} | {r['n_medial']} | {r['dtype']} | {'yes' if r['model'] else 'no'}"
+        used = "yes" if r["model"] else "no"
+        lines.append(f"| {r['config']} | {r['method']} | {r['n_medial']} | {r['dtype']} | {used}"
                      f" | {r['mean_dice']:.3f} | {r['near_dice']:.3f} | {r['far_dice']:.3f} | {r['min_dice']:.3f} | "
                      f"{r['hd95_px']:.2f} | {r['seconds']:.3f} |")
     lines += ["", f"Most accurate: **{best['config']}** (mean Dice {best['mean_dice']:.3f}, {best['seconds']:.3f} s).",

@@ -59,7 +59,8 @@ def _cmd_segment(args) -> int:
     t0 = time.perf_counter()
     mask, mesh, info = jm.segment(image, init, method=args.method, model=model, **options)
     elapsed = time.perf_counter() - t0
-    line = f"jaxmesh segment: {args.method} fit in {elapsed:.2f} s ({info.seconds:.2f} s fitting), area {int(mask.sum())} px"
+    line = (f"jaxmesh segment: {args.method} fit in {elapsed:.2f} s ({info.seconds:.2f} s fitting), "
+            f"area {int(mask.sum())} px")
     title = f"jaxmesh segment ({args.method}{', shape model' if model is not None else ''})"
     if reference is not None:
         s = summary(mask, reference, pixel_mm=args.pixel_mm)

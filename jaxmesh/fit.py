@@ -46,11 +46,11 @@ from .image import (
     PolarityEdgeForce,
     PolygonEdgeForce,
     RegionForce,
-    region_field,
     _as_image,
     estimate_polarity,
     image_potential,
     intensity_field,
+    region_field,
 )
 from .integrate import max_stable_dt, simulate
 from .mesh import Mesh

@@ -43,7 +43,7 @@ import numpy as np
 import optax
 
 from .equilibrium import equilibrium
-from .fit import DynamicConfig, _check_inputs, _Fields, _grid_energies, _per_edge, _similarity, boundary_energy_fn
+from .fit import DynamicConfig, _check_inputs, _Fields, _grid_energies, _per_edge, _similarity
 from .image import estimate_polarity
 from .mesh import Mesh
 
@@ -367,7 +367,7 @@ def _lbfgs_stage(cfg, specs, iters, theta, x_warm, prob, group):
 
     prev = np.inf
     n = 0
-    for n in range(1, iters + 1):
+    for n in range(1, iters + 1):  # noqa: B007 - n is the iteration count returned
         free, state, value = step(free, state)
         value = float(value)
         if not np.isfinite(value) or abs(prev - value) <= cfg.tol * max(abs(value), 1.0):

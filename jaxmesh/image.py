@@ -216,7 +216,7 @@ class ImageField:
     scale: Any = 1.0
 
     @classmethod
-    def from_arrays(cls, *channels, dtype=None, scale=1.0) -> "ImageField":
+    def from_arrays(cls, *channels, dtype=None, scale=1.0) -> ImageField:
         """Build a field from (H, W) numpy arrays (padded here)."""
         stack = np.stack([np.asarray(c, np.float64) for c in channels])
         padded = np.pad(stack, ((0, 0), (2, 2), (2, 2)), mode="edge")

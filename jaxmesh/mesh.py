@@ -327,7 +327,7 @@ class Mesh:
         d = self.x[..., self.springs[..., 0], :] - self.x[..., self.springs[..., 1], :]
         return safe_norm(d, axis=-1)
 
-    def at_rest(self) -> "Mesh":
+    def at_rest(self) -> Mesh:
         """The same mesh with rest lengths set to the current spring lengths and v = 0."""
         return dataclasses.replace(self, rest=self.lengths(), v=jnp.zeros_like(self.v))
 
@@ -338,7 +338,7 @@ class Mesh:
         )
         return self.x[..., idx, :] if self.x.ndim == 2 else jnp.take_along_axis(self.x, idx[..., None], -2)
 
-    def astype(self, dtype) -> "Mesh":
+    def astype(self, dtype) -> Mesh:
         """The same mesh with every floating field cast to ``dtype``."""
         return dataclasses.replace(self, **{n: jnp.asarray(getattr(self, n), dtype) for n in _FLOAT_FIELDS})
 

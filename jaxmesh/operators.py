@@ -112,6 +112,14 @@ def _direction(value, name, op, dtype):
 # -----------------------------------------------------------------------------------------
 # Geometry helpers (pure jnp, gradient-safe)
 # -----------------------------------------------------------------------------------------
+def _region_args(mesh, op, center, radius, amplitude):
+    """Checked ``(dtype, C, R, K)`` of a region operator (ValueError naming ``op`` and the bad value)."""
+    _check_mesh(mesh, op)
+    dt = mesh.x.dtype
+    return (dt, _point(center, "center", op, dt), _scalar(radius, "radius", op, dt),
+            _scalar(amplitude, "amplitude", op, dt))
+
+
 def _endpoints(mesh):
     return mesh.x[mesh.springs[:, 0]], mesh.x[mesh.springs[:, 1]]
 
@@ -268,11 +276,7 @@ def bulge(mesh: Mesh, *, center, radius, amplitude) -> Mesh:
     >>> mesh = jm.ribbon(n_medial=21)
     >>> fat = jm.bulge(mesh, center=(128.0, 128.0), radius=40.0, amplitude=1.5)
     """
-    _check_mesh(mesh, "bulge")
-    dt = mesh.x.dtype
-    c = _point(center, "center", "bulge", dt)
-    r = _scalar(radius, "radius", "bulge", dt)
-    k = _scalar(amplitude, "amplitude", "bulge", dt)
+    dt, c, r, k = _region_args(mesh, "bulge", center, radius, amplitude)
     xi, xj = _endpoints(mesh)
     mid = 0.5 * (xi + xj)
     line = c[None] - mid
@@ -305,11 +309,7 @@ def stretch(mesh: Mesh, *, center, radius, amplitude, direction) -> Mesh:
     >>> mesh = jm.ribbon(n_medial=21)
     >>> longer = jm.stretch(mesh, center=(128.0, 128.0), radius=60.0, amplitude=1.5, direction=(0.0, 1.0))
     """
-    _check_mesh(mesh, "stretch")
-    dt = mesh.x.dtype
-    c = _point(center, "center", "stretch", dt)
-    r = _scalar(radius, "radius", "stretch", dt)
-    k = _scalar(amplitude, "amplitude", "stretch", dt)
+    dt, c, r, k = _region_args(mesh, "stretch", center, radius, amplitude)
     dvec = _direction(direction, "direction", "stretch", dt)
     xi, xj = _endpoints(mesh)
     d = safe_norm(c[None] - 0.5 * (xi + xj), axis=-1)
@@ -339,11 +339,7 @@ def local_scale(mesh: Mesh, *, center, radius, amplitude) -> Mesh:
     >>> mesh = jm.ribbon(n_medial=21)
     >>> big_end = jm.local_scale(mesh, center=(128.0, 200.0), radius=40.0, amplitude=1.4)
     """
-    _check_mesh(mesh, "local_scale")
-    dt = mesh.x.dtype
-    c = _point(center, "center", "local_scale", dt)
-    r = _scalar(radius, "radius", "local_scale", dt)
-    k = _scalar(amplitude, "amplitude", "local_scale", dt)
+    dt, c, r, k = _region_args(mesh, "local_scale", center, radius, amplitude)
     xi, xj = _endpoints(mesh)
     d = safe_norm(c[None] - 0.5 * (xi + xj), axis=-1)
     w = jnp.clip(1.0 - d / r, 0.0, 1.0)
@@ -412,11 +408,7 @@ def bend(mesh: Mesh, *, center, radius, amplitude) -> Mesh:
     >>> mesh = jm.ribbon(n_medial=21)
     >>> curved = jm.bend(mesh, center=(128.0, 128.0), radius=50.0, amplitude=1.3)
     """
-    _check_mesh(mesh, "bend")
-    dt = mesh.x.dtype
-    c = _point(center, "center", "bend", dt)
-    r = _scalar(radius, "radius", "bend", dt)
-    k = _scalar(amplitude, "amplitude", "bend", dt)
+    dt, c, r, k = _region_args(mesh, "bend", center, radius, amplitude)
     hl, hr = _half_widths(mesh, "bend")
     xi, xj = _endpoints(mesh)
     fr = medial_frame(mesh, 0.5 * (xi + xj))
@@ -469,11 +461,7 @@ def taper(mesh: Mesh, *, center, radius, amplitude, direction=None) -> Mesh:
     >>> mesh = jm.ribbon(n_medial=21)
     >>> wedge = jm.taper(mesh, center=(128.0, 128.0), radius=110.0, amplitude=1.5)
     """
-    _check_mesh(mesh, "taper")
-    dt = mesh.x.dtype
-    c = _point(center, "center", "taper", dt)
-    r = _scalar(radius, "radius", "taper", dt)
-    k = _scalar(amplitude, "amplitude", "taper", dt)
+    dt, c, r, k = _region_args(mesh, "taper", center, radius, amplitude)
     if direction is None:
         dvec = medial_frame(mesh, c[None])["tangent"][0]
     else:

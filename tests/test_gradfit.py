@@ -140,7 +140,7 @@ def test_batch_equals_single_fits():
         inits.append(jm.transform_mask(data.load_mni_slice(6 - x)[1], translation=(2.0, 2.0)))
     cfg = GradientConfig(stages=(("pose", 20), ("pose+ops", 20)))
     batch = fit_batch(imgs, inits, config=cfg)
-    for (bm, bmesh), img, init in zip(batch, imgs, inits):
+    for (_, bmesh), img, init in zip(batch, imgs, inits):
         m, mesh, _ = fit_gradient(img, init, config=cfg)
         np.testing.assert_allclose(np.asarray(bmesh.x), np.asarray(mesh.x), atol=1e-3)
 
