@@ -301,26 +301,36 @@ def _scene(dtype):
     return mesh, ramp
 
 
-def bench_accuracy(quick, T=10.0):
+def bench_accuracy(quick, T=10.0, grid=None, ref_dt=None):
+    # float64 rows and the float64 reference need x64; without it JAX would quietly
+    # truncate them to float32 (and the reference would carry float32 rounding error).
+    with jax.enable_x64(True):
+        return _bench_accuracy(quick, T, grid, ref_dt)
+
+
+def _bench_accuracy(quick, T, grid, ref_dt):
     import jaxmesh as jm
 
     kv = 0.2
     mesh64, ramp64 = _scene("float64")
-    ref_dt = 1e-3 if quick else 1e-4
+    if ref_dt is None:
+        ref_dt = 1e-3 if quick else 1e-4
     ref = jm.simulate(mesh64, dt=ref_dt, steps=int(round(T / ref_dt)), integrator="rk4", kv=kv, actuation=ramp64)
     ref_x = np.asarray(ref.x)
-    grid = {
+    default_grid = {
         "euler": [0.005, 0.01, 0.02, 0.04, 0.08, 0.125],
         "forward_euler": [0.005, 0.01, 0.02, 0.04, 0.08],
         "verlet": [0.005, 0.01, 0.02, 0.04, 0.08],
         "rk4": [0.01, 0.02, 0.05, 0.1, 0.2, 0.25],
         "implicit_euler": [0.05, 0.1, 0.25, 0.5, 1.0],
     }
-    if quick:
-        grid = {k: v[-3:] for k, v in grid.items()}
+    if grid is None:
+        grid = {k: v[-3:] for k, v in default_grid.items()} if quick else default_grid
     rows = []
     for dtype in ("float32", "float64"):
         mesh, ramp = _scene(dtype)
+        if mesh.x.dtype != jnp.dtype(dtype):
+            raise RuntimeError(f"accuracy rows asked for {dtype} but got {mesh.x.dtype}")
         for integ, dts in grid.items():
             for dt in dts:
                 steps = int(round(T / dt))
@@ -336,7 +346,7 @@ def bench_accuracy(quick, T=10.0):
                 rows.append(dict(integrator=integ, dt=dt, dtype=dtype, steps=steps, seconds=t, rms_px=err,
                                  status=status))
     cheapest = {}
-    for level in (1.0, 0.1, 0.01, 1e-3):
+    for level in (1.0, 0.1, 0.01, 1e-3, 1e-4, 1e-5):
         ok = [r for r in rows if r["status"] == "ok" and r["rms_px"] <= level]
         cheapest[level] = min(ok, key=lambda r: r["seconds"]) if ok else None
     return rows, cheapest
