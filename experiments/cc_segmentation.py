@@ -15,6 +15,8 @@ shape) moved by a similarity transform (near: ~3 px, 3 degrees, 5% small; far:
 Methods (all given the same image and init mask):
 
 * ``jaxmesh``: ``jm.segment(image, init)`` with its defaults (``method="dynamic"``);
+* ``jaxmesh gradient+model``: ``jm.segment(image, init, method="gradient", model=...)``
+  with a shape model trained on other shapes' masks (see :func:`model_for`);
 * ``chan_vese``: ``skimage.segmentation.morphological_chan_vese``;
 * ``geodesic``: ``morphological_geodesic_active_contour`` on ``inverse_gaussian_gradient``;
 * ``snake``: ``active_contour`` from the init's boundary.
@@ -59,6 +61,7 @@ STARTS = {
     "near": dict(translation=(2.0, 2.0), angle=3.0, scale=0.95),
     "far": dict(translation=(-4.0, -8.0), angle=6.0, scale=0.9),
 }
+METHODS = ("jaxmesh", "jaxmesh gradient+model", "chan_vese", "geodesic", "snake")
 BASELINE_GRID = {
     "chan_vese": dict(num_iter=[60, 150], smoothing=[1, 2, 3], lambda2=[1.0, 2.0]),
     "geodesic": dict(num_iter=[100, 250], smoothing=[1, 2], balloon=[-1, 0, 1], sigma=[1.0, 2.0]),
@@ -107,7 +110,7 @@ def make_cases(quick: bool):
         for kind in perts:
             i2, r2, s2, mm = perturb(img, ref, src, kind, rng)
             cases.append(dict(dataset="MNI", name=f"x={x} {kind}", image=i2, ref=r2, src=s2, pixel_mm=mm,
-                              perturbation=kind))
+                              perturbation=kind, train=("MNI", x)))
     seeds = range(2) if quick else range(8)
     mean_shape = data.cc_phantom(0, vary=False)
     for seed in seeds:
@@ -116,7 +119,7 @@ def make_cases(quick: bool):
         for kind in (("none",) if quick else ("none", "invert", "rotate")):
             i2, r2, s2, mm = perturb(ph.image, ph.mask, src, kind, rng)
             cases.append(dict(dataset="phantom", name=f"seed={100 + seed} {kind}", image=i2, ref=r2, src=s2,
-                              pixel_mm=mm, perturbation=kind))
+                              pixel_mm=mm, perturbation=kind, train=("phantom",)))
     return cases
 
 
@@ -202,21 +205,47 @@ def tune_baselines(cases, quick):
 # ------------------------------------------------------------------------------------------
 # main
 # ------------------------------------------------------------------------------------------
+_MODELS: dict = {}
+
+
+def model_for(case):
+    """The shape model of a case, trained on masks of *other* shapes (never the case's reference).
+
+    MNI: the references of the other six slices (leave one out); phantoms: six
+    phantoms of seeds not used as test cases.
+    """
+    key = case["train"]
+    if key not in _MODELS:
+        if key[0] == "MNI":
+            masks = [data.load_mni_slice(k)[1] for k in data.mni_slices() if k != key[1]]
+        else:
+            masks = [data.cc_phantom(300 + k).mask for k in range(6)]
+        _MODELS[key] = jm.ShapeModel.fit([jm.mesh_from_mask(m, n_medial=30) for m in masks])
+    return _MODELS[key]
+
+
 def run(quick: bool, out: Path):
     cases = make_cases(quick)
     params = tune_baselines(cases, quick)
-    methods = ["jaxmesh", "chan_vese", "geodesic", "snake"]
-    # compile jaxmesh once so the timing below is the fit itself
-    jm.segment(cases[0]["image"], init_mask(cases[0], "near"))
+    methods = METHODS
     rows = []
+    warm = set()
     for case in cases:
         for start in STARTS:
             init = init_mask(case, start)
             base = summary(init, case["ref"], pixel_mm=case["pixel_mm"])
+            # compile first (per model and image shape) so the timing below is the fit itself
+            key = (case["train"], case["image"].shape)
+            if key not in warm:
+                jm.segment(case["image"], init)
+                jm.segment(case["image"], init, method="gradient", model=model_for(case))
+                warm.add(key)
             for method in methods:
                 t0 = time.perf_counter()
                 if method == "jaxmesh":
                     mask, mesh, info = jm.segment(case["image"], init)
+                elif method == "jaxmesh gradient+model":
+                    mask, mesh, info = jm.segment(case["image"], init, method="gradient", model=model_for(case))
                 else:
                     mask, mesh = run_baseline(method, case["image"], init, params[method]), None
                 seconds = time.perf_counter() - t0
@@ -225,8 +254,8 @@ def run(quick: bool, out: Path):
                                  start=start, method=method, init_dice=base["dice"], seconds=seconds, **s))
                 if method == "jaxmesh":
                     case.setdefault("fits", {})[start] = (mask, mesh, init, s["dice"])
-            print(f"{case['dataset']:8s} {case['name']:18s} " + " ".join(
-                f"{r['start']}/{r['method']}={r['dice']:.3f}" for r in rows[-8:]), flush=True)
+        print(f"{case['dataset']:8s} {case['name']:18s} " + " ".join(
+            f"{r['start']}/{r['method']}={r['dice']:.3f}" for r in rows[-2 * len(methods):]), flush=True)
     write_report(rows, params, cases, out, quick)
     return rows
 
@@ -250,20 +279,21 @@ def write_report(rows, params, cases, out: Path, quick: bool):
              "median HD95 mm | median MCD px | median s |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for ds in ("MNI", "phantom"):
         for start in STARTS:
-            for method in ("jaxmesh", "chan_vese", "geodesic", "snake"):
+            for method in METHODS:
                 a = _agg(rows, dataset=ds, start=start, method=method)
                 if a:
                     lines.append(f"| {ds} | {start} | {method} | {a['n']} | {a['init']:.2f} | {a['dice']:.3f} | "
                                  f"{a['dice_min']:.3f} | {a['below80']} | {a['hd95_px']:.2f} | {a['hd95_mm']:.2f} | "
                                  f"{a['mcd_px']:.2f} | {a['seconds']:.3f} |")
-    lines += ["", "jaxmesh by perturbation (mean Dice, near / far):", "",
-              "| data | perturbation | near | far |", "|---|---|---|---|"]
+    lines += ["", "jaxmesh by perturbation (mean Dice, near / far; dynamic, then gradient + model):", "",
+              "| data | perturbation | dynamic near | dynamic far | gradient near | gradient far |",
+              "|---|---|---|---|---|---|"]
     for ds in ("MNI", "phantom"):
         for p in PERTURBATIONS:
-            n = _agg(rows, dataset=ds, perturbation=p, start="near", method="jaxmesh")
-            f = _agg(rows, dataset=ds, perturbation=p, start="far", method="jaxmesh")
-            if n and f:
-                lines.append(f"| {ds} | {p} | {n['dice']:.3f} | {f['dice']:.3f} |")
+            a = [_agg(rows, dataset=ds, perturbation=p, start=st, method=m)
+                 for m in METHODS[:2] for st in STARTS]
+            if all(a):
+                lines.append(f"| {ds} | {p} | " + " | ".join(f"{x['dice']:.3f}" for x in a) + " |")
     # overlays: typical (median) and worst jaxmesh cases
     jx = [(r["dice"], i) for i, r in enumerate(rows) if r["method"] == "jaxmesh"]
     jx.sort()

@@ -9,7 +9,8 @@ slices (leave one out; x = 0 uses x = 1..6 as in the shape-model issue), from a
 near start (the model's mean shape placed on the reference, shifted (2, 2) px,
 rotated 3 degrees, 5% small) and a far start (shifted (-3, -9.5) px, rotated 6
 degrees). Every configuration runs every case; times are medians of the fits
-after one compiling run, measured side by side in this process.
+after a compiling run per slice (each slice's leave-one-out model has its own
+number of modes, so its own compiled shapes), measured side by side in this process.
 
 Axes (one row per configuration): fit method (dynamic; dynamic with the model's
 schedule; gradient by implicit equilibrium; gradient by backpropagation through
@@ -42,7 +43,8 @@ from jaxmesh.viz import save_figure  # noqa: E402
 STARTS = {"near": dict(translation=(2.0, 2.0), angle=np.deg2rad(3.0), scale=0.95),
           "far": dict(translation=(-3.0, -9.5), angle=np.deg2rad(6.0), scale=1.0)}
 
-FAST = dict(stages=(("pose", 20), ("pose+modes", 30)), tol=1e-3, newton_iters=2)
+_F = jm.GradientConfig.fast()
+FAST = dict(stages=_F.stages, tol=_F.tol, newton_iters=_F.newton_iters)  # jm.GradientConfig.fast()
 
 # name -> (method, n_medial, dtype, uses model, options)
 CONFIGS = {
@@ -102,7 +104,7 @@ def run(quick, out: Path):
     rows = []
     for name in names:
         method, n_medial, dtype, use_model, opts = CONFIGS[name]
-        results = []
+        results, warm = [], set()
         for case in cs:
             model = model_for(case, n_medial) if use_model else None
             for start in STARTS:
@@ -110,8 +112,9 @@ def run(quick, out: Path):
                 kw = dict(method=method, model=model, dtype=dtype, **opts)
                 if model is None:
                     kw["n_medial"] = n_medial
-                if not results:
-                    jm.segment(case["image"], init, **kw)  # compile
+                if case["x"] not in warm:  # compile: each slice has its own model, so its own shapes
+                    jm.segment(case["image"], init, **kw)
+                    warm.add(case["x"])
                 t0 = time.perf_counter()
                 mask, mesh, info = jm.segment(case["image"], init, **kw)
                 seconds = time.perf_counter() - t0

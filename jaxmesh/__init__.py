@@ -23,6 +23,10 @@ from .forces import kinetic_energy as kinetic_energy
 from .forces import spring_energy as spring_energy
 from .forces import spring_forces as spring_forces
 from .forces import user_force as user_force
+from .gradfit import GradientConfig as GradientConfig
+from .gradfit import OperatorSpec as OperatorSpec
+from .gradfit import fit_batch as fit_batch
+from .gradfit import fit_gradient as fit_gradient
 from .image import EdgeForce as EdgeForce
 from .image import ImageField as ImageField
 from .image import MedialRidgeForce as MedialRidgeForce

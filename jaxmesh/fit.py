@@ -52,7 +52,7 @@ from .image import (
     intensity_field,
     region_field,
 )
-from .integrate import max_stable_dt, simulate
+from .integrate import NonFiniteError, max_stable_dt, simulate
 from .mesh import Mesh
 
 __all__ = ["DynamicConfig", "SegmentInfo", "boundary_energy_fn", "segment", "transform_mask"]
@@ -250,6 +250,29 @@ def _grid_energies(term, x0, c0, qs):
     return jax.vmap(lambda q: energy(_similarity(x0, c0, q)))(qs)
 
 
+def grid_search(fields, sigma, mesh, c0, grid, polarities, per_edge):
+    """The lowest boundary energy over a pose grid and candidate polarities.
+
+    Returns ``(energy, polarity, pose, term)``. With ``image_term="polarity"``
+    the energy (edge and region terms alike) is linear in the polarity, so
+    ``E(-p) = -E(p)`` and the second polarity costs no second pass over the grid.
+    """
+    grid = jnp.asarray(grid, mesh.x.dtype)
+    linear = fields.cfg.image_term == "polarity"
+    seen, best = {}, None
+    for pol in polarities:
+        term = fields.terms(sigma, mesh, polarity=pol, per_edge=per_edge)
+        if linear and -pol in seen:
+            energies = -seen[-pol]
+        else:
+            energies = np.asarray(_grid_energies(term, mesh.x, c0, grid))
+        seen[pol] = energies
+        k = int(np.argmin(energies))
+        if best is None or energies[k] < best[0]:
+            best = (float(energies[k]), pol, np.asarray(grid[k]), term)
+    return best
+
+
 @jax.jit
 def _pose_dynamics(term, x0, c0, mass, q0, dt, gamma, steps_arr):
     """Rigid-body + scale dynamics of the mesh under its image forces (sec. 3.3), eq. 4 in q."""
@@ -336,14 +359,7 @@ def _segment_dynamic(image, init_mask, cfg: DynamicConfig, *, init_mesh=None, dt
                             for a in cfg.angles for s in cfg.scales])
     guess = estimate_polarity(img, m)
     candidates = [float(cfg.polarity)] if cfg.polarity is not None else [guess, -guess]
-    best = None
-    for pol in candidates:
-        term = fields.terms(cfg.sigmas[0], mesh0, polarity=pol, per_edge=per_edge)
-        energies = np.asarray(_grid_energies(term, x0, c0, jnp.asarray(coarse_grid, dt_)))
-        k = int(np.argmin(energies))
-        if best is None or energies[k] < best[0]:
-            best = (float(energies[k]), pol, coarse_grid[k], term)
-    _, polarity, q, coarse = best
+    _, polarity, q, coarse = grid_search(fields, cfg.sigmas[0], mesh0, c0, coarse_grid, candidates, per_edge)
     half = cfg.shift_step / 2
     da = np.deg2rad(np.diff(cfg.angles).min() / 2) if len(cfg.angles) > 1 else 0.0
     ds = np.log(cfg.scales[1] / cfg.scales[0]) / 2 if len(cfg.scales) > 1 else 0.0
@@ -374,14 +390,7 @@ def _segment_dynamic(image, init_mask, cfg: DynamicConfig, *, init_mesh=None, dt
     # 4. deformation, coarse to fine
     def run(mesh, sigma, name):
         term = fields.terms(sigma, mesh, polarity=polarity, per_edge=per_edge)
-        # dt is at most 90% of the scene's stability bound (strong image forces lower it)
-        dt = min(cfg.dt, 0.9 * max_stable_dt(mesh, integrator=cfg.integrator, kv=cfg.kv, forces=(term,)))
-        out, info = simulate(mesh, dt=dt, steps=cfg.steps, kv=cfg.kv, forces=(term,), tol=cfg.tol,
-                             integrator=cfg.integrator, return_info=True)
-        e = float(boundary_energy_fn(term)(out.x))
-        stages.append(dict(stage=name, sigma=sigma, steps=int(info.steps_taken), dt=dt,
-                           status=_status_name(int(info.status)), energy=e))
-        return out, e
+        return settle(mesh, term, cfg, stages, name=name, sigma=sigma)
 
     energy = stages[-1]["energy"]
     if deform is not None:  # a replacement deformation stage (the model-driven one of jaxmesh.model_fit)
@@ -404,6 +413,42 @@ def _segment_dynamic(image, init_mask, cfg: DynamicConfig, *, init_mesh=None, dt
                                  scale=float(np.exp(q[3]))),
                        stages=stages, seconds=seconds, energy=energy, init_mesh=mesh0)
     return mask, mesh, info
+
+
+#: How often :func:`settle` halves dt after a run the guard caught before it gives up.
+SETTLE_RETRIES = 4
+
+
+def settle(mesh, term, cfg, stages, *, name, sigma):
+    """Dynamics (eq. 4 by default) to equilibrium under the internal and image forces.
+
+    dt is at most ``cfg.dt`` and at most 90% of the scene's stability bound
+    (strong image forces lower it). The bound is linear: a run that the guard
+    still catches (non-finite, diverged, or an energy gain in a conservative,
+    damped scene, i.e. a step overshooting the nonlinear image force) is rerun
+    from the same start at half the dt, up to :data:`SETTLE_RETRIES` times, and
+    the stage records the dt it used. Returns ``(mesh, energy)``; appends the
+    stage to ``stages``. Raises :class:`jaxmesh.NonFiniteError` when every try fails.
+    """
+    from .integrate import Status
+
+    dt = min(cfg.dt, 0.9 * max_stable_dt(mesh, integrator=cfg.integrator, kv=cfg.kv, forces=(term,)))
+    bad = (Status.NONFINITE, Status.DIVERGED, Status.ENERGY_GAIN)
+    for attempt in range(SETTLE_RETRIES + 1):
+        out, info = simulate(mesh, dt=dt, steps=cfg.steps, kv=cfg.kv, forces=(term,), tol=cfg.tol,
+                             integrator=cfg.integrator, return_info=True, raise_on_nonfinite=False)
+        code = int(info.status)
+        if code not in bad and np.all(np.isfinite(np.asarray(out.x))):
+            break
+        if attempt == SETTLE_RETRIES:
+            raise NonFiniteError(f"{name} stage (sigma {sigma}): the dynamics ended {Status(code).name} even at "
+                                 f"dt={dt:.4g} ({SETTLE_RETRIES} halvings); lower k_ext (now {cfg.k_ext}) or raise "
+                                 f"kv (now {cfg.kv})")
+        dt = dt / 2
+    e = float(boundary_energy_fn(term)(out.x))
+    status = _status_name(code) + (f" (dt halved {attempt}x after the guard caught a step)" if attempt else "")
+    stages.append(dict(stage=name, sigma=sigma, steps=int(info.steps_taken), dt=dt, status=status, energy=e))
+    return out, e
 
 
 def _status_name(code):

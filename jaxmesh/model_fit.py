@@ -151,7 +151,7 @@ def projected_dynamics(mesh, term, basis, dt, kv, bound, *, project_every, round
 
 
 def _model_stage(model: ShapeModel, schedule: ModelSchedule, cfg, mesh, *, fields, polarity, per_edge, stages):
-    from .fit import boundary_energy_fn
+    from .fit import boundary_energy_fn, settle
 
     dtype = mesh.x.dtype
     offset = model.mean_lengths
@@ -190,12 +190,7 @@ def _model_stage(model: ShapeModel, schedule: ModelSchedule, cfg, mesh, *, field
         # relaxation under the image forces: the last projected rest lengths, dynamics to equilibrium
         sigma = sigmas[-1]
         term = fields.terms(sigma, mesh, polarity=polarity, per_edge=per_edge)
-        mesh, info = simulate(mesh, dt=cfg.dt, steps=cfg.steps, kv=cfg.kv, forces=(term,), tol=cfg.tol,
-                              integrator=cfg.integrator,
-                              return_info=True)
-        energy = float(boundary_energy_fn(term)(mesh.x))
-        stages.append(dict(stage="relax (model rest lengths)", sigma=float(sigma), steps=int(info.steps_taken),
-                           status=Status(int(info.status)).name, energy=energy))
+        mesh, energy = settle(mesh, term, cfg, stages, name="relax (model rest lengths)", sigma=float(sigma))
     return mesh, energy
 
 

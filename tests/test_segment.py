@@ -1,14 +1,17 @@
 """Segmentation by dynamics (paper sec. 2, 3.1, 3.3): jm.segment, jaxmesh segment / demo, image I/O."""
 
+import dataclasses
 import hashlib
 import subprocess
 import sys
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jaxmesh as jm
 from jaxmesh import data
+from jaxmesh.image import normalize_image
 from jaxmesh.io import read_image, read_mask, write_mask, write_png
 from jaxmesh.metrics import dice, hd95, summary
 
@@ -39,6 +42,59 @@ def test_contrast_inversion_flips_polarity(mni0):
     mask, _, info = jm.segment(img.max() - img, jm.transform_mask(other, **NEAR))
     assert info.polarity == -1.0
     assert dice(mask, ref) >= 0.9
+
+
+def test_grid_search_second_polarity_is_the_negated_pass(mni0):
+    """The polarity energy is linear in the polarity: grid_search's shortcut equals a second explicit pass."""
+    from jaxmesh.fit import _Fields, _grid_energies, grid_search
+
+    img, ref, other = mni0
+    mesh = jm.mesh_from_mask(other, n_medial=20)
+    c0 = jnp.mean(mesh.x, axis=0)
+    grid = np.array([[tr, tc, a, s] for tr in (-4.0, 0.0, 4.0) for tc in (-4.0, 0.0, 4.0) for a in (-0.1, 0.0)
+                     for s in (0.0, 0.1)])
+    fields = _Fields(jm.DynamicConfig(k_reg=0.05), normalize_image(img), other, mesh.x.dtype)
+    e, pol, pose, _ = grid_search(fields, 2.0, mesh, c0, grid, [1.0, -1.0], 4)
+    both = {p: np.asarray(_grid_energies(fields.terms(2.0, mesh, polarity=p, per_edge=4), mesh.x, c0,
+                                         jnp.asarray(grid, mesh.x.dtype))) for p in (1.0, -1.0)}
+    np.testing.assert_allclose(both[-1.0], -both[1.0], rtol=1e-6, atol=1e-9)
+    p_best = min(both, key=lambda p: both[p].min())
+    assert pol == p_best == 1.0  # a bright CC
+    np.testing.assert_allclose(e, both[p_best].min(), rtol=1e-6)
+    np.testing.assert_array_equal(pose, grid[np.argmin(both[p_best])])
+
+
+def test_settle_halves_dt_when_the_guard_catches_a_step():
+    """A blurred MNI slice on which eq. 4 at 0.9x the linear bound overshoots the image force (an energy gain)."""
+    from skimage.filters import gaussian
+
+    img, ref, _ = data.load_mni_slice(5)
+    img = gaussian(np.asarray(img, float), sigma=1.5, preserve_range=True)
+    init = jm.transform_mask(data.load_mni_slice(1)[1], angle=np.deg2rad(3.0), scale=0.95, translation=(2.0, 2.0))
+    mask, mesh, info = jm.segment(img, init, dtype="float32")  # the float32 run the experiment hit
+    halved = [s for s in info.stages if "halved" in s["status"]]
+    assert halved and all(s["dt"] < 0.1 for s in halved), info.stages
+    assert dice(mask, ref) >= 0.9 and np.all(np.isfinite(np.asarray(mesh.x)))
+
+
+def test_settle_gives_up_with_a_clear_error(monkeypatch):
+    from jaxmesh import fit
+    from jaxmesh.integrate import Status
+
+    real = fit.simulate
+    calls = []
+
+    def always_bad(mesh, **kw):
+        out, info = real(mesh, **kw)
+        calls.append(kw["dt"])
+        return out, dataclasses.replace(info, status=jnp.asarray(Status.ENERGY_GAIN))
+
+    monkeypatch.setattr(fit, "simulate", always_bad)
+    img, _, _ = data.load_mni_slice(0)
+    with pytest.raises(jm.NonFiniteError, match=r"ENERGY_GAIN even at dt=.*lower k_ext"):
+        jm.segment(img, data.load_mni_slice(6)[1])
+    assert len(calls) == fit.SETTLE_RETRIES + 1
+    np.testing.assert_allclose(np.diff(np.log2(calls)), -1.0)  # dt halves on each retry
 
 
 def test_eq3_image_term_by_name(mni0):
