@@ -12,7 +12,9 @@ Usage::
 2. ``equilibrium.md`` / ``.json``: the fast equilibrium path (Newton + implicit
    gradient) against the reference (paper eq. 4 to convergence, gradient by
    backpropagation through the scan): agreement of the equilibria and of the
-   gradients, and the time of each (medians, side by side in one process).
+   gradients, and the time of each (medians, side by side in one process);
+   and the batched fits: slices per second of ``jm.fit_batch`` for batches of
+   1, 16 and 64 against fitting the slices one by one.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from jaxmesh import data  # noqa: E402
 from jaxmesh.equilibrium import equilibrium  # noqa: E402
 from jaxmesh.gradfit import GradientConfig, _prepare, _problem, _theta0, make_energy  # noqa: E402
 from jaxmesh.io import atomic_write  # noqa: E402
+from jaxmesh.metrics import dice  # noqa: E402
 from jaxmesh.viz import save_figure  # noqa: E402
 
 
@@ -126,6 +129,42 @@ def equilibrium_paths(quick: bool):
     return rows
 
 
+def batch_throughput(quick: bool):
+    """Slices per second of ``jm.fit_batch`` for batches of 1, 16 and 64 (after a compiling run of each size).
+
+    The slices are the bundled MNI slices x = 0..6 (cycled), each from an init made of another slice's
+    reference moved by a random near-to-far similarity; one model of x = 1..6 for all. The single-image
+    loop (``jm.segment(..., method="gradient")`` one after another) is measured beside it.
+    """
+    rng = np.random.default_rng(1)
+    model = jm.ShapeModel.fit([jm.mesh_from_mask(data.load_mni_slice(x)[1], n_medial=30) for x in range(1, 7)])
+    slices = [data.load_mni_slice(x) for x in data.mni_slices()]
+    n_max = 16 if quick else 64
+    images, inits, refs = [], [], []
+    for k in range(n_max):
+        img, ref, _ = slices[k % len(slices)]
+        src = slices[(k + 3) % len(slices)][1]
+        init = jm.transform_mask(src, translation=tuple(rng.uniform(-6, 6, 2)), angle=float(rng.uniform(-0.1, 0.1)),
+                                 scale=float(rng.uniform(0.9, 1.0)))
+        images.append(img), inits.append(init), refs.append(ref)
+    rows = []
+    for b in ((1, 16) if quick else (1, 16, 64)):
+        jm.fit_batch(images[:b], inits[:b], model=model, dtype="float32")  # compile this batch size
+        t0 = time.perf_counter()
+        out = jm.fit_batch(images[:b], inits[:b], model=model, dtype="float32")
+        batch_s = time.perf_counter() - t0
+        d = [dice(m, r) for (m, _), r in zip(out, refs[:b])]
+        for _ in range(2):  # the first pass compiles (once per quantised boundary sampling), the second is timed
+            t0 = time.perf_counter()
+            for img, init in zip(images[:b], inits[:b]):
+                jm.segment(img, init, method="gradient", model=model, dtype="float32")
+            loop_s = time.perf_counter() - t0
+        rows.append(dict(batch=b, batch_s=batch_s, slices_per_s=b / batch_s, loop_s=loop_s,
+                         loop_slices_per_s=b / loop_s, mean_dice=float(np.mean(d)), min_dice=float(np.min(d))))
+        print(rows[-1], flush=True)
+    return rows
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true")
@@ -146,6 +185,15 @@ def main(argv=None):
                      f"{r['grad_rel_diff']:.2e} | {r['newton_forward_ms']:.2f} | {r['newton_grad_ms']:.2f} | "
                      f"{r['implicit_ratio']:.2f} | {r['eq4_forward_ms']:.1f} | {r['eq4_grad_ms']:.1f} | "
                      f"{r['bptt_ratio']:.2f} | {r['speedup_forward']:.1f} | {r['speedup_grad']:.1f} |")
+    batches = batch_throughput(a.quick)
+    lines += ["", "Batched gradient fits (`jm.fit_batch`, one compiled program per stage for the whole batch) "
+              "against fitting the same slices one by one (`jm.segment(..., method=\"gradient\")`); MNI slices "
+              "x = 0..6 cycled, random starts within 6 px / 6 degrees / 10% small, one model of x = 1..6:", "",
+              "| batch | batch s | slices/s (batch) | one-by-one s | slices/s (one by one) | mean Dice | min Dice |",
+              "|---|---|---|---|---|---|---|"]
+    for r in batches:
+        lines.append(f"| {r['batch']} | {r['batch_s']:.2f} | {r['slices_per_s']:.2f} | {r['loop_s']:.2f} | "
+                     f"{r['loop_slices_per_s']:.2f} | {r['mean_dice']:.3f} | {r['min_dice']:.3f} |")
     lines += ["", "Energy minima along the lines of `energy_lines.png` (the answer is 0, or 1 for the scale):", ""]
     for (label, sigma), v in minima.items():
         lines.append(f"- {label}, sigma {sigma:g}: minimum at {v:.3g}")
@@ -153,7 +201,8 @@ def main(argv=None):
     with atomic_write(out / "equilibrium.md", "w") as f:
         f.write("\n".join(lines) + "\n")
     with atomic_write(out / "equilibrium.json", "w") as f:
-        json.dump(dict(paths=rows, minima={f"{k[0]} @ sigma {k[1]}": v for k, v in minima.items()}), f, indent=1)
+        json.dump(dict(paths=rows, batches=batches,
+                       minima={f"{k[0]} @ sigma {k[1]}": v for k, v in minima.items()}), f, indent=1)
     print("\n".join(lines))
 
 

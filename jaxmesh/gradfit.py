@@ -294,27 +294,29 @@ def _lr_tree(theta, cfg, group):
     }
 
 
-def _stage_runner(cfg, specs, iters, *, batched=False):
-    """A pure function running ``iters`` Adam steps with a masked early stop (one lax.scan).
+def _stage_runner(cfg, specs, *, batched=False):
+    """A pure function running up to ``iters`` Adam steps with an early stop (one ``lax.while_loop``).
 
-    With ``batched`` every input has a leading batch axis (``lr`` excepted):
-    ``"vmap"`` vectorises the whole run over the batch, ``True`` runs it for
-    one image after another inside the same compiled program (``lax.map``).
-    The default batch mode is ``lax.map``: on XLA's CPU runtime (jaxlib 0.10)
-    the vmapped run deadlocked intermittently (all threads idle), also with
-    ``--xla_cpu_multi_thread_eigen=false``, while the mapped run did not.
+    ``iters`` is a traced argument, so every stage of a fit (and every stage
+    length) shares one compiled program; a stage that converges stops there.
+    With ``batched`` every input has a leading batch axis (``lr`` and ``iters``
+    excepted): ``"vmap"`` vectorises the whole run over the batch, ``True`` runs
+    it for one image after another inside the same compiled program
+    (``lax.map``). The default batch mode is ``lax.map``: on XLA's CPU runtime
+    (jaxlib 0.10) the vmapped run deadlocked intermittently (all threads idle),
+    also with ``--xla_cpu_multi_thread_eigen=false``, while the mapped run did not.
     """
     energy = make_energy(cfg, specs)
     vg = jax.value_and_grad(energy, has_aux=True)
     adam = optax.scale_by_adam()
 
-    def step_one(carry, k, prob, lr):
-        theta, state, x_warm, hist, done = carry
+    def step_one(carry, prob, lr):
+        theta, state, x_warm, hist, done, k = carry
         (e, x), g = vg(theta, prob, x_warm)
         upd, state_new = adam.update(g, state, theta)
         new = jax.tree_util.tree_map(lambda p, u, s: p - s * u, theta, upd, lr)
         new = {**new, "modes": jnp.clip(new["modes"], -cfg.bound, cfg.bound)}
-        # early stop: relative change of E over the last 5 steps below tol
+        # early stop: relative change of E over the last 5 steps below tol (that step is not taken)
         old = hist[k % 5]
         conv = (k >= 5) & (jnp.abs(e - old) <= cfg.tol * jnp.maximum(jnp.abs(e), 1.0))
         done_new = done | conv | ~jnp.isfinite(e)
@@ -323,32 +325,31 @@ def _stage_runner(cfg, specs, iters, *, batched=False):
         state = jax.tree_util.tree_map(keep, state, state_new)
         x_warm = jnp.where(done_new | ~jnp.all(jnp.isfinite(x)), x_warm, x)
         hist = hist.at[k % 5].set(e)
-        return (theta, state, x_warm, hist, done_new), (e, done_new)
+        return theta, state, x_warm, hist, done_new, k + 1
 
-    def init_one(theta, x_warm):
-        return (theta, adam.init(theta), x_warm, jnp.full((5,), jnp.inf, x_warm.dtype), jnp.zeros((), bool))
-
-    def run_one(theta, x_warm, prob, lr):
-        carry = init_one(theta, x_warm)
-        (theta, _, x_warm, _, _), (es, dones) = jax.lax.scan(lambda c, k: step_one(c, k, prob, lr), carry,
-                                                             jnp.arange(iters))
+    def run_one(theta, x_warm, prob, lr, iters):
+        carry = (theta, adam.init(theta), x_warm, jnp.full((5,), jnp.inf, x_warm.dtype), jnp.zeros((), bool),
+                 jnp.zeros((), jnp.int32))
+        theta, _, x_warm, _, _, k = jax.lax.while_loop(lambda c: ~c[4] & (c[5] < iters),
+                                                       lambda c: step_one(c, prob, lr), carry)
         e_final, x = energy(theta, prob, x_warm)
-        return theta, x, e_final, jnp.sum(~dones) + 1, es
+        return theta, x, e_final, k
 
     if batched == "vmap":
-        return jax.vmap(run_one, in_axes=(0, 0, 0, None))
+        return jax.vmap(run_one, in_axes=(0, 0, 0, None, None))
     if batched:
-        return lambda theta, x_warm, prob, lr: jax.lax.map(lambda a: run_one(*a, lr), (theta, x_warm, prob))
+        return lambda theta, x_warm, prob, lr, iters: jax.lax.map(lambda a: run_one(*a, lr, iters),
+                                                                  (theta, x_warm, prob))
     return run_one
 
 
 _RUNNERS: dict = {}
 
 
-def _runner(cfg, specs, iters, batched=False):
-    key = (cfg, specs, iters, batched)
+def _runner(cfg, specs, batched=False):
+    key = (cfg, specs, batched)
     if key not in _RUNNERS:
-        _RUNNERS[key] = jax.jit(_stage_runner(cfg, specs, iters, batched=batched))
+        _RUNNERS[key] = jax.jit(_stage_runner(cfg, specs, batched=batched))
     return _RUNNERS[key]
 
 
@@ -478,7 +479,7 @@ def fit_gradient(image, init_mask, *, model=None, config: GradientConfig | None 
         prob = _problem(prep, sigma)
         if cfg.optimizer == "adam":
             lr = _lr_tree(theta, cfg, group)
-            theta, x, e, n, _ = _runner(cfg, specs, int(iters))(theta, x_warm, prob, lr)
+            theta, x, e, n = _runner(cfg, specs)(theta, x_warm, prob, lr, jnp.asarray(int(iters), jnp.int32))
         else:
             theta, x, e, n = _lbfgs_stage(cfg, specs, int(iters), theta, x_warm, prob, group)
         x_warm = x
@@ -556,8 +557,8 @@ def fit_batch(images, init_masks, *, model=None, config: GradientConfig | None =
         lr = _lr_tree(jax.tree_util.tree_map(lambda a: a[0], thetas), cfg, group)
         if batch_mode not in ("map", "vmap"):
             raise ValueError(f"batch_mode={batch_mode!r} is unknown; use 'map' or 'vmap'")
-        run = _runner(cfg, specs, int(iters), batched="vmap" if batch_mode == "vmap" else True)
-        thetas, x_warm, _, _, _ = run(thetas, x_warm, probs, lr)
+        run = _runner(cfg, specs, batched="vmap" if batch_mode == "vmap" else True)
+        thetas, x_warm, _, _ = run(thetas, x_warm, probs, lr, jnp.asarray(int(iters), jnp.int32))
         if progress:
             jax.block_until_ready(x_warm)
             progress(k + 1, len(cfg.stages), f"stage {group}")

@@ -26,3 +26,16 @@ def test_tour_runs():
 
     assert dice(namespace["mask"], namespace["reference"]) > 0.9
     assert namespace["bent"].x.shape == namespace["mesh"].x.shape
+
+
+def test_results_section_is_generated_from_the_results_files():
+    """The README's tables are the experiments' own files, assembled by experiments/update_readme.py."""
+    import subprocess
+    import sys
+
+    script = README.parent / "experiments" / "update_readme.py"
+    r = subprocess.run([sys.executable, str(script), "--check"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    text = README.read_text()
+    for rel in re.findall(r'(?:src="|\]\()(results/[^")]+)', text):
+        assert (README.parent / rel).exists(), rel  # every figure the README shows is in the repository

@@ -1,0 +1,194 @@
+"""Copy the result tables and figures into the README, between its RESULTS markers.
+
+Usage::
+
+    python experiments/update_readme.py [--check]
+
+Every table in the README's results section comes from a file under
+``results/`` that an experiment script wrote; this script only assembles them
+(it computes nothing). ``--check`` exits with status 1 when the README is out
+of date (the test suite runs it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+BEGIN, END = "<!-- RESULTS:BEGIN (written by experiments/update_readme.py) -->", "<!-- RESULTS:END -->"
+
+
+def _read(rel):
+    path = ROOT / rel
+    if not path.exists():
+        raise SystemExit(f"{rel} is missing; run the experiment that writes it (see this script's sections)")
+    return path.read_text()
+
+
+def _tables(text):
+    """The markdown tables of a file, in order, each as one string."""
+    out, cur = [], []
+    for line in text.splitlines():
+        if line.startswith("|"):
+            cur.append(line)
+        elif cur:
+            out.append("\n".join(cur))
+            cur = []
+    if cur:
+        out.append("\n".join(cur))
+    return out
+
+
+def _section(text, title):
+    """The table that follows the ``## title`` heading (or ``**title**`` line) of a results file."""
+    m = re.search(rf"^(?:#+ |\*\*){re.escape(title)}.*?$\n(.*?)(?=^#+ |^\*\*|\Z)", text, re.S | re.M)
+    if not m:
+        raise SystemExit(f"no section {title!r} in a results file; rerun its experiment")
+    return _tables(m.group(1))[0]
+
+
+def _lines_with(text, prefix):
+    return "\n".join(line for line in text.splitlines() if line.startswith(prefix))
+
+
+def _img(rel, alt, width=None):
+    return f'<img src="{rel}" alt="{alt}" width="{width}">' if width else f"![{alt}]({rel})"
+
+
+def _details(summary, body):
+    return f"<details><summary>{summary}</summary>\n\n{body}\n\n</details>"
+
+
+def build() -> str:
+    parts = ["## Results", "",
+             "Every figure and table here was made by the script named with it, on the machine named in its "
+             "file (CPU unless stated), and copied in by `python experiments/update_readme.py`. Times are "
+             "medians of repeated runs measured side by side in one process.", ""]
+
+    # gallery ------------------------------------------------------------------------------
+    parts += ["### The paper's figures, reproduced", "",
+              "`python experiments/figures_core.py` (results/core), `python experiments/figures_operators.py` "
+              "(results/operators), `python experiments/figures_meshing.py` (results/meshing), "
+              "`python experiments/figures_pca.py` (results/pca).", "",
+              "| | | |", "|---|---|---|",
+              "| " + " | ".join(_img(f"results/core/{n}.png", n, 280) for n in
+                               ("fig1_structures", "fig9_spring_types", "fig3_user_forces")) + " |",
+              "| Fig. 1: medial structures | Fig. 9: spring types | Fig. 3: user (mouse-spring) forces |",
+              "| " + " | ".join(_img(f"results/operators/{n}.png", n, 280) for n in
+                               ("fig8_operators", "fig8_more_operators", "bend_curvature")) + " |",
+              "| Fig. 8 a-g: bulge, bend, taper and their composition | stretch, local and global scale, bend K"
+              " and 1/K | bend (eq. 7-8): the curvature it makes |",
+              "| " + " | ".join(_img(f"results/operators/{n}.png", n, 280) for n in
+                               ("fig5_coefficient_map", "fig10_force_fields", "fig11_affine")) + " |",
+              "| Fig. 5: the bulge coefficient map (eq. 5) | Fig. 10: rotation and translation force fields | "
+              "Fig. 11: affine transforms by forces (sec. 3.3) |",
+              "| " + " | ".join(_img(f"results/meshing/{n}.png", n, 280) for n in
+                               ("fig16_mni", "sampling_methods", "phantoms")) + " |",
+              "| Fig. 16: mask, skeleton, medial axis, mesh (MNI152 CC) | the four medial sampling methods | "
+              "synthetic CC phantoms |",
+              "| " + " | ".join(_img(f"results/pca/{n}.png", n, 280) for n in
+                               ("fig12_pc1", "fig14_splenium_stretch", "fig15_genu_bend")) + " |",
+              "| Fig. 12: first PC of each deformation type | Fig. 14: splenium stretch (regional) | "
+              "Fig. 15: genu bend (regional) |", ""]
+
+    rt = _read("results/meshing/roundtrip.md")
+    parts += ["Mask → mesh → mask round trip, n_medial = 30 (`python experiments/figures_meshing.py`, "
+              "results/meshing/roundtrip.md): " + _lines_with(rt, "n_medial = 30").strip(), "",
+              _details("round-trip Dice by case and sampling method", _tables(rt)[0]), ""]
+    sr = _read("results/operators/safe_range.md")
+    parts += ["Safe amplitude range of the operators (`python experiments/figures_operators.py`, "
+              "results/operators/safe_range.md):", "", _tables(sr)[0], ""]
+
+    # segmentation -------------------------------------------------------------------------
+    seg = _read("results/segmentation/cc_segmentation.md")
+    st = _tables(seg)
+    parts += ["### Corpus callosum segmentation against scikit-image", "",
+              "`python experiments/cc_segmentation.py` (results/segmentation/cc_segmentation.md): the bundled "
+              "MNI152 slices x = 0..6 mm and 8 synthetic phantoms, under 7 perturbations (none, noise, bias "
+              "field, blur, rotation by 10°, scale 0.8, contrast inversion), from near and far starts made "
+              "from *another* shape. jaxmesh `dynamic` is `jm.segment(image, init)`; `gradient+model` adds a "
+              "shape model trained on other shapes' masks (leave one slice out). The scikit-image baselines "
+              "work in a window around the init with parameters tuned on the MNI near starts.", "",
+              _lines_with(seg, "Command").strip(), "", st[0], "", _details("jaxmesh by perturbation", st[1]), "",
+              "| typical jaxmesh case (median Dice) | worst jaxmesh case |", "|---|---|",
+              f"| {_img('results/segmentation/overlay_typical.png', 'typical', 400)} | "
+              f"{_img('results/segmentation/overlay_worst.png', 'worst', 400)} |", ""]
+    pca = _read("results/pca/segment.md")
+    parts += ["The paper's model-driven dynamic schedule (statistical actuation of the regional PCA) on the MNI "
+              "x = 0 slice, with a model of x = 1..6 (`python experiments/figures_pca.py`, "
+              "results/pca/segment.md):", "", _details("model-driven segmentation table", pca.strip()), ""]
+
+    # speed / accuracy -------------------------------------------------------------------------
+    sa = _read("results/speed_accuracy/speed_accuracy.md")
+    parts += ["### Speed / accuracy", "",
+              "`python experiments/speed_accuracy.py` (results/speed_accuracy/speed_accuracy.md). The default "
+              "is `jm.segment(..., method=\"gradient\", model=...)`; the fast preset is "
+              "`jm.GradientConfig.fast()`.", "",
+              _lines_with(sa, "Command").strip(), "", _tables(sa)[0], "",
+              "\n".join(line for line in sa.splitlines() if line.startswith(("Most", "Fastest", "Pareto"))), "",
+              _img("results/speed_accuracy/pareto.png", "speed/accuracy Pareto plot", 640), ""]
+    eq = _read("results/gradfit/equilibrium.md")
+    eqt = _tables(eq)
+    parts += ["The fast equilibrium path against the eq. 4 reference, and the energy along lines through the "
+              "answer (`python experiments/figures_gradfit.py`, results/gradfit/equilibrium.md):", "",
+              "\n\n".join(eqt), "", _img("results/gradfit/energy_lines.png", "energy lines", 640), ""]
+
+    # dynamics benchmark -------------------------------------------------------------------------
+    b = _read("results/bench/dynamics.md")
+    parts += ["### Dynamics benchmark", "",
+              "`jaxmesh bench` (= `python experiments/bench_dynamics.py --out results/bench`; "
+              "results/bench/dynamics.md). One eq. 4 step is the full eq. 2 spring force with damping, drag "
+              "and the update; numpy and numba run the same equations.", "",
+              _lines_with(b, "Command").strip(), "",
+              "**ns per spring update**", "", _section(b, "ns per spring update"), "",
+              "**batches (vmap)**", "", _section(b, "vmap batch throughput"), "",
+              "**gradient through the scan**", "", _section(b, "gradient through the scan"), "",
+              "**model only what a scene requires**: cost per step by the terms a scene names, and the "
+              "gradient fit by the regional models it activates", "",
+              _section(b, "model only what a scene requires"), "", _section(b, "fitting a subset"), "",
+              "**speed / accuracy of the integrators** (bulge actuation over 10 time units, RMS error against "
+              "RK4 at dt = 1e-4 in float64): the cheapest setting per error level", "",
+              _section(b, "cheapest setting per error level"), "",
+              _details("every integrator, dt and dtype", _section(b, "speed / accuracy")), ""]
+
+    # stability -------------------------------------------------------------------------------
+    s = _read("results/stability/stability.md")
+    body = s.split("\n", 1)[1].strip()
+    totals = _lines_with(s, "**Totals**").strip()
+    parts += ["### Numerical stability at the extremes", "",
+              "`python experiments/stability.py` (results/stability/stability.md): every integrator, float32 "
+              "and float64, across stiffness, dt, mass, operator amplitude, degenerate geometry, mesh size, "
+              "images, image-force strength × σ, user forces and 1e5-step rollouts. No `SILENT` cell: every "
+              "divergence was caught and reported (the tests assert it).", "", totals, "",
+              _details("the whole stability table", body), ""]
+    return "\n".join(parts).rstrip() + "\n"
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--check", action="store_true", help="exit 1 if the README is out of date")
+    a = p.parse_args(argv)
+    text = README.read_text()
+    if BEGIN not in text or END not in text:
+        raise SystemExit(f"README.md lacks the markers {BEGIN!r} ... {END!r}")
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    new = head + BEGIN + "\n" + build() + END + tail
+    if a.check:
+        if new != text:
+            print("README.md's results section is out of date; run python experiments/update_readme.py")
+            sys.exit(1)
+        return
+    if new != text:
+        tmp = README.with_suffix(".md.tmp")
+        tmp.write_text(new)
+        tmp.replace(README)
+    print(f"README.md results section: {len(build().splitlines())} lines")
+
+
+if __name__ == "__main__":
+    main()
