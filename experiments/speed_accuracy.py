@@ -43,8 +43,13 @@ from jaxmesh.viz import save_figure  # noqa: E402
 STARTS = {"near": dict(translation=(2.0, 2.0), angle=np.deg2rad(3.0), scale=0.95),
           "far": dict(translation=(-3.0, -9.5), angle=np.deg2rad(6.0), scale=1.0)}
 
-_F = jm.GradientConfig.fast()
-FAST = dict(stages=_F.stages, tol=_F.tol, newton_iters=_F.newton_iters)  # jm.GradientConfig.fast()
+
+def _preset(cfg):
+    return dict(stages=cfg.stages, tol=cfg.tol, newton_iters=cfg.newton_iters)
+
+
+FAST = _preset(jm.GradientConfig.fast())
+WITH_OPS = _preset(jm.GradientConfig.with_operators())
 
 # name -> (method, n_medial, dtype, uses model, options)
 CONFIGS = {
@@ -69,6 +74,7 @@ CONFIGS = {
     "gradient implicit n_medial=45": ("gradient", 45, "float32", True, {}),
     "gradient implicit float64": ("gradient", 30, "float64", True, {}),
     "gradient fast preset": ("gradient", 30, "float32", True, FAST),
+    "gradient + operator stage": ("gradient", 30, "float32", True, WITH_OPS),
 }
 QUICK = ("dynamic (default)", "gradient implicit + model (default)", "gradient fast preset")
 

@@ -56,6 +56,10 @@ def _cmd_segment(args) -> int:
     options = dict(n_medial=n_medial)
     if args.k_ext is not None:
         options["k_ext"] = args.k_ext
+    if args.preset != "default" and args.method != "gradient":
+        raise CLIError(f"--preset {args.preset} is a gradient-fit preset; add --method gradient or drop --preset")
+    if args.method == "gradient":
+        options["config"] = _preset(args.preset)
     t0 = time.perf_counter()
     mask, mesh, info = jm.segment(image, init, method=args.method, model=model, **options)
     elapsed = time.perf_counter() - t0
@@ -81,6 +85,16 @@ def _progress(done, total, label, width=30):
           flush=True)
 
 
+PRESETS = ("default", "fast", "operators")
+
+
+def _preset(name):
+    """The gradient fit's configuration for ``--preset`` (jm.GradientConfig, .fast(), .with_operators())."""
+    from jaxmesh.gradfit import GradientConfig
+
+    return {"default": GradientConfig, "fast": GradientConfig.fast, "operators": GradientConfig.with_operators}[name]()
+
+
 def _cmd_batch(args) -> int:
     from jaxmesh.gradfit import fit_batch
     from jaxmesh.io import IMAGE_SUFFIXES, read_image, read_mask
@@ -101,7 +115,8 @@ def _cmd_batch(args) -> int:
         pairs.append((p.stem.split(".")[0], img, read_mask(m, shape=img.shape)))
     model = _segment_model(args)
     t0 = time.perf_counter()
-    results = fit_batch([a for _, a, _ in pairs], [b for _, _, b in pairs], model=model, progress=_progress)
+    results = fit_batch([a for _, a, _ in pairs], [b for _, _, b in pairs], model=model, progress=_progress,
+                        config=_preset(args.preset))
     elapsed = time.perf_counter() - t0
     out = Path(args.out)
     for (name, img, init), (mask, mesh) in zip(pairs, results):
@@ -415,6 +430,9 @@ def build_parser() -> argparse.ArgumentParser:
                                      "model-driven schedule (pose, projection onto the regional PCA, relaxation)")
     src.add_argument("--training-masks", metavar="DIR",
                      help="train a shape model on the fly from the masks in DIR (as 'jaxmesh train') and use it")
+    sg.add_argument("--preset", default="default", choices=PRESETS,
+                    help="gradient fit schedule: default, fast (jm.GradientConfig.fast()), or operators "
+                         "(adds a stage fitting the operator amplitudes)")
     sg.add_argument("--k-ext", type=float, default=None, help="image force strength (default: jm.DynamicConfig)")
     sg.add_argument("--pixel-mm", type=float, default=1.0, help="pixel size in mm, for HD95 in mm (default 1)")
     sg.add_argument("--slice", type=int, default=None, help="for volumes: slice index along --axis (default: middle)")
@@ -444,6 +462,8 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--out", required=True, help="output folder")
     bt.add_argument("--model", help="shape model file from `jaxmesh train`")
     bt.add_argument("--training-masks", help="folder of reference masks: train a shape model on the fly")
+    bt.add_argument("--preset", default="default", choices=PRESETS,
+                    help="gradient fit schedule: default, fast, or operators (see segment --help)")
     bt.add_argument("--n-medial", type=int, default=None, help=f"medial nodes (default {DEFAULT_N_MEDIAL})")
     bt.set_defaults(func=_cmd_batch)
 

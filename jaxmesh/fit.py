@@ -250,27 +250,47 @@ def _grid_energies(term, x0, c0, qs):
     return jax.vmap(lambda q: energy(_similarity(x0, c0, q)))(qs)
 
 
-def grid_search(fields, sigma, mesh, c0, grid, polarities, per_edge):
-    """The lowest boundary energy over a pose grid and candidate polarities.
+#: The init's own contrast (:func:`jaxmesh.estimate_polarity`) decides the polarity unless the
+#: opposite polarity's best grid energy is lower by more than this fraction of it. Near ties
+#: happen where a dark band borders the bright object (the CC's lower edge is also the upper edge
+#: of the dark band below it); a wrong estimate (an init lying mostly over a dark ventricle) loses
+#: by 30-80% on the bundled slices and phantoms.
+POLARITY_MARGIN = 0.05
 
-    Returns ``(energy, polarity, pose, term)``. With ``image_term="polarity"``
-    the energy (edge and region terms alike) is linear in the polarity, so
+
+def choose_polarity(minima, order):
+    """The polarity to fit, from the best grid energy of each candidate (see :data:`POLARITY_MARGIN`).
+
+    ``order[0]`` is the estimate; another candidate wins only if its energy is lower by more than
+    ``POLARITY_MARGIN * |E(estimate)|``.
+    """
+    best = order[0]
+    for pol in order[1:]:
+        if minima[pol] < minima[best] - POLARITY_MARGIN * abs(minima[best]):
+            best = pol
+    return best
+
+
+def grid_search(fields, sigma, mesh, c0, grid, polarities, per_edge):
+    """The lowest boundary energy over a pose grid, for the polarity :func:`choose_polarity` picks.
+
+    ``polarities[0]`` is the estimate (the others are tried too). Returns
+    ``(energy, polarity, pose, term)``. With ``image_term="polarity"`` the
+    energy (edge and region terms alike) is linear in the polarity, so
     ``E(-p) = -E(p)`` and the second polarity costs no second pass over the grid.
     """
     grid = jnp.asarray(grid, mesh.x.dtype)
     linear = fields.cfg.image_term == "polarity"
-    seen, best = {}, None
+    seen, terms = {}, {}
     for pol in polarities:
-        term = fields.terms(sigma, mesh, polarity=pol, per_edge=per_edge)
+        terms[pol] = fields.terms(sigma, mesh, polarity=pol, per_edge=per_edge)
         if linear and -pol in seen:
-            energies = -seen[-pol]
+            seen[pol] = -seen[-pol]
         else:
-            energies = np.asarray(_grid_energies(term, mesh.x, c0, grid))
-        seen[pol] = energies
-        k = int(np.argmin(energies))
-        if best is None or energies[k] < best[0]:
-            best = (float(energies[k]), pol, np.asarray(grid[k]), term)
-    return best
+            seen[pol] = np.asarray(_grid_energies(terms[pol], mesh.x, c0, grid))
+    pol = choose_polarity({p: float(e.min()) for p, e in seen.items()}, list(polarities))
+    k = int(np.argmin(seen[pol]))
+    return float(seen[pol][k]), pol, np.asarray(grid[k]), terms[pol]
 
 
 @jax.jit

@@ -127,12 +127,12 @@ class GradientConfig:
     spacing: float = 1.0
     equilibrium: str = "implicit"
     eps: float = 0.05
-    newton_iters: int = 3
+    newton_iters: int = 2
     bptt_steps: int = 200
     bptt_dt: float = 0.1
     bptt_kv: float = 1.0
     optimizer: str = "adam"
-    stages: tuple[tuple[str, int], ...] = (("pose", 20), ("pose+modes", 40), ("pose+modes+ops", 30))
+    stages: tuple[tuple[str, int], ...] = (("pose", 20), ("pose+modes", 30))
     lr_pose: float = 0.3
     lr_modes: float = 0.05
     lr_ops: float = 0.02
@@ -142,7 +142,7 @@ class GradientConfig:
     bound: float = 3.0
     model_levels: tuple[int, ...] = (0,)
     model_modes: Any = "kept"
-    tol: float = 3e-4
+    tol: float = 1e-3
 
     def __post_init__(self):
         if self.equilibrium not in ("implicit", "bptt"):
@@ -158,10 +158,16 @@ class GradientConfig:
 
     @classmethod
     def fast(cls, **overrides) -> GradientConfig:
-        """The documented fast preset: pose, then pose + modes (no operator stage), looser tolerance,
-        two Newton iterations per equilibrium. On the MNI slices it is about 25% faster than the
-        default at a similar mean Dice (``experiments/speed_accuracy.py`` measures both)."""
-        return cls(**{**dict(stages=(("pose", 20), ("pose+modes", 30)), tol=1e-3, newton_iters=2), **overrides})
+        """The documented fast preset: half the iterations of the default and a looser tolerance.
+        ``experiments/speed_accuracy.py`` measures it beside the default."""
+        return cls(**{**dict(stages=(("pose", 10), ("pose+modes", 15)), tol=3e-3), **overrides})
+
+    @classmethod
+    def with_operators(cls, **overrides) -> GradientConfig:
+        """The full schedule: pose, then pose + modes, then pose + modes + the operator amplitudes
+        (``operators``), with more Newton iterations and a tighter tolerance."""
+        return cls(**{**dict(stages=(("pose", 20), ("pose+modes", 40), ("pose+modes+ops", 30)), tol=3e-4,
+                             newton_iters=3), **overrides})
 
     def dynamic(self) -> DynamicConfig:
         """The :class:`DynamicConfig` holding the shared image-energy options."""

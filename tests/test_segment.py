@@ -58,10 +58,21 @@ def test_grid_search_second_polarity_is_the_negated_pass(mni0):
     both = {p: np.asarray(_grid_energies(fields.terms(2.0, mesh, polarity=p, per_edge=4), mesh.x, c0,
                                          jnp.asarray(grid, mesh.x.dtype))) for p in (1.0, -1.0)}
     np.testing.assert_allclose(both[-1.0], -both[1.0], rtol=1e-6, atol=1e-9)
-    p_best = min(both, key=lambda p: both[p].min())
-    assert pol == p_best == 1.0  # a bright CC
-    np.testing.assert_allclose(e, both[p_best].min(), rtol=1e-6)
-    np.testing.assert_array_equal(pose, grid[np.argmin(both[p_best])])
+    assert pol == 1.0  # a bright CC
+    np.testing.assert_allclose(e, both[1.0].min(), rtol=1e-6)
+    np.testing.assert_array_equal(pose, grid[np.argmin(both[1.0])])
+
+
+def test_choose_polarity_keeps_the_estimate_on_a_near_tie():
+    from jaxmesh.fit import POLARITY_MARGIN, choose_polarity
+
+    # grid minima measured on MNI x = 6 (a tie with the dark band below the CC) and phantom 101 (wrong estimate)
+    assert choose_polarity({1.0: -512.68, -1.0: -512.72}, [1.0, -1.0]) == 1.0
+    assert choose_polarity({-1.0: -545.7, 1.0: -854.0}, [-1.0, 1.0]) == 1.0
+    e = -100.0
+    assert choose_polarity({1.0: e, -1.0: e * (1 + 0.99 * POLARITY_MARGIN)}, [1.0, -1.0]) == 1.0
+    assert choose_polarity({1.0: e, -1.0: e * (1 + 1.01 * POLARITY_MARGIN)}, [1.0, -1.0]) == -1.0
+    assert choose_polarity({-1.0: 3.0}, [-1.0]) == -1.0
 
 
 def test_settle_halves_dt_when_the_guard_catches_a_step():
@@ -264,6 +275,7 @@ def test_cli_segment_writes_outputs(cli_inputs, tmp_path):
         ("shape", "has shape"),
         ("empty", "is empty"),
         ("nan", "NaN/inf pixels"),
+        ("preset", "is a gradient-fit preset"),
     ],
 )
 def test_cli_segment_bad_input(cli_inputs, tmp_path, case, match):
@@ -285,7 +297,8 @@ def test_cli_segment_bad_input(cli_inputs, tmp_path, case, match):
         a[5, 5] = np.nan
         np.save(image, a)
     out = tmp_path / "out"
-    r = _run("segment", "--image", str(image), "--init-mask", str(init), "--out", str(out))
+    extra = ("--preset", "fast") if case == "preset" else ()
+    r = _run("segment", "--image", str(image), "--init-mask", str(init), "--out", str(out), *extra)
     assert r.returncode == 2
     assert match in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert not out.exists() or not any(out.iterdir())
@@ -293,7 +306,7 @@ def test_cli_segment_bad_input(cli_inputs, tmp_path, case, match):
 
 def test_cli_help_lists_every_option():
     r = _run("segment", "--help")
-    for opt in ("--image", "--init-mask", "--out", "--reference", "--method", "--n-medial", "--slice"):
+    for opt in ("--image", "--init-mask", "--out", "--reference", "--method", "--n-medial", "--slice", "--preset"):
         assert opt in r.stdout
 
 
