@@ -186,9 +186,10 @@ def main(argv=None):
                      f"{r['implicit_ratio']:.2f} | {r['eq4_forward_ms']:.1f} | {r['eq4_grad_ms']:.1f} | "
                      f"{r['bptt_ratio']:.2f} | {r['speedup_forward']:.1f} | {r['speedup_grad']:.1f} |")
     batches = batch_throughput(a.quick)
-    lines += ["", "Batched gradient fits (`jm.fit_batch`, one compiled program per stage for the whole batch) "
-              "against fitting the same slices one by one (`jm.segment(..., method=\"gradient\")`); MNI slices "
-              "x = 0..6 cycled, random starts within 6 px / 6 degrees / 10% small, one model of x = 1..6:", "",
+    lines += ["", "Batched gradient fits (`jm.fit_batch`: one compiled program, called once per stage for the "
+              "whole batch) against fitting the same slices one by one (`jm.segment(..., method=\"gradient\")`); "
+              "MNI slices x = 0..6 cycled, random starts within 6 px / 6 degrees / 10% small, one model of "
+              "x = 1..6:", "",
               "| batch | batch s | slices/s (batch) | one-by-one s | slices/s (one by one) | mean Dice | min Dice |",
               "|---|---|---|---|---|---|---|"]
     for r in batches:

@@ -10,7 +10,8 @@ near start (the model's mean shape placed on the reference, shifted (2, 2) px,
 rotated 3 degrees, 5% small) and a far start (shifted (-3, -9.5) px, rotated 6
 degrees). Every configuration runs every case; times are medians of the fits
 after a compiling run per slice (each slice's leave-one-out model has its own
-number of modes, so its own compiled shapes), measured side by side in this process.
+number of modes, so its own compiled shapes), each case the median of 3 fits, measured
+side by side in this process.
 
 Axes (one row per configuration): fit method (dynamic; dynamic with the model's
 schedule; gradient by implicit equilibrium; gradient by backpropagation through
@@ -23,6 +24,7 @@ Writes ``speed_accuracy.md``, ``speed_accuracy.json`` and ``pareto.png``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -45,7 +47,9 @@ STARTS = {"near": dict(translation=(2.0, 2.0), angle=np.deg2rad(3.0), scale=0.95
 
 
 def _preset(cfg):
-    return dict(stages=cfg.stages, tol=cfg.tol, newton_iters=cfg.newton_iters)
+    """The fields in which a preset differs from the default GradientConfig."""
+    return {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)
+            if getattr(cfg, f.name) != getattr(jm.GradientConfig(), f.name)}
 
 
 FAST = _preset(jm.GradientConfig.fast())
@@ -76,6 +80,7 @@ CONFIGS = {
     "gradient fast preset": ("gradient", 30, "float32", True, FAST),
     "gradient + operator stage": ("gradient", 30, "float32", True, WITH_OPS),
 }
+REPEATS = 3  # timed fits per case (the median is kept): single fits on a shared machine are noisy
 QUICK = ("dynamic (default)", "gradient implicit + model (default)", "gradient fast preset")
 
 
@@ -121,9 +126,12 @@ def run(quick, out: Path):
                 if case["x"] not in warm:  # compile: each slice has its own model, so its own shapes
                     jm.segment(case["image"], init, **kw)
                     warm.add(case["x"])
-                t0 = time.perf_counter()
-                mask, mesh, info = jm.segment(case["image"], init, **kw)
-                seconds = time.perf_counter() - t0
+                times = []
+                for _ in range(REPEATS):
+                    t0 = time.perf_counter()
+                    mask, mesh, info = jm.segment(case["image"], init, **kw)
+                    times.append(time.perf_counter() - t0)
+                seconds = float(np.median(times))
                 s = summary(mask, case["ref"])
                 results.append(dict(x=case["x"], start=start, seconds=seconds, **s))
         d = np.array([r["dice"] for r in results])
@@ -172,7 +180,7 @@ def report(rows, out: Path, quick):
     lines = ["# Speed / accuracy", "",
              f"Command: `python experiments/speed_accuracy.py{' --quick' if quick else ''}` "
              f"({jax.default_backend()}, jax {jax.__version__}). Mean over MNI x = 0, 3, 6 (leave-one-out models), "
-             "near and far starts; time = median per slice after compilation.", "",
+             "near and far starts; time = median over the slices of the median of 3 fits each, after compilation.", "",
              "| configuration | method | n_medial | dtype | model | mean Dice | near | far | min | median HD95 px | "
              "median s |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:

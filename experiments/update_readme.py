@@ -96,7 +96,7 @@ def build() -> str:
               "Fig. 15: genu bend (regional) |", ""]
 
     rt = _read("results/meshing/roundtrip.md")
-    parts += ["Mask → mesh → mask round trip, n_medial = 30 (`python experiments/figures_meshing.py`, "
+    parts += ["Mask → mesh → mask round trip (`python experiments/figures_meshing.py`, "
               "results/meshing/roundtrip.md): " + _lines_with(rt, "n_medial = 30").strip(), "",
               _details("round-trip Dice by case and sampling method", _tables(rt)[0]), ""]
     sr = _read("results/operators/safe_range.md")
@@ -108,9 +108,10 @@ def build() -> str:
     st = _tables(seg)
     parts += ["### Corpus callosum segmentation against scikit-image", "",
               "`python experiments/cc_segmentation.py` (results/segmentation/cc_segmentation.md): the bundled "
-              "MNI152 slices x = 0..6 mm and 8 synthetic phantoms, under 7 perturbations (none, noise, bias "
-              "field, blur, rotation by 10°, scale 0.8, contrast inversion), from near and far starts made "
-              "from *another* shape. jaxmesh `dynamic` is `jm.segment(image, init)`; `gradient+model` adds a "
+              "MNI152 slices x = 0..6 mm under 7 perturbations (none, noise, bias field, blur, rotation by 10°, "
+              "scale 0.8, contrast inversion) and 8 synthetic phantoms (none, rotation, inversion), from near "
+              "and far starts made from *another* shape. `jaxmesh` is the dynamic method, "
+              "`jm.segment(image, init)`; `gradient+model` adds a "
               "shape model trained on other shapes' masks (leave one slice out). The scikit-image baselines "
               "work in a window around the init with parameters tuned on the MNI near starts.", "",
               _lines_with(seg, "Command").strip(), "", st[0], "", _details("jaxmesh by perturbation", st[1]), "",
@@ -125,9 +126,11 @@ def build() -> str:
     # speed / accuracy -------------------------------------------------------------------------
     sa = _read("results/speed_accuracy/speed_accuracy.md")
     parts += ["### Speed / accuracy", "",
-              "`python experiments/speed_accuracy.py` (results/speed_accuracy/speed_accuracy.md). The default "
-              "is `jm.segment(..., method=\"gradient\", model=...)`; the fast preset is "
-              "`jm.GradientConfig.fast()`.", "",
+              "`python experiments/speed_accuracy.py` (results/speed_accuracy/speed_accuracy.md). The recommended "
+              "setting is the gradient fit with a model and the default `jm.GradientConfig()` "
+              "(`jm.segment(..., method=\"gradient\", model=...)`, or `jaxmesh segment --method gradient "
+              "--training-masks DIR`); the fast preset, `jm.GradientConfig.fast()` (`--preset fast`), is for "
+              "inits within about 10 px and 6°. `jm.segment`'s own default stays the paper's dynamics.", "",
               _lines_with(sa, "Command").strip(), "", _tables(sa)[0], "",
               "\n".join(line for line in sa.splitlines() if line.startswith(("Most", "Fastest", "Pareto"))), "",
               _img("results/speed_accuracy/pareto.png", "speed/accuracy Pareto plot", 640), ""]

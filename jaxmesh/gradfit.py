@@ -158,9 +158,12 @@ class GradientConfig:
 
     @classmethod
     def fast(cls, **overrides) -> GradientConfig:
-        """The documented fast preset: half the iterations of the default and a looser tolerance.
-        ``experiments/speed_accuracy.py`` measures it beside the default."""
-        return cls(**{**dict(stages=(("pose", 10), ("pose+modes", 15)), tol=3e-3), **overrides})
+        """The documented fast preset, for inits within about 10 px and 6 degrees (e.g. a fit carried
+        over from the neighbouring slice): a local pose grid (+-8 px, 3 angles, 2 scales instead of
+        +-16 px, 5 angles, 4 scales), half the iterations and a looser tolerance. The pose grid is
+        most of the default's time. ``experiments/speed_accuracy.py`` measures it beside the default."""
+        return cls(**{**dict(shift=8.0, angles=(-5.0, 0.0, 5.0), scales=(0.95, 1.05),
+                             stages=(("pose", 10), ("pose+modes", 15)), tol=3e-3), **overrides})
 
     @classmethod
     def with_operators(cls, **overrides) -> GradientConfig:

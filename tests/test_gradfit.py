@@ -159,3 +159,27 @@ def test_bad_gradient_options():
         GradientConfig(stages=(("shape", 10),))
     with pytest.raises(ValueError, match="OperatorSpec kind='twist'"):
         OperatorSpec("twist", 0.5)
+
+
+@pytest.fixture(scope="module")
+def mni_loo():
+    """MNI x = 0 and a model of the other six slices' references (never x = 0's own)."""
+    img, ref, _ = data.load_mni_slice(0)
+    model = jm.ShapeModel.fit([jm.mesh_from_mask(data.load_mni_slice(x)[1], n_medial=30) for x in range(1, 7)])
+    mean = jm.rasterize(model.place(ref).mesh, ref.shape)
+    return img, ref, model, mean
+
+
+@pytest.mark.parametrize("preset, start, target", [
+    ("default", dict(translation=(-3.0, -9.5), angle=np.deg2rad(6.0)), 0.90),  # far: issue target 0.90
+    ("default", dict(translation=(2.0, 2.0), angle=np.deg2rad(3.0), scale=0.95), 0.945),
+    ("fast", dict(translation=(2.0, 2.0), angle=np.deg2rad(3.0), scale=0.95), 0.92),
+    ("with_operators", dict(translation=(2.0, 2.0), angle=np.deg2rad(3.0), scale=0.95), 0.94),
+])
+def test_gradient_fit_with_a_model_on_mni(mni_loo, preset, start, target):
+    img, ref, model, mean = mni_loo
+    init = jm.transform_mask(mean, **start)
+    cfg = GradientConfig() if preset == "default" else getattr(GradientConfig, preset)()
+    mask, mesh, info = jm.segment(img, init, method="gradient", model=model, config=cfg, dtype="float32")
+    assert dice(mask, ref) >= target, (dice(init, ref), dice(mask, ref), info.stages)
+    assert [s["stage"] for s in info.stages][1:] == [g for g, _ in cfg.stages]
