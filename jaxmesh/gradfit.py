@@ -382,14 +382,14 @@ def _lbfgs_stage(cfg, specs, iters, theta, x_warm, prob, group):
         upd, state = opt.update(grad, state, p, value=value, grad=grad, value_fn=f)
         return optax.apply_updates(p, upd), state, value
 
-    prev = np.inf
+    hist = []  # the same stopping rule as Adam's: relative change of E over the last 5 iterations
     n = 0
     for n in range(1, iters + 1):  # noqa: B007 - n is the iteration count returned
         free, state, value = step(free, state)
         value = float(value)
-        if not np.isfinite(value) or abs(prev - value) <= cfg.tol * max(abs(value), 1.0):
+        if not np.isfinite(value) or (len(hist) >= 5 and abs(hist[-5] - value) <= cfg.tol * max(abs(value), 1.0)):
             break
-        prev = value
+        hist.append(value)
     theta = {**frozen, **free}
     e, x = jax.jit(energy)(theta, prob, x_warm)
     return theta, x, e, n

@@ -67,7 +67,10 @@ def phantom_problem():
     from jaxmesh.gradfit import _prepare
 
     ph = data.cc_phantom(7, dtype="float64")
-    cfg = GradientConfig(operators=(OperatorSpec("local_scale", 0.3), OperatorSpec("bend", 0.6, 0.3)))
+    # the implicit gradient is exact at a converged equilibrium: 6 Newton iterations here (the fit's
+    # default of 2, warm-started from the previous step, trades that for speed)
+    cfg = GradientConfig(operators=(OperatorSpec("local_scale", 0.3), OperatorSpec("bend", 0.6, 0.3)),
+                         newton_iters=6)
     prep = _prepare(ph.image, ph.mask, cfg, init_mesh=ph.mesh, dtype="float64")
     return cfg, prep
 
