@@ -24,11 +24,13 @@ Gradients: ``equilibrium="implicit"`` (Newton + implicit function theorem, the
 fast path) or ``"bptt"`` (paper eq. 4 to convergence, backpropagation through
 the ``lax.scan``, the reference). Optimiser: optax Adam (default) or L-BFGS.
 Schedule: pose grid (the global first step, as in the dynamic fit), then
-gradient stages ``pose -> modes -> operators`` (configurable); each stage
-updates only the parameters it names.
+gradient stages (configurable; default ``pose -> pose+modes``, and
+:meth:`GradientConfig.with_operators` adds ``pose+modes+ops``); each stage
+updates only the parameters it names. Every Adam stage is one compiled
+``lax.while_loop`` that stops on the tolerance; all stages share that program.
 
-Batched fits (:func:`fit_batch`) run the whole optimisation over many images (or
-several starts on one image) in one compiled program, with a fixed iteration count.
+Batched fits (:func:`fit_batch`) run the optimisation over many images (or
+several starts on one image) with the same compiled program, called once per stage.
 """
 
 from __future__ import annotations
@@ -512,12 +514,12 @@ def fit_gradient(image, init_mask, *, model=None, config: GradientConfig | None 
 
 def fit_batch(images, init_masks, *, model=None, config: GradientConfig | None = None, dtype=None, progress=None,
               batch_mode: str = "map", **options):
-    """Fit many images at once: one ``jax.vmap`` of the whole gradient fit.
+    """Fit many images at once: the gradient fit mapped over the batch in one compiled program.
 
     Every image must have the same shape; the per-image preparation (meshing
     the init, pose grid, fields) runs in numpy first, then each gradient stage
-    is one compiled call over the whole batch with a fixed iteration count
-    (converged images are frozen by the masked early stop).
+    is one compiled call over the whole batch (each image stops on its own
+    tolerance).
 
     Parameters
     ----------
