@@ -17,6 +17,7 @@ when recording a trajectory or checkpointing). Inside it positions are ``(2, N)`
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import enum
 import functools
@@ -105,12 +106,13 @@ Accel = Callable[[Any, Any, Any], Any]
 # Integrators
 # -----------------------------------------------------------------------------------------
 @dataclasses.dataclass(frozen=True)
-class Integrator:
-    """Base class. Subclasses define ``step`` and the linear ``amplification`` matrix.
+class Integrator(abc.ABC):
+    """Abstract base class. Subclasses define ``step`` and the linear ``amplification`` matrix.
 
     The amplification matrix of the scalar damped oscillator
     ``x'' = -w2 x - g x'`` over one step gives each explicit integrator's
-    stability bound (:func:`stability_bound`).
+    stability bound (:func:`stability_bound`). A subclass that lacks either
+    cannot be instantiated (``TypeError``).
     """
 
     name: ClassVar[str] = ""
@@ -121,11 +123,13 @@ class Integrator:
     def init(self, accel: Accel, x, v, t) -> State:
         return State(x, v)
 
-    def step(self, accel: Accel, state: State, t, dt) -> State:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def step(self, accel: Accel, state: State, t, dt) -> State:
+        """One step from ``state`` at time ``t``; ``accel(x, v, t)`` gives f/m."""
 
-    def amplification(self, w2, g, dt):  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def amplification(self, w2, g, dt):
+        """The 2x2 matrix mapping ``(x, v)`` over one step of ``x'' = -w2 x - g x'``."""
 
     def energy_offset(self, f, v, inv_mass, dt):
         """Correction that turns the energy into the quantity a stable step keeps.

@@ -408,3 +408,37 @@ def test_finite_divergence_is_caught(small_ribbon):
     assert int(info.status) == jm.Status.DIVERGED
     _, ok = jm.simulate(perturbed(small_ribbon, 1.0), dt=0.05, steps=200, kv=0.5, return_info=True)
     assert int(ok.status) == jm.Status.OK
+
+
+def test_integrator_base_class_is_abstract():
+    import dataclasses as dc
+
+    from jaxmesh.integrate import State
+
+    with pytest.raises(TypeError, match="abstract"):
+        jm.Integrator()
+
+    @dc.dataclass(frozen=True)
+    class NoBound(jm.Integrator):
+        def step(self, accel, state, t, dt):
+            return state
+
+    with pytest.raises(TypeError, match="amplification"):
+        NoBound()
+
+    @dc.dataclass(frozen=True)
+    class MyEuler(jm.Integrator):  # a user's own integrator: eq. 4 written again
+        name = "my_euler"
+
+        def step(self, accel, state, t, dt):
+            v = state.v + accel(state.x, state.v, t) * dt
+            return State(state.x + v * dt, v)
+
+        def amplification(self, w2, g, dt):
+            return jm.Euler().amplification(w2, g, dt)
+
+    mesh = jm.ribbon(n_medial=5, length=40.0, width=10.0)
+    mesh = dataclasses.replace(mesh, rest=mesh.rest * 1.1)
+    mine = jm.simulate(mesh, dt=0.05, steps=100, integrator=MyEuler(), kv=0.5)
+    ref = jm.simulate(mesh, dt=0.05, steps=100, integrator="euler", kv=0.5)
+    np.testing.assert_allclose(np.asarray(mine.x), np.asarray(ref.x), rtol=0, atol=1e-12)
