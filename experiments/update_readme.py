@@ -22,6 +22,24 @@ README = ROOT / "README.md"
 BEGIN, END = "<!-- RESULTS:BEGIN (written by experiments/update_readme.py) -->", "<!-- RESULTS:END -->"
 
 
+#: The gallery, three figures a row: (results folder, ((file stem, caption), ...)).
+GALLERY = (
+    ("core", (("fig1_structures", "Fig. 1: medial structures"), ("fig9_spring_types", "Fig. 9: spring types"),
+              ("fig3_user_forces", "Fig. 3: user (mouse-spring) forces"))),
+    ("operators", (("fig8_operators", "Fig. 8 a-g: bulge, bend, taper and their composition"),
+                   ("fig8_more_operators", "stretch, local and global scale, bend K and 1/K"),
+                   ("bend_curvature", "bend (eq. 7-8): the curvature it makes"))),
+    ("operators", (("fig5_coefficient_map", "Fig. 5: the bulge coefficient map (eq. 5)"),
+                   ("fig10_force_fields", "Fig. 10: rotation and translation force fields"),
+                   ("fig11_affine", "Fig. 11: affine transforms by forces (sec. 3.3)"))),
+    ("meshing", (("fig16_mni", "Fig. 16: mask, skeleton, medial axis, mesh (MNI152 CC)"),
+                 ("sampling_methods", "the four medial sampling methods"), ("phantoms", "synthetic CC phantoms"))),
+    ("pca", (("fig12_pc1", "Fig. 12: first PC of each deformation type"),
+             ("fig14_splenium_stretch", "Fig. 14: splenium stretch (regional)"),
+             ("fig15_genu_bend", "Fig. 15: genu bend (regional)"))),
+)
+
+
 def _read(rel):
     path = ROOT / rel
     if not path.exists():
@@ -74,26 +92,11 @@ def build() -> str:
               "`python experiments/figures_core.py` (results/core), `python experiments/figures_operators.py` "
               "(results/operators), `python experiments/figures_meshing.py` (results/meshing), "
               "`python experiments/figures_pca.py` (results/pca).", "",
-              "| | | |", "|---|---|---|",
-              "| " + " | ".join(_img(f"results/core/{n}.png", n, 280) for n in
-                               ("fig1_structures", "fig9_spring_types", "fig3_user_forces")) + " |",
-              "| Fig. 1: medial structures | Fig. 9: spring types | Fig. 3: user (mouse-spring) forces |",
-              "| " + " | ".join(_img(f"results/operators/{n}.png", n, 280) for n in
-                               ("fig8_operators", "fig8_more_operators", "bend_curvature")) + " |",
-              "| Fig. 8 a-g: bulge, bend, taper and their composition | stretch, local and global scale, bend K"
-              " and 1/K | bend (eq. 7-8): the curvature it makes |",
-              "| " + " | ".join(_img(f"results/operators/{n}.png", n, 280) for n in
-                               ("fig5_coefficient_map", "fig10_force_fields", "fig11_affine")) + " |",
-              "| Fig. 5: the bulge coefficient map (eq. 5) | Fig. 10: rotation and translation force fields | "
-              "Fig. 11: affine transforms by forces (sec. 3.3) |",
-              "| " + " | ".join(_img(f"results/meshing/{n}.png", n, 280) for n in
-                               ("fig16_mni", "sampling_methods", "phantoms")) + " |",
-              "| Fig. 16: mask, skeleton, medial axis, mesh (MNI152 CC) | the four medial sampling methods | "
-              "synthetic CC phantoms |",
-              "| " + " | ".join(_img(f"results/pca/{n}.png", n, 280) for n in
-                               ("fig12_pc1", "fig14_splenium_stretch", "fig15_genu_bend")) + " |",
-              "| Fig. 12: first PC of each deformation type | Fig. 14: splenium stretch (regional) | "
-              "Fig. 15: genu bend (regional) |", ""]
+              "| | | |", "|---|---|---|"]
+    for folder, row in GALLERY:
+        parts += ["| " + " | ".join(_img(f"results/{folder}/{name}.png", name, 280) for name, _ in row) + " |",
+                  "| " + " | ".join(caption for _, caption in row) + " |"]
+    parts += [""]
 
     rt = _read("results/meshing/roundtrip.md")
     parts += ["Mask → mesh → mask round trip (`python experiments/figures_meshing.py`, "

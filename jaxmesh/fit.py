@@ -55,14 +55,14 @@ from .image import (
 from .integrate import NonFiniteError, max_stable_dt, simulate
 from .mesh import Mesh
 
-__all__ = ["DynamicConfig", "SegmentInfo", "boundary_energy_fn", "segment", "transform_mask"]
+__all__ = ["DynamicConfig", "ImageEnergyConfig", "SegmentInfo", "boundary_energy_fn", "segment", "transform_mask"]
 
 IMAGE_TERMS = ("polarity", "potential", "nodes")
 
 
 @dataclasses.dataclass(frozen=True)
-class DynamicConfig:
-    """Options of the dynamic segmentation (``segment(..., method="dynamic")``).
+class ImageEnergyConfig:
+    """Options both fits share: the mesh, the image energy and the pose grid.
 
     Attributes
     ----------
@@ -70,7 +70,7 @@ class DynamicConfig:
         Medial nodes of the mesh built from the init mask.
     sigmas : tuple of float
         Smoothing schedule, px, coarse to fine: ``sigmas[0]`` for the pose
-        search and pose dynamics, the rest for the deformation stages.
+        search (and pose dynamics), the rest for the later stages.
     image_term : str
         ``"polarity"`` (default), ``"potential"`` (eq. 3 along the polygon) or
         ``"nodes"`` (eq. 3 at the nodes).
@@ -81,25 +81,12 @@ class DynamicConfig:
         contrast, bit depth or size).
     k_reg : float
         Strength of the region term (:class:`jaxmesh.image.RegionForce`); 0 turns it off.
-    dt, kv, steps, tol
-        Time step (the largest used: each stage takes at most 90% of its
-        scene's stability bound), drag, maximum steps per stage, and the
-        convergence tolerance on max |v| (px per time unit).
-    integrator : str
-        Integrator of the deformation stages (``"euler"``, paper eq. 4, by default).
     shift, shift_step : float
         Pose grid: translations in ``[-shift, shift]`` px every ``shift_step`` px.
     angles : tuple of float
         Pose grid rotations, degrees.
     scales : tuple of float
         Pose grid scale factors.
-    pose_steps : int
-        Steps of pose dynamics after the grid.
-    relax_ks : float or None
-        Spring softening factor of the relaxation stage (None: no relaxation).
-    relax_rounds : int
-        Relaxation rounds; each resets the rest lengths to the current lengths
-        (plastic creep), so the shape can drift further from the init's.
     spacing : float
         Boundary samples per px of arc length (about).
     """
@@ -110,18 +97,10 @@ class DynamicConfig:
     polarity: float | None = None
     k_ext: float = 20.0
     k_reg: float = 0.05
-    dt: float = 0.1
-    integrator: str = "euler"
-    kv: float = 1.0
-    steps: int = 400
-    tol: float = 0.02
     shift: float = 16.0
     shift_step: float = 4.0
     angles: tuple[float, ...] = (-10.0, -5.0, 0.0, 5.0, 10.0)
     scales: tuple[float, ...] = (0.9, 1.0, 1.1, 1.25)
-    pose_steps: int = 300
-    relax_ks: float | None = 0.3
-    relax_rounds: int = 3
     spacing: float = 1.0
 
     def __post_init__(self):
@@ -129,10 +108,64 @@ class DynamicConfig:
             raise ValueError(f"image_term={self.image_term!r} is unknown; choose one of {IMAGE_TERMS}")
         if not self.sigmas or any(not (s > 0 and np.isfinite(s)) for s in self.sigmas):
             raise ValueError(f"sigmas={self.sigmas!r} must be a non-empty tuple of positive px values")
-        for name in ("k_ext", "dt", "kv", "tol", "shift_step", "spacing"):
+        self._check_positive("k_ext", "shift_step", "spacing")
+
+    @classmethod
+    def resolve(cls, config=None, what="option", **options):
+        """``config`` (default ``cls()``) with single fields overridden by ``options``.
+
+        An unknown name raises one ValueError that lists it and names the class.
+        """
+        cfg = config if config is not None else cls()
+        if options:
+            unknown = set(options) - {f.name for f in dataclasses.fields(cls)}
+            if unknown:
+                raise ValueError(f"unknown {what}(s) {sorted(unknown)}; see jm.{cls.__name__}")
+            cfg = dataclasses.replace(cfg, **options)
+        return cfg
+
+    def _check_positive(self, *names):
+        for name in names:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0) and not (name in ("kv", "k_ext") and v == 0):
                 raise ValueError(f"{name}={v!r} must be a positive finite number")
+
+
+@dataclasses.dataclass(frozen=True)
+class DynamicConfig(ImageEnergyConfig):
+    """Options of the dynamic segmentation (``segment(..., method="dynamic")``).
+
+    Attributes
+    ----------
+    n_medial, sigmas, image_term, polarity, k_ext, k_reg, shift, shift_step, angles, scales, spacing
+        See :class:`ImageEnergyConfig`.
+    dt, kv, steps, tol
+        Time step (the largest used: each stage takes at most 90% of its
+        scene's stability bound), drag, maximum steps per stage, and the
+        convergence tolerance on max |v| (px per time unit).
+    integrator : str
+        Integrator of the deformation stages (``"euler"``, paper eq. 4, by default).
+    pose_steps : int
+        Steps of pose dynamics after the grid.
+    relax_ks : float or None
+        Spring softening factor of the relaxation stage (None: no relaxation).
+    relax_rounds : int
+        Relaxation rounds; each resets the rest lengths to the current lengths
+        (plastic creep), so the shape can drift further from the init's.
+    """
+
+    dt: float = 0.1
+    integrator: str = "euler"
+    kv: float = 1.0
+    steps: int = 400
+    tol: float = 0.02
+    pose_steps: int = 300
+    relax_ks: float | None = 0.3
+    relax_rounds: int = 3
+
+    def __post_init__(self):
+        super().__post_init__()
+        self._check_positive("dt", "kv", "tol")
         if self.relax_ks is not None and not 0 < self.relax_ks <= 1:
             raise ValueError(f"relax_ks={self.relax_ks!r} must be in (0, 1] or None")
 
@@ -531,10 +564,5 @@ def segment(image, init_mask, *, method: str = "dynamic", model=None, config=Non
         from .model_fit import segment_with_model
 
         return segment_with_model(image, init_mask, model, config, init_mesh=init_mesh, dtype=dtype, **options)
-    cfg = config if config is not None else DynamicConfig()
-    if options:
-        unknown = set(options) - {f.name for f in dataclasses.fields(DynamicConfig)}
-        if unknown:
-            raise ValueError(f"unknown segment option(s) {sorted(unknown)}; see jm.DynamicConfig")
-        cfg = dataclasses.replace(cfg, **options)
+    cfg = DynamicConfig.resolve(config, "segment option", **options)
     return _segment_dynamic(image, init_mask, cfg, init_mesh=init_mesh, dtype=dtype)

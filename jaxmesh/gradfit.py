@@ -45,7 +45,7 @@ import numpy as np
 import optax
 
 from .equilibrium import equilibrium
-from .fit import DynamicConfig, _check_inputs, _Fields, _per_edge, _similarity, grid_search
+from .fit import ImageEnergyConfig, _check_inputs, _Fields, _per_edge, _similarity, grid_search
 from .image import estimate_polarity
 from .mesh import Mesh
 
@@ -81,13 +81,13 @@ DEFAULT_OPERATORS = (
 
 
 @dataclasses.dataclass(frozen=True)
-class GradientConfig:
+class GradientConfig(ImageEnergyConfig):
     """Options of the gradient fit (``segment(..., method="gradient")``).
 
     Attributes
     ----------
     n_medial, sigmas, image_term, polarity, k_ext, k_reg, shift, shift_step, angles, scales, spacing
-        As in :class:`jaxmesh.DynamicConfig` (the pose grid and the image energy are shared).
+        The image energy and the pose grid, shared with the dynamic fit (:class:`jaxmesh.fit.ImageEnergyConfig`).
     equilibrium : str
         ``"implicit"`` (Newton + implicit gradient) or ``"bptt"`` (eq. 4 + backprop through the scan).
     eps : float
@@ -116,17 +116,6 @@ class GradientConfig:
         Stop a stage when the relative energy change over 5 iterations is below ``tol``.
     """
 
-    n_medial: int = 30
-    sigmas: tuple[float, ...] = (3.0, 2.0, 1.0)
-    image_term: str = "polarity"
-    polarity: float | None = None
-    k_ext: float = 20.0
-    k_reg: float = 0.05
-    shift: float = 16.0
-    shift_step: float = 4.0
-    angles: tuple[float, ...] = (-10.0, -5.0, 0.0, 5.0, 10.0)
-    scales: tuple[float, ...] = (0.9, 1.0, 1.1, 1.25)
-    spacing: float = 1.0
     equilibrium: str = "implicit"
     eps: float = 0.05
     newton_iters: int = 2
@@ -147,6 +136,7 @@ class GradientConfig:
     tol: float = 1e-3
 
     def __post_init__(self):
+        super().__post_init__()
         if self.equilibrium not in ("implicit", "bptt"):
             raise ValueError(f"equilibrium={self.equilibrium!r} is unknown; use 'implicit' or 'bptt'")
         if self.optimizer not in ("adam", "lbfgs"):
@@ -155,8 +145,6 @@ class GradientConfig:
             bad = set(group.split("+")) - {"pose", "modes", "ops"}
             if bad or int(n) < 0:
                 raise ValueError(f"stage {(group, n)!r} must name pose/modes/ops (joined by '+') with n >= 0")
-        DynamicConfig(n_medial=self.n_medial, sigmas=self.sigmas, image_term=self.image_term, k_ext=self.k_ext,
-                      k_reg=self.k_reg, spacing=self.spacing, shift_step=self.shift_step)
 
     @classmethod
     def fast(cls, **overrides) -> GradientConfig:
@@ -173,13 +161,6 @@ class GradientConfig:
         (``operators``), with more Newton iterations and a tighter tolerance."""
         return cls(**{**dict(stages=(("pose", 20), ("pose+modes", 40), ("pose+modes+ops", 30)), tol=3e-4,
                              newton_iters=3), **overrides})
-
-    def dynamic(self) -> DynamicConfig:
-        """The :class:`DynamicConfig` holding the shared image-energy options."""
-        return DynamicConfig(n_medial=self.n_medial, sigmas=self.sigmas, image_term=self.image_term,
-                             polarity=self.polarity, k_ext=self.k_ext, k_reg=self.k_reg, shift=self.shift,
-                             shift_step=self.shift_step, angles=self.angles, scales=self.scales,
-                             spacing=self.spacing)
 
 
 # ------------------------------------------------------------------------------------------
@@ -405,7 +386,6 @@ def _prepare(image, init_mask, cfg, *, model=None, init_mesh=None, dtype=None, p
     from .meshing import mesh_from_mask
 
     img, m = _check_inputs(image, init_mask)
-    dyn = cfg.dynamic()
     if init_mesh is not None:
         base, shape = init_mesh, None
     elif model is not None:
@@ -414,7 +394,7 @@ def _prepare(image, init_mask, cfg, *, model=None, init_mesh=None, dtype=None, p
         base, shape = mesh_from_mask(m, n_medial=cfg.n_medial, dtype=dtype), None
     dt_ = base.x.dtype
     per_edge = per_edge or _per_edge(base, cfg.spacing)
-    fields = _Fields(dyn, img, m, dt_)
+    fields = _Fields(cfg, img, m, dt_)
     c0 = jnp.mean(base.x, axis=0)
     shifts = np.arange(-cfg.shift, cfg.shift + 1e-9, cfg.shift_step)
     grid = np.array([[tr, tc, np.deg2rad(a), np.log(s)] for tr in shifts for tc in shifts for a in cfg.angles
@@ -470,12 +450,7 @@ def fit_gradient(image, init_mask, *, model=None, config: GradientConfig | None 
     from .fit import SegmentInfo
     from .meshing import rasterize
 
-    cfg = config if config is not None else GradientConfig()
-    if options:
-        unknown = set(options) - {f.name for f in dataclasses.fields(GradientConfig)}
-        if unknown:
-            raise ValueError(f"unknown gradient option(s) {sorted(unknown)}; see jm.GradientConfig")
-        cfg = dataclasses.replace(cfg, **options)
+    cfg = GradientConfig.resolve(config, "gradient option", **options)
     specs = tuple(cfg.operators)
     t0 = time.perf_counter()
     prep = _prepare(image, init_mask, cfg, model=model, init_mesh=init_mesh, dtype=dtype)
@@ -538,9 +513,7 @@ def fit_batch(images, init_masks, *, model=None, config: GradientConfig | None =
     """
     from .meshing import rasterize
 
-    cfg = config if config is not None else GradientConfig()
-    if options:
-        cfg = dataclasses.replace(cfg, **options)
+    cfg = GradientConfig.resolve(config, "gradient option", **options)
     specs = tuple(cfg.operators)
     if len(images) != len(init_masks) or not len(images):
         raise ValueError(f"fit_batch needs as many init masks as images (got {len(images)} and {len(init_masks)})")

@@ -227,11 +227,7 @@ def segment_with_model(image, init_mask, model, config=None, *, schedule: ModelS
     if "n_medial" in options and int(options["n_medial"]) != model.n_medial:
         raise ValueError(f"n_medial={options['n_medial']} does not match the shape model (n_medial="
                          f"{model.n_medial}); pass n_medial={model.n_medial} or retrain the model")
-    if options:
-        unknown = set(options) - {f.name for f in dataclasses.fields(DynamicConfig)}
-        if unknown:
-            raise ValueError(f"unknown segment option(s) {sorted(unknown)}; see jm.DynamicConfig")
-        cfg = dataclasses.replace(cfg, **options)
+    cfg = DynamicConfig.resolve(cfg, "segment option", **options)
     if cfg.n_medial != model.n_medial:
         if config is not None and config.n_medial != model.n_medial:
             raise ValueError(f"config.n_medial={config.n_medial} does not match the shape model (n_medial="

@@ -162,6 +162,14 @@ def test_bad_gradient_options():
         GradientConfig(stages=(("shape", 10),))
     with pytest.raises(ValueError, match="OperatorSpec kind='twist'"):
         OperatorSpec("twist", 0.5)
+    # the image-energy options shared with the dynamic fit are checked the same way
+    with pytest.raises(ValueError, match="k_ext=-1.0 must be a positive finite number"):
+        GradientConfig(k_ext=-1.0)
+    with pytest.raises(ValueError, match="image_term='edges' is unknown"):
+        GradientConfig(image_term="edges")
+    img, ref, _ = data.load_mni_slice(0)
+    with pytest.raises(ValueError, match=r"unknown gradient option\(s\) \['k_extt'\]; see jm.GradientConfig"):
+        fit_batch([img], [ref], k_extt=3.0)
 
 
 @pytest.fixture(scope="module")
