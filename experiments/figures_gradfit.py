@@ -35,7 +35,7 @@ import numpy as np  # noqa: E402
 import jaxmesh as jm  # noqa: E402
 from jaxmesh import data  # noqa: E402
 from jaxmesh.equilibrium import equilibrium  # noqa: E402
-from jaxmesh.gradfit import GradientConfig, _prepare, _problem, _theta0, make_energy  # noqa: E402
+from jaxmesh.fitting.gradient import GradientConfig, initial_theta, make_energy, make_problem, prepare  # noqa: E402
 from jaxmesh.io import atomic_write  # noqa: E402
 from jaxmesh.metrics import dice  # noqa: E402
 from jaxmesh.viz import save_figure  # noqa: E402
@@ -55,11 +55,12 @@ def energy_lines(out: Path, quick: bool):
     model = jm.ShapeModel.fit([jm.mesh_from_mask(data.load_mni_slice(x)[1], n_medial=30) for x in range(1, 7)])
     img, ref, _ = data.load_mni_slice(0)
     cfg = GradientConfig()
-    prep = _prepare(img, ref, cfg, model=model, dtype="float64")
+    # the energy landscape around the answer (an analysis, not a fit: no start is built from it)
+    prep = prepare(img, ref, cfg, model=model, dtype="float64")
     energy = make_energy(cfg, tuple(cfg.operators))
-    theta = _theta0(prep, cfg, tuple(cfg.operators))
+    theta = initial_theta(prep, tuple(cfg.operators))
     theta = {**theta, "pose": jnp.zeros(4)}  # the model's mean placed on the reference: the answer is pose 0
-    x0 = prep["base"].x
+    x0 = prep.base.x
     n = 17 if quick else 41
     lines = {
         "horizontal shift (px)": (np.linspace(-16, 16, n), 1),
@@ -70,7 +71,7 @@ def energy_lines(out: Path, quick: bool):
     fig, axes = plt.subplots(1, 4, figsize=(15, 3.4))
     minima = {}
     for sigma in cfg.sigmas:
-        prob = _problem(prep, sigma)
+        prob = make_problem(prep, sigma)
         f = jax.jit(lambda th: energy(th, prob, x0)[0])
         for ax, (label, (vals, k)) in zip(axes, lines.items()):
             es = []

@@ -32,7 +32,8 @@ import numpy as np  # noqa: E402
 import jaxmesh as jm  # noqa: E402
 from jaxmesh import data as jd  # noqa: E402
 from jaxmesh.io import atomic_write  # noqa: E402
-from jaxmesh.meshing import SAMPLING_METHODS, dice  # noqa: E402
+from jaxmesh.meshing import SAMPLING_METHODS  # noqa: E402
+from jaxmesh.metrics import dice  # noqa: E402
 from jaxmesh.viz import KIND_COLORS, plot_mesh, save_figure  # noqa: E402
 
 N_MEDIAL = 30

@@ -476,7 +476,7 @@ def markdown(rows, quick, seconds, dtypes):
              "is conservative with damping (for eq. 4 and Verlet the energy includes their modified-energy "
              "term, which a stable run conserves). The library's own check after the scan "
              "(`Status.ENERGY_GAIN`, damped scenes whose forces all have an energy) uses the same "
-             f"principle in the run's dtype with tolerance {jm.integrate.ENERGY_GAIN_RTOL:g}.", ""]
+             f"principle in the run's dtype with tolerance {jm.stability.ENERGY_GAIN_RTOL:g}.", ""]
     head = "| scene | " + " | ".join(INTEGRATORS) + " |"
     sep = "|---" * (len(INTEGRATORS) + 1) + "|"
     axis = None

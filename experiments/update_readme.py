@@ -20,6 +20,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 BEGIN, END = "<!-- RESULTS:BEGIN (written by experiments/update_readme.py) -->", "<!-- RESULTS:END -->"
+ARCH_BEGIN = "<!-- ARCHITECTURE:BEGIN (written by experiments/update_readme.py) -->"
+ARCH_END = "<!-- ARCHITECTURE:END -->"
 
 
 #: The gallery, three figures a row: (results folder, ((file stem, caption), ...)).
@@ -174,16 +176,26 @@ def build() -> str:
     return "\n".join(parts).rstrip() + "\n"
 
 
+def build_architecture() -> str:
+    """The module table (``python experiments/architecture.py`` writes it from the source)."""
+    table = _tables(_read("results/architecture/modules.md"))[0]
+    return _details("every module, by layer (from its docstring)", table) + "\n"
+
+
+def _replace(text, begin, end, body):
+    if begin not in text or end not in text:
+        raise SystemExit(f"README.md lacks the markers {begin!r} ... {end!r}")
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    return head + begin + "\n" + body + end + tail
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--check", action="store_true", help="exit 1 if the README is out of date")
     a = p.parse_args(argv)
     text = README.read_text()
-    if BEGIN not in text or END not in text:
-        raise SystemExit(f"README.md lacks the markers {BEGIN!r} ... {END!r}")
-    head, rest = text.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    new = head + BEGIN + "\n" + build() + END + tail
+    new = _replace(_replace(text, BEGIN, END, build()), ARCH_BEGIN, ARCH_END, build_architecture())
     if a.check:
         if new != text:
             print("README.md's results section is out of date; run python experiments/update_readme.py")

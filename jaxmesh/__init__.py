@@ -9,11 +9,23 @@ pixels throughout.
 from . import data as data
 
 # Hierarchical regional PCA of rest lengths (paper sec. 3.4, eq. 11-20), statistical actuation, model fit
-from . import shape_model as shape_model
-from .fit import DynamicConfig as DynamicConfig
-from .fit import SegmentInfo as SegmentInfo
-from .fit import segment as segment
-from .fit import transform_mask as transform_mask
+from . import shape as shape
+
+# Deformation operators and actuation (paper sec. 3.2-3.3, eq. 5-10), affine transforms (sec. 3.3)
+from .actuation import actuate as actuate
+from .fitting import DynamicConfig as DynamicConfig
+from .fitting import FitConfig as FitConfig
+from .fitting import GradientConfig as GradientConfig
+from .fitting import ImageEnergyConfig as ImageEnergyConfig
+from .fitting import ModelSchedule as ModelSchedule
+from .fitting import OperatorSpec as OperatorSpec
+from .fitting import PoseGridConfig as PoseGridConfig
+from .fitting import SegmentInfo as SegmentInfo
+from .fitting import Stage as Stage
+from .fitting import fit_batch as fit_batch
+from .fitting import fit_gradient as fit_gradient
+from .fitting import segment as segment
+from .fitting import segment_with_model as segment_with_model
 from .forces import Drag as Drag
 from .forces import RotationForce as RotationForce
 from .forces import TranslationForce as TranslationForce
@@ -23,10 +35,8 @@ from .forces import kinetic_energy as kinetic_energy
 from .forces import spring_energy as spring_energy
 from .forces import spring_forces as spring_forces
 from .forces import user_force as user_force
-from .gradfit import GradientConfig as GradientConfig
-from .gradfit import OperatorSpec as OperatorSpec
-from .gradfit import fit_batch as fit_batch
-from .gradfit import fit_gradient as fit_gradient
+from .geometry import rotation_matrix as rotation_matrix
+from .geometry import transform_points as transform_points
 from .image import EdgeForce as EdgeForce
 from .image import ImageField as ImageField
 from .image import MedialRidgeForce as MedialRidgeForce
@@ -37,22 +47,13 @@ from .image import estimate_polarity as estimate_polarity
 from .image import image_force as image_force
 from .image import image_potential as image_potential
 from .image import intensity_field as intensity_field
-from .integrate import INTEGRATORS as INTEGRATORS
-from .integrate import RK4 as RK4
-from .integrate import Euler as Euler
-from .integrate import ForwardEuler as ForwardEuler
-from .integrate import ImplicitEuler as ImplicitEuler
-from .integrate import Integrator as Integrator
-from .integrate import NonFiniteError as NonFiniteError
-from .integrate import RestRamp as RestRamp
-from .integrate import SimulationInfo as SimulationInfo
-from .integrate import Status as Status
-from .integrate import Verlet as Verlet
-from .integrate import internal_forces as internal_forces
-from .integrate import max_stable_dt as max_stable_dt
-from .integrate import simulate as simulate
-from .integrate import stability_bound as stability_bound
-from .integrate import stiffness_mode as stiffness_mode
+from .integrators import INTEGRATORS as INTEGRATORS
+from .integrators import RK4 as RK4
+from .integrators import Euler as Euler
+from .integrators import ForwardEuler as ForwardEuler
+from .integrators import ImplicitEuler as ImplicitEuler
+from .integrators import Integrator as Integrator
+from .integrators import Verlet as Verlet
 from .io import load_mesh as load_mesh
 from .io import save_mesh as save_mesh
 from .mesh import Ladder as Ladder
@@ -61,11 +62,6 @@ from .mesh import SpringKind as SpringKind
 from .mesh import make_mesh as make_mesh
 from .meshing import mesh_from_mask as mesh_from_mask
 from .meshing import rasterize as rasterize
-from .model_fit import ModelSchedule as ModelSchedule
-from .model_fit import segment_with_model as segment_with_model
-
-# Deformation operators and actuation (paper sec. 3.2-3.3, eq. 5-10), affine transforms (sec. 3.3)
-from .operators import actuate as actuate
 from .operators import bend as bend
 from .operators import bulge as bulge
 from .operators import local_scale as local_scale
@@ -78,19 +74,29 @@ from .pose import DeformationDrag as DeformationDrag
 from .pose import RotationDrive as RotationDrive
 from .pose import TranslationPulse as TranslationPulse
 from .pose import rotate_by_forces as rotate_by_forces
-from .pose import rotation_matrix as rotation_matrix
 from .pose import transform_by_forces as transform_by_forces
-from .pose import transform_mesh as transform_mesh
-from .pose import transform_points as transform_points
 from .pose import translate_by_forces as translate_by_forces
-from .shape_model import ModeBasis as ModeBasis
-from .shape_model import RegionalModel as RegionalModel
-from .shape_model import ShapeModel as ShapeModel
-from .shape_model import load_model as load_model
-from .shape_model import train_from_masks as train_from_masks
+from .shape import ModeBasis as ModeBasis
+from .shape import RegionalModel as RegionalModel
+from .shape import ShapeModel as ShapeModel
+from .shape import load_model as load_model
+from .shape import train_from_masks as train_from_masks
+from .simulate import RestRamp as RestRamp
+from .simulate import SimulationInfo as SimulationInfo
+from .simulate import internal_forces as internal_forces
+from .simulate import simulate as simulate
+from .stability import NonFiniteError as NonFiniteError
+from .stability import Status as Status
+from .stability import max_stable_dt as max_stable_dt
+from .stability import stability_bound as stability_bound
+from .stability import stiffness_mode as stiffness_mode
 from .templates import STRUCTURES as STRUCTURES
 from .templates import arch as arch
 from .templates import from_medial as from_medial
 from .templates import ribbon as ribbon
+from .transforms import transform_mask as transform_mask
+from .transforms import transform_mesh as transform_mesh
+
+shape_model = shape  # the former module name of jaxmesh.shape, kept as an alias
 
 __version__ = "0.1.0"

@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .integrate import LADDER_MIN_MEDIAL
+from .simulate import LADDER_MIN_MEDIAL
 
 __all__ = ["main"]
 
@@ -243,42 +243,49 @@ def bench_scene_terms(quick):
 
 
 def bench_regional_subsets(quick):
-    """Time of one energy + gradient evaluation of the gradient fit as more regional models are active."""
+    """Time of one energy + gradient evaluation of the gradient fit as more regional models are active.
+
+    The start is the x = 6 mm slice's reference moved by a fixed offset (never the x = 0 answer).
+    """
     import jaxmesh as jm
     from jaxmesh import data
-    from jaxmesh.gradfit import GradientConfig, _prepare, _problem, _theta0, make_energy
+    from jaxmesh.fitting.gradient import (
+        GradientConfig,
+        ModelShape,
+        fit_gradient,
+        initial_theta,
+        make_energy,
+        make_problem,
+        prepare,
+    )
+    from jaxmesh.metrics import dice
 
     model = jm.ShapeModel.fit([jm.mesh_from_mask(data.load_mni_slice(x)[1], n_medial=30) for x in range(1, 7)])
     img, ref, _ = data.load_mni_slice(0)
+    init = jm.transform_mask(data.load_mni_slice(6)[1], translation=(2.0, 2.0), angle=0.05)
     rows = []
     subsets = [("1 model (S, whole axis)", None), ("level 0 (4 models)", (0,)), ("levels 0-1", (0, 1)),
                ("all levels", tuple(range(model.n_levels)))]
     for name, levels in subsets:
         cfg = GradientConfig(model_levels=levels or (0,), operators=())
-        prep = _prepare(img, ref, cfg, model=model)
+        prep = prepare(img, init, cfg, model=model)
         if levels is None:  # only the whole-axis stretch model
-            from jaxmesh.gradfit import ModelShape
-
-            basis = model.basis([model.whole("S")], dtype=prep["base"].x.dtype)
-            prep["shape"] = ModelShape(basis=basis, log_scale=prep["shape"].log_scale,
-                                       turn_sign=prep["shape"].turn_sign)
+            basis = model.basis([model.whole("S")], dtype=prep.base.x.dtype)
+            prep = dataclasses.replace(prep, shape=ModelShape(basis=basis, log_scale=prep.shape.log_scale,
+                                                              turn_sign=prep.shape.turn_sign))
         energy = make_energy(cfg, ())
-        theta = _theta0(prep, cfg, ())
-        prob = _problem(prep, 1.0)
-        vg = jax.jit(jax.value_and_grad(lambda th: energy(th, prob, prep["base"].x)[0]))
+        theta = initial_theta(prep, ())
+        prob = make_problem(prep, 1.0)
+        vg = jax.jit(jax.value_and_grad(lambda th, prob=prob: energy(th, prob, prep.base.x)[0]))
         t = _median_time(lambda: vg(theta)[0].block_until_ready(), 5 if quick else 21)
-        row = dict(active=name, models=len(prep["shape"].basis.keys), modes=prep["shape"].n_modes,
+        row = dict(active=name, models=len(prep.shape.basis.keys), modes=prep.shape.n_modes,
                    ms_per_value_and_grad=1e3 * t)
         if levels is not None:  # the whole fit (pose and modes), with its early stop
-            from jaxmesh.gradfit import fit_gradient
-            from jaxmesh.metrics import dice
-
-            init = jm.transform_mask(ref, translation=(2.0, 2.0), angle=0.05)
             fcfg = dataclasses.replace(cfg, stages=(("pose", 30), ("pose+modes", 60)))
             fit_gradient(img, init, model=model, config=fcfg)
             t0 = time.perf_counter()
             mask, _, info = fit_gradient(img, init, model=model, config=fcfg)
-            row.update(fit_s=time.perf_counter() - t0, fit_iterations=sum(st["steps"] for st in info.stages),
+            row.update(fit_s=time.perf_counter() - t0, fit_iterations=sum(st.steps for st in info.stages[1:]),
                        fit_dice=dice(mask, ref))
         else:
             row.update(fit_s=float("nan"), fit_iterations=float("nan"), fit_dice=float("nan"))

@@ -90,13 +90,13 @@ PRESETS = ("default", "fast", "operators")
 
 def _preset(name):
     """The gradient fit's configuration for ``--preset`` (jm.GradientConfig, .fast(), .with_operators())."""
-    from jaxmesh.gradfit import GradientConfig
+    from jaxmesh.fitting import GradientConfig
 
     return {"default": GradientConfig, "fast": GradientConfig.fast, "operators": GradientConfig.with_operators}[name]()
 
 
 def _cmd_batch(args) -> int:
-    from jaxmesh.gradfit import fit_batch
+    from jaxmesh.fitting import fit_batch
     from jaxmesh.io import IMAGE_SUFFIXES, read_image, read_mask
 
     folder, masks = Path(args.images), Path(args.init_masks)
@@ -129,7 +129,7 @@ def _cmd_batch(args) -> int:
 
 def _segment_model(args):
     """The shape model of ``segment``: loaded from --model, trained from --training-masks, or None."""
-    from jaxmesh.shape_model import load_model, mask_files, train_from_masks
+    from jaxmesh.shape import load_model, mask_files, train_from_masks
 
     if args.model:
         model = load_model(args.model)
@@ -151,7 +151,7 @@ def _report_skipped(model, command):
 
 
 def _cmd_train(args) -> int:
-    from jaxmesh.shape_model import mask_files, train_from_masks
+    from jaxmesh.shape import mask_files, train_from_masks
 
     out = Path(args.out)
     if out.is_dir():
@@ -175,8 +175,8 @@ def _cmd_train(args) -> int:
 def _cmd_demo(args) -> int:
     import jaxmesh as jm
     from jaxmesh import data
-    from jaxmesh.fit import transform_mask
     from jaxmesh.metrics import summary
+    from jaxmesh.transforms import transform_mask
 
     image, reference, meta = data.load_mni_slice(0)
     # a deliberately offset start: another slice's outline, shifted 9 px, rotated 6 degrees, 5% too small
@@ -213,34 +213,6 @@ version 1; see jaxmesh.io) whose "meta" object records how it was made:
                  left = n = (-t_col, t_row)", "coordinates": "(row, col) pixels"."""
 
 
-def _read_mask(path):
-    """A 2D mask from .npy or an image file (PNG/TIFF/JPEG); RGB(A) only if all colour channels are equal."""
-    import numpy as np
-
-    path = Path(path)
-    if not path.is_file():
-        raise CLIError(f"mask file {str(path)!r} does not exist; check the path")
-    if path.suffix.lower() == ".npy":
-        try:
-            arr = np.load(path, allow_pickle=False)
-        except ValueError as e:
-            raise CLIError(f"cannot read {str(path)!r} as a numpy array ({e})") from e
-    else:
-        import cv2
-
-        arr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if arr is None:
-            raise CLIError(f"cannot read {str(path)!r} as an image; pass a PNG, TIFF, JPEG or .npy mask")
-        if arr.ndim == 3:
-            color = arr[..., :3]
-            if not (np.all(color == color[..., :1])):
-                raise CLIError(f"mask {str(path)!r} is a colour image; pass a single-channel (grayscale) mask")
-            arr = color[..., 0]
-    if arr.ndim != 2:
-        raise CLIError(f"mask {str(path)!r} has shape {arr.shape}; pass a 2D mask")
-    return arr
-
-
 def _cmd_mesh(args) -> int:
     import io
     import json
@@ -249,8 +221,8 @@ def _cmd_mesh(args) -> int:
     import numpy as np
 
     import jaxmesh as jm
-    from jaxmesh.io import atomic_write, mesh_to_dict
-    from jaxmesh.meshing import dice
+    from jaxmesh.io import atomic_write, mesh_to_dict, read_mask
+    from jaxmesh.metrics import dice
     from jaxmesh.viz import plot_mesh
 
     out = Path(args.out)
@@ -264,7 +236,7 @@ def _cmd_mesh(args) -> int:
             start = tuple(float(v) for v in start.split(","))
         except ValueError:
             raise CLIError(f"--start {args.start!r} must be a rule name or ROW,COL") from None
-    mask = _read_mask(args.mask)
+    mask = read_mask(args.mask)
     mesh, info = jm.mesh_from_mask(mask, n_medial=args.n_medial, sampling=args.sampling,
                                    start=start if start is not None else "max_col", return_info=True)
     geom = info.geometry

@@ -37,9 +37,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from .forces import safe_norm
-from .integrate import simulate
+from .geometry import safe_norm
 from .mesh import Mesh
+from .simulate import simulate
 
 __all__ = ["TetherForce", "equilibrium", "spring_hessian", "tethered_energy"]
 

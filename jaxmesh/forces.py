@@ -26,6 +26,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from .geometry import TINY, perp
+
 __all__ = [
     "Drag",
     "RotationForce",
@@ -34,37 +36,10 @@ __all__ = [
     "center_of_mass",
     "drag_force",
     "kinetic_energy",
-    "perp",
-    "safe_norm",
     "spring_energy",
     "spring_forces",
     "spring_pair_force",
 ]
-
-_EPS = 1e-30
-
-
-def safe_norm(d, axis=-1, keepdims=False):
-    """Euclidean norm that is 0 with a zero gradient at ``d = 0`` (never NaN).
-
-    The square is guarded before the square root, so both the value and the
-    gradient stay finite for coincident nodes.
-    """
-    sq = jnp.sum(d * d, axis=axis, keepdims=keepdims)
-    ok = sq > _EPS
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
-
-
-def perp(d, axis=-1):
-    """Rotate vectors by +90 degrees counterclockwise as displayed: ``(r, c) -> (-c, r)``.
-
-    In ``(row, col)`` coordinates with rows growing downward, this takes +col to
-    -row, i.e. the medial tangent to its "left" normal.
-    """
-    r = jnp.take(d, 0, axis=axis)
-    c = jnp.take(d, 1, axis=axis)
-    return jnp.stack([-c, r], axis=axis)
-
 
 def spring_pair_force(xi, xj, vi, vj, rest, ks, kd):
     """Hooke plus damping force on node i of each spring s_ij (paper eq. 2).
@@ -88,7 +63,7 @@ def spring_pair_force(xi, xj, vi, vj, rest, ks, kd):
     """
     d = xi - xj
     sq = d[0] * d[0] + d[1] * d[1]
-    ok = sq > _EPS
+    ok = sq > TINY
     length = jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
     inv = jnp.where(ok, 1.0 / jnp.where(ok, length, 1.0), 0.0)
     dv = vi - vj

@@ -1,4 +1,4 @@
-"""Mesh files (versioned ``mesh.json``) and atomic file writing.
+"""Files: mesh files (versioned ``mesh.json``), reading images and masks, writing PNGs, all atomically.
 
 ``mesh.json`` format, version 1 (a JSON object)::
 
@@ -35,6 +35,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
+from .image.preprocess import binarize
 from .mesh import Ladder, Mesh, SpringKind
 
 __all__ = [
@@ -182,35 +183,8 @@ def _suffix(path: Path) -> str:
     return ".nii.gz" if name.endswith(".nii.gz") else path.suffix.lower()
 
 
-def read_image(path, *, slice_index: int | None = None, axis: int = 0, rot90: int = 1) -> np.ndarray:
-    """Read a 2-D grayscale image from PNG/TIFF/JPEG (8 or 16 bit, RGB made gray), ``.npy`` or NIfTI.
-
-    Parameters
-    ----------
-    path : str or Path
-    slice_index : int or None
-        For NIfTI (or a 3-D ``.npy``): the slice along ``axis``; the middle one
-        when None.
-    axis : int
-        Slicing axis of a 3-D volume (0 = the first voxel axis; for a
-        RAS-oriented brain volume, sagittal slices).
-    rot90 : int
-        Quarter turns (``np.rot90``) applied to a slice taken from a volume; the
-        default 1 shows an RAS sagittal slice with superior up and anterior to the
-        right, as jaxmesh's bundled slices.
-
-    Returns
-    -------
-    (H, W) float64
-        The image; its values are not rescaled.
-
-    Raises
-    ------
-    FileNotFoundError
-        If ``path`` does not exist.
-    ValueError
-        If the file cannot be read as an image, is not 2-D after slicing, or holds NaN/inf.
-    """
+def _read_array(path) -> np.ndarray:
+    """The array stored in an image, .npy or NIfTI file, as decoded (RGB channel order, no conversion)."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"image file {str(path)!r} does not exist; check the path")
@@ -240,6 +214,12 @@ def read_image(path, *, slice_index: int | None = None, axis: int = 0, rot90: in
             raise ValueError(f"cannot read image file {str(path)!r}: not a valid {suf} image")
         if vol.ndim == 3:
             vol = vol[..., :3][..., ::-1]  # OpenCV's BGR(A) -> RGB
+    return vol
+
+
+def _as_2d(vol, path, slice_index, axis, rot90) -> np.ndarray:
+    """A decoded array as a 2-D float64 image: a volume sliced, RGB made gray, checked finite."""
+    suf = _suffix(Path(path))
     vol = np.asarray(vol)
     if vol.ndim == 4 and vol.shape[-1] == 1:
         vol = vol[..., 0]
@@ -263,17 +243,55 @@ def read_image(path, *, slice_index: int | None = None, axis: int = 0, rot90: in
     return out
 
 
+def read_image(path, *, slice_index: int | None = None, axis: int = 0, rot90: int = 1) -> np.ndarray:
+    """Read a 2-D grayscale image from PNG/TIFF/JPEG (8 or 16 bit, RGB made gray), ``.npy`` or NIfTI.
+
+    Parameters
+    ----------
+    path : str or Path
+    slice_index : int or None
+        For NIfTI (or a 3-D ``.npy``): the slice along ``axis``; the middle one
+        when None.
+    axis : int
+        Slicing axis of a 3-D volume (0 = the first voxel axis; for a
+        RAS-oriented brain volume, sagittal slices).
+    rot90 : int
+        Quarter turns (``np.rot90``) applied to a slice taken from a volume; the
+        default 1 shows an RAS sagittal slice with superior up and anterior to the
+        right, as jaxmesh's bundled slices.
+
+    Returns
+    -------
+    (H, W) float64
+        The image; its values are not rescaled.
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``path`` does not exist.
+    ValueError
+        If the file cannot be read as an image, is not 2-D after slicing, or holds NaN/inf.
+    """
+    return _as_2d(_read_array(path), path, slice_index, axis, rot90)
+
+
 def read_mask(path, *, shape=None, **kw) -> np.ndarray:
-    """Read a binary mask (any image type of :func:`read_image`): pixels above half the maximum are True.
+    """Read a binary mask (any image type of :func:`read_image`), binarised by the one rule of
+    :func:`jaxmesh.image.binarize` (a two-valued 0/v mask is ``> 0``; anything else is thresholded at half
+    its maximum, with a warning).
 
     Raises ValueError if ``shape`` is given and differs, or if the mask is empty.
     """
-    a = read_image(path, **kw)
+    raw = _read_array(path)
+    if raw.ndim == 3 and raw.shape[-1] in (3, 4) and _suffix(Path(path)) not in (".nii", ".nii.gz", ".npy"):
+        color = raw[..., :3]
+        if not np.all(color == color[..., :1]):
+            raise ValueError(f"mask {str(path)!r} is a colour image; pass a single-channel (grayscale) mask")
+    a = _as_2d(raw, path, kw.get("slice_index"), kw.get("axis", 0), kw.get("rot90", 1))
     if shape is not None and a.shape != tuple(shape):
         raise ValueError(f"mask {str(path)!r} has shape {a.shape} but the image has shape {tuple(shape)}; "
                          "pass a mask of the image's shape")
-    hi = float(a.max())
-    m = a > (hi / 2 if hi > 0 else 0)
+    m = binarize(a, name=f"mask {str(path)!r}")
     if not m.any():
         raise ValueError(f"mask {str(path)!r} is empty (no nonzero pixels); draw the object's outline")
     return m

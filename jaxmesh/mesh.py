@@ -25,6 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .geometry import safe_norm
+
 __all__ = ["Ladder", "Mesh", "SpringKind", "is_concrete", "ladder_groups", "ladder_springs", "make_mesh"]
 
 
@@ -124,7 +126,7 @@ def ladder_springs(n_medial: int, kinds=tuple(SpringKind)) -> list[tuple[int, np
 
 
 @functools.lru_cache(maxsize=64)
-def _ladder_table(n_medial: int, kinds: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+def ladder_table(n_medial: int, kinds: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
     """Cached (S, 2) springs and (S,) kinds of a ladder (read-only arrays)."""
     groups = ladder_springs(n_medial, kinds)
     springs = np.concatenate([np.stack([i, j], 1) for _, i, j in groups]).astype(np.int32)
@@ -248,7 +250,7 @@ class Mesh:
                 )
         if self.layout is not None and not batch:
             m = self.layout.n_medial
-            ns = len(_ladder_table(m, self.layout.kinds)[0])
+            ns = len(ladder_table(m, self.layout.kinds)[0])
             if n != 3 * m or s != ns:
                 raise ValueError(
                     f"Mesh layout {self.layout} needs {3 * m} nodes and {ns} springs, got {n} and {s}; "
@@ -297,7 +299,7 @@ class Mesh:
             if idx.size and (idx.min() < 0 or idx.max() >= n):
                 raise ValueError(f"Mesh field '{name}' has node indices outside [0, {n - 1}]")
         if self.layout is not None and self.x.ndim == 2:
-            want = _ladder_table(self.layout.n_medial, self.layout.kinds)[0]
+            want = ladder_table(self.layout.n_medial, self.layout.kinds)[0]
             if not np.array_equal(springs, want):
                 raise ValueError(
                     "Mesh field 'springs' does not match its Ladder layout; "
@@ -322,8 +324,6 @@ class Mesh:
 
     def lengths(self):
         """Current spring lengths ``|x_i - x_j|``, (S,) pixels (zero-safe)."""
-        from .forces import safe_norm
-
         d = self.x[..., self.springs[..., 0], :] - self.x[..., self.springs[..., 1], :]
         return safe_norm(d, axis=-1)
 
@@ -331,11 +331,19 @@ class Mesh:
         """The same mesh with rest lengths set to the current spring lengths and v = 0."""
         return dataclasses.replace(self, rest=self.lengths(), v=jnp.zeros_like(self.v))
 
-    def boundary_polygon(self):
-        """Closed outline ``medial[0], left..., medial[-1], right reversed...``, (P, 2) (row, col)."""
-        idx = jnp.concatenate(
+    def outline_index(self):
+        """Node indices of the closed outline ``medial[0], left..., medial[-1], right reversed...``, (P,) int.
+
+        The one definition of the boundary polygon's order: :meth:`boundary_polygon`, the image
+        terms' polygon samples, :func:`jaxmesh.rasterize` and the measures all use it.
+        """
+        return jnp.concatenate(
             [self.medial[..., :1], self.left, self.medial[..., -1:], self.right[..., ::-1]], axis=-1
         )
+
+    def boundary_polygon(self):
+        """Closed outline ``medial[0], left..., medial[-1], right reversed...``, (P, 2) (row, col)."""
+        idx = self.outline_index()
         return self.x[..., idx, :] if self.x.ndim == 2 else jnp.take_along_axis(self.x, idx[..., None], -2)
 
     def astype(self, dtype) -> Mesh:

@@ -1,4 +1,4 @@
-"""Rest-length deformation operators (paper sec. 3.2, eq. 5-10; scaling, sec. 3.3) and actuation.
+"""Rest-length deformation operators (paper sec. 3.2, eq. 5-10; scaling, sec. 3.3).
 
 Every operator is a pure ``Mesh -> Mesh`` function with keyword-only
 hyperparameters: it reads the mesh's current geometry (``mesh.x``) and returns a
@@ -7,7 +7,7 @@ rest=...)``); nothing else changes and the input is never modified. Operators
 compose as functions, ``bend(bulge(taper(mesh, ...), ...), ...)`` (paper Fig.
 8g): each multiplies the rest lengths left by the previous one, with the factor
 computed on the same geometry. The shape changes only when the dynamics run
-with the new rest lengths: that is :func:`actuate` (spring actuation, sec. 3.2).
+with the new rest lengths: that is :func:`jaxmesh.actuate` (spring actuation, sec. 3.2).
 
 Region rule (sec. 3.2), shared by all localized operators: a spring s_ij is
 affected iff at least one of its terminal nodes lies within the region,
@@ -42,17 +42,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import warnings
 
 import jax.numpy as jnp
 import numpy as np
 
-from .forces import safe_norm
-from .integrate import RestRamp, simulate
+from .geometry import TINY, safe_norm
 from .mesh import Mesh, is_concrete
 
 __all__ = [
-    "actuate",
     "bend",
     "bulge",
     "eq5_factor",
@@ -64,9 +61,6 @@ __all__ = [
     "stretch",
     "taper",
 ]
-
-_TINY = 1e-30  # squared-length guard, as in forces.safe_norm
-
 
 # -----------------------------------------------------------------------------------------
 # Validation (value checks on concrete inputs only; never on tracers)
@@ -133,7 +127,7 @@ def _line_angle(a, b):
     cross = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
     dot = jnp.sum(a * b, axis=-1)
     y, x = jnp.abs(cross), jnp.abs(dot)
-    ok = (y * y + x * x) > _TINY
+    ok = (y * y + x * x) > TINY
     return jnp.arctan2(jnp.where(ok, y, 0.0), jnp.where(ok, x, 1.0))
 
 
@@ -207,7 +201,7 @@ def medial_frame(mesh, points):
         raise ValueError(f"medial_frame needs at least 2 medial nodes, got {med.shape[0]}")
     a, e = med[:-1], med[1:] - med[:-1]  # (K, 2)
     len2 = jnp.sum(e * e, -1)
-    okl = len2 > _TINY
+    okl = len2 > TINY
     rel = points[:, None, :] - a[None]  # (P, K, 2)
     u = jnp.clip(jnp.sum(rel * e[None], -1) / jnp.where(okl, len2, 1.0)[None], 0.0, 1.0)
     u = jnp.where(okl[None], u, 0.0)
@@ -497,130 +491,3 @@ def scale(mesh: Mesh, *, factor) -> Mesh:
     return dataclasses.replace(mesh, rest=s * mesh.rest)
 
 
-# -----------------------------------------------------------------------------------------
-# Actuation
-# -----------------------------------------------------------------------------------------
-def actuate(
-    mesh: Mesh,
-    target,
-    *,
-    dt=0.05,
-    steps: int = 3000,
-    kv=0.5,
-    ramp=0.0,
-    start=0.0,
-    tol=1e-3,
-    forces=(),
-    fixed=None,
-    integrator="euler",
-    record_every: int | None = None,
-    return_info: bool = False,
-    **simulate_kwargs,
-):
-    """Spring actuation (paper sec. 3.2): change rest lengths while simulating, to equilibrium.
-
-    The rest lengths go from ``mesh.rest`` to the target's while the dynamics
-    (eq. 1, 2, 4) keep running: a step change at ``start`` when ``ramp == 0``,
-    or a smooth (smoothstep, C1) ramp from ``start`` to ``start + ramp``, for
-    smooth, interactive-looking deformation. The simulation runs ``steps``
-    steps of ``dt`` with viscous drag ``kv``; the mesh at the end is returned
-    with the target rest lengths.
-
-    Parameters
-    ----------
-    mesh : Mesh
-        Initial state (positions, velocities, rest lengths).
-    target : Mesh, (S,) array, or callable
-        The new rest lengths: a mesh returned by an operator, the lengths
-        themselves, or an operator ``Mesh -> Mesh`` (applied to ``mesh``), e.g.
-        ``lambda m: jm.bulge(m, center=c, radius=40.0, amplitude=1.5)``.
-    dt, steps, kv, forces, fixed, integrator
-        As in :func:`jaxmesh.simulate`. Defaults (``dt=0.05``, ``kv=0.5``,
-        3000 steps) settle a template ribbon (ks = 10, m = 1).
-    ramp : float
-        Duration of the change (time units); 0 for a step change.
-    start : float
-        Time at which the change begins.
-    tol : float or None
-        Equilibrium check: with concrete inputs, a RuntimeWarning is issued if the
-        largest node speed at the end exceeds ``tol`` (pixels per unit time),
-        naming the speed and the fix. None skips the check.
-    record_every : int or None
-        Record positions every ``record_every`` steps: the trajectory is
-        ``info.trajectory`` (T, N, 2) at ``info.times``.
-    return_info : bool
-        Also return the :class:`jaxmesh.SimulationInfo`.
-    **simulate_kwargs
-        Passed to :func:`jaxmesh.simulate` (``check_stability``, ``checkpoint``, ...).
-
-    Returns
-    -------
-    Mesh, or (Mesh, SimulationInfo)
-        The equilibrium mesh (``rest`` = the target rest lengths).
-
-    Examples
-    --------
-    >>> import jaxmesh as jm
-    >>> mesh = jm.ribbon(n_medial=21)
-    >>> fat = jm.actuate(mesh, jm.bulge(mesh, center=(128.0, 128.0), radius=40.0, amplitude=1.5), ramp=20.0)
-    """
-    if not isinstance(mesh, Mesh):
-        raise ValueError(f"actuate expects a jm.Mesh, got {type(mesh).__name__}")
-    if isinstance(target, Mesh):
-        new_rest = target.rest
-    elif callable(target):
-        out = target(mesh)
-        if not isinstance(out, Mesh):
-            raise ValueError(f"actuate: the operator returned {type(out).__name__}, expected a jm.Mesh")
-        new_rest = out.rest
-    else:
-        new_rest = jnp.asarray(target, mesh.rest.dtype)
-    new_rest = jnp.asarray(new_rest, mesh.rest.dtype)
-    if new_rest.shape != mesh.rest.shape:
-        raise ValueError(
-            f"actuate: target rest lengths have shape {new_rest.shape}; expected {mesh.rest.shape} "
-            "(one per spring of the mesh)"
-        )
-    if is_concrete(new_rest):
-        host = np.asarray(new_rest)
-        if not np.all(np.isfinite(host)) or (host.size and host.min() < 0):
-            raise ValueError("actuate: target rest lengths must be finite and >= 0")
-    for name, val in (("ramp", ramp), ("start", start)):
-        if is_concrete(val) and not (math.isfinite(float(val)) and float(val) >= 0):
-            raise ValueError(f"actuate: {name}={float(val)!r} must be finite and >= 0 (time units)")
-    dtype = mesh.rest.dtype
-    t0 = jnp.asarray(start, dtype)
-    act = RestRamp(start=mesh.rest, end=new_rest, t0=t0, t1=t0 + jnp.asarray(ramp, dtype))
-    res = simulate(
-        mesh,
-        dt=dt,
-        steps=steps,
-        kv=kv,
-        forces=forces,
-        fixed=fixed,
-        integrator=integrator,
-        actuation=act,
-        record_every=record_every,
-        return_info=True,
-        **simulate_kwargs,
-    )
-    out, info = res
-    out = dataclasses.replace(out, rest=new_rest)
-    t_end = steps * float(np.asarray(dt)) if is_concrete(dt) else None
-    if t_end is not None and is_concrete(ramp, start) and float(start) + float(ramp) > t_end:
-        warnings.warn(
-            f"actuate: the ramp ends at t={float(start) + float(ramp):.4g}, after the simulation "
-            f"(t={t_end:.4g}), so the rest lengths never reached the target; raise steps",
-            RuntimeWarning,
-            stacklevel=2,
-        )
-    elif tol is not None and is_concrete(info.max_speed, tol):
-        speed = float(info.max_speed)
-        if not speed <= float(tol):
-            warnings.warn(
-                f"actuate: not at equilibrium after {steps} steps: largest node speed {speed:.3g} > "
-                f"tol={float(tol):.3g} px/time; raise steps, adjust kv, or pass tol=None",
-                RuntimeWarning,
-                stacklevel=2,
-            )
-    return (out, info) if return_info else out

@@ -1,4 +1,4 @@
-"""Affine transformations: through forces (paper sec. 3.3, Figs. 10-11) and direct pose transforms.
+"""Affine transformations through forces (paper sec. 3.3, Figs. 10-11).
 
 Through forces, as in the paper: a rotation is driven by rotation forces on all
 nodes, normal to the line from each node to the centre of mass, all in one
@@ -16,8 +16,8 @@ the angle reached, which corrects what an elastic mesh loses as it stretches
 under the centripetal load. No viscous drag is used (drag would resist the
 rigid motion); the springs' own damping ``kd`` settles the vibrations.
 
-Direct pose transforms (:func:`transform_points`, :func:`transform_mesh`) are
-plain differentiable similarity transforms of positions, for fitting.
+Direct pose transforms (no dynamics) are :func:`jaxmesh.transform_points` and
+:func:`jaxmesh.transform_mesh` (:mod:`jaxmesh.geometry`, :mod:`jaxmesh.transforms`).
 
 Coordinates are ``(row, col)`` pixels; angles are radians, positive
 counterclockwise as displayed (from +col toward -row).
@@ -34,8 +34,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .forces import RotationForce, TranslationForce, center_of_mass
-from .integrate import RestRamp, get_integrator, simulate
+from .geometry import rotation_matrix
+from .integrators import get_integrator
 from .mesh import Mesh, is_concrete
+from .simulate import RestRamp, simulate
 
 __all__ = [
     "DeformationDrag",
@@ -45,116 +47,9 @@ __all__ = [
     "lowest_mode",
     "pulse_amplitude",
     "rotate_by_forces",
-    "rotation_matrix",
     "transform_by_forces",
-    "transform_mesh",
-    "transform_points",
     "translate_by_forces",
 ]
-
-
-# -----------------------------------------------------------------------------------------
-# Direct, differentiable pose transforms
-# -----------------------------------------------------------------------------------------
-def rotation_matrix(angle):
-    """2x2 matrix rotating ``(row, col)`` vectors by ``angle`` counterclockwise as displayed.
-
-    ``R = [[cos, -sin], [sin, cos]]`` acting on ``(row, col)``: it takes +col,
-    ``(0, 1)``, to ``(-sin, cos)`` (toward -row, i.e. up on screen, for a small
-    positive angle).
-
-    Parameters
-    ----------
-    angle : float, radians
-
-    Returns
-    -------
-    (2, 2) float
-    """
-    a = jnp.asarray(angle)
-    c, s = jnp.cos(a), jnp.sin(a)
-    return jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
-
-
-def transform_points(points, *, angle=0.0, scale=1.0, translation=(0.0, 0.0), center=None):
-    """Similarity transform of points: ``p' = c + scale R(angle) (p - c) + translation``.
-
-    Pure and differentiable in every argument (jit/vmap/grad).
-
-    Parameters
-    ----------
-    points : (..., N, 2) float, (row, col) pixels
-    angle : float, radians
-        Counterclockwise as displayed.
-    scale : float
-        Isotropic scale factor (> 0 for a proper similarity).
-    translation : (2,) float, (row, col) pixels
-    center : (2,) float or None
-        The fixed point of the rotation and scaling; the centroid of ``points``
-        (mean over N) when None.
-
-    Returns
-    -------
-    (..., N, 2) float
-        Same shape and dtype as ``points``.
-
-    Examples
-    --------
-    >>> import jaxmesh as jm
-    >>> mesh = jm.ribbon(n_medial=11)
-    >>> x = jm.transform_points(mesh.x, angle=0.3, scale=1.2, translation=(5.0, -3.0))
-    """
-    p = jnp.asarray(points)
-    if p.ndim < 2 or p.shape[-1] != 2:
-        raise ValueError(f"transform_points: points has shape {p.shape}; expected (..., N, 2) (row, col) points")
-    dtype = p.dtype if jnp.issubdtype(p.dtype, jnp.floating) else jnp.zeros(()).dtype
-    p = p.astype(dtype)
-    t = jnp.asarray(translation, dtype)
-    if t.shape != (2,):
-        raise ValueError(f"transform_points: translation has shape {t.shape}; expected (2,) (row, col)")
-    if center is None:
-        c = jnp.mean(p, axis=-2, keepdims=True)
-    else:
-        c = jnp.asarray(center, dtype)
-        if c.shape != (2,):
-            raise ValueError(f"transform_points: center has shape {c.shape}; expected (2,) (row, col)")
-        c = jnp.reshape(c, (1,) * (p.ndim - 1) + (2,))
-    rot = rotation_matrix(jnp.asarray(angle, dtype)).astype(dtype)
-    s = jnp.asarray(scale, dtype)
-    return c + s * jnp.einsum("ij,...nj->...ni", rot, p - c) + jnp.reshape(t, c.shape[:-1] + (2,))
-
-
-def transform_mesh(mesh: Mesh, *, angle=0.0, scale=1.0, translation=(0.0, 0.0), center=None) -> Mesh:
-    """Apply a similarity transform directly to a mesh's pose (no dynamics).
-
-    Positions are transformed by :func:`transform_points` (about the centre
-    of mass when ``center`` is None), velocities are rotated and scaled, and
-    rest lengths are multiplied by ``|scale|``, so a mesh at rest stays at rest.
-    Differentiable in every argument; for fitting a pose.
-
-    Parameters
-    ----------
-    mesh : Mesh
-    angle : float, radians, counterclockwise as displayed
-    scale : float
-    translation : (2,) float, (row, col) pixels
-    center : (2,) float or None
-        Fixed point; the mass-weighted centre of mass when None.
-
-    Returns
-    -------
-    Mesh
-    """
-    if not isinstance(mesh, Mesh):
-        raise ValueError(f"transform_mesh expects a jm.Mesh, got {type(mesh).__name__}")
-    dtype = mesh.x.dtype
-    if center is None:
-        center = center_of_mass(mesh.x.T, mesh.mass)[:, 0]
-    x = transform_points(mesh.x, angle=angle, scale=scale, translation=translation, center=center)
-    rot = rotation_matrix(jnp.asarray(angle, dtype)).astype(dtype)
-    s = jnp.asarray(scale, dtype)
-    v = s * mesh.v @ rot.T
-    return dataclasses.replace(mesh, x=x, v=v, rest=jnp.abs(s) * mesh.rest)
 
 
 # -----------------------------------------------------------------------------------------

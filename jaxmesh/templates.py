@@ -18,9 +18,9 @@ from collections.abc import Mapping, Sequence
 import jax.numpy as jnp
 import numpy as np
 
-from .mesh import Ladder, Mesh, SpringKind, _ladder_table
+from .mesh import Ladder, Mesh, SpringKind, ladder_table
 
-__all__ = ["STRUCTURES", "arch", "from_medial", "ribbon"]
+__all__ = ["STRUCTURES", "arch", "check_n_medial", "from_medial", "ribbon"]
 
 K = SpringKind
 
@@ -37,6 +37,14 @@ STRUCTURES: dict[str, tuple[int, ...]] = {
 DEFAULT_KS = 10.0
 DEFAULT_KD = 1.0
 DEFAULT_MASS = 1.0
+
+
+def check_n_medial(n_medial):
+    """``n_medial`` as an int, or a ValueError unless it is an int >= 3."""
+    if isinstance(n_medial, bool) or not isinstance(n_medial, (int, np.integer)) or n_medial < 3:
+        raise ValueError(f"n_medial={n_medial!r} must be an int >= 3")
+    return int(n_medial)
+
 
 
 def _kinds(structure) -> tuple[int, ...]:
@@ -106,7 +114,7 @@ def from_medial(
     m = med.shape[0]
     kinds = _kinds(structure)
     layout = Ladder(m, kinds)
-    springs, kind = _ladder_table(m, layout.kinds)
+    springs, kind = ladder_table(m, layout.kinds)
     x = np.concatenate([med, lef, rig])
     d = x[springs[:, 0]] - x[springs[:, 1]]
     rest = np.sqrt(np.sum(d * d, axis=1))

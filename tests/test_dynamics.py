@@ -9,7 +9,7 @@ import pytest
 from conftest import perturbed
 
 import jaxmesh as jm
-from jaxmesh.integrate import _simulate_core
+from jaxmesh.simulate import _simulate_core
 
 
 # ---------------------------------------------------------------------------------------------
@@ -413,7 +413,7 @@ def test_finite_divergence_is_caught(small_ribbon):
 def test_integrator_base_class_is_abstract():
     import dataclasses as dc
 
-    from jaxmesh.integrate import State
+    from jaxmesh.integrators import State
 
     with pytest.raises(TypeError, match="abstract"):
         jm.Integrator()

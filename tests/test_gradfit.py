@@ -10,7 +10,8 @@ import pytest
 import jaxmesh as jm
 from jaxmesh import data
 from jaxmesh.equilibrium import equilibrium, spring_hessian, tethered_energy
-from jaxmesh.gradfit import GradientConfig, OperatorSpec, _problem, fit_batch, fit_gradient, make_energy
+from jaxmesh.fitting import GradientConfig, OperatorSpec, fit_batch, fit_gradient
+from jaxmesh.fitting.gradient import make_energy, make_problem
 from jaxmesh.metrics import dice
 
 
@@ -64,25 +65,25 @@ def test_implicit_gradient_matches_backprop_through_eq4(ribbon64):
 
 @pytest.fixture(scope="module")
 def phantom_problem():
-    from jaxmesh.gradfit import _prepare
+    from jaxmesh.fitting.gradient import prepare
 
     ph = data.cc_phantom(7, dtype="float64")
     # the implicit gradient is exact at a converged equilibrium: 6 Newton iterations here (the fit's
     # default of 2, warm-started from the previous step, trades that for speed)
     cfg = GradientConfig(operators=(OperatorSpec("local_scale", 0.3), OperatorSpec("bend", 0.6, 0.3)),
                          newton_iters=6)
-    prep = _prepare(ph.image, ph.mask, cfg, init_mesh=ph.mesh, dtype="float64")
+    prep = prepare(ph.image, ph.mask, cfg, init_mesh=ph.mesh, dtype="float64")
     return cfg, prep
 
 
 def test_energy_gradients_match_finite_differences(phantom_problem):
     cfg, prep = phantom_problem
     specs = tuple(cfg.operators)
-    prob = _problem(prep, 1.0)
+    prob = make_problem(prep, 1.0)
     energy = make_energy(cfg, specs)
     theta = {"pose": jnp.asarray([1.0, -0.5, 0.02, 0.03]), "modes": jnp.zeros((0,)),
              "ops": jnp.asarray([0.05, -0.04])}
-    x_warm = equilibrium(dataclasses.replace(prep["base"], x=prep["base"].x), iters=12)
+    x_warm = equilibrium(dataclasses.replace(prep.base, x=prep.base.x), iters=12)
     f = lambda th: energy(th, prob, x_warm)[0]  # noqa: E731
     g = jax.grad(f)(theta)
     rng = np.random.default_rng(4)
@@ -99,13 +100,13 @@ def test_recovers_known_parameters_on_a_phantom():
     ph = data.cc_phantom(11, vary=False)
     specs = (OperatorSpec("local_scale", 0.5),)
     cfg = GradientConfig(operators=specs, stages=(("pose", 60), ("pose+ops", 120)))
-    from jaxmesh.gradfit import _Problem, _shape
+    from jaxmesh.fitting.gradient import Problem, posed_shape
 
     base = ph.mesh
     c0 = jnp.mean(base.x, axis=0)
     theta_true = {"pose": jnp.asarray([3.0, -2.0, 0.06, np.log(1.05)], base.x.dtype), "modes": jnp.zeros((0,)),
                   "ops": jnp.asarray([np.log(1.3)], base.x.dtype)}
-    true_shape = _shape(theta_true, _Problem(base=base, c0=c0, term=None, shape=None, sqrt_lam=jnp.zeros(0)), specs)
+    true_shape = posed_shape(theta_true, Problem(base=base, c0=c0, term=None, shape=None, sqrt_lam=jnp.zeros(0)), specs)
     x_true = equilibrium(true_shape, anchor=true_shape.x, iters=12)
     mask_true = jm.rasterize(dataclasses.replace(true_shape, x=x_true), ph.image.shape)
     img = np.where(mask_true, 0.9, 0.3) + 0.02 * np.random.default_rng(0).normal(size=mask_true.shape)
@@ -131,7 +132,7 @@ def test_extreme_starts_never_nan(how):
         assert "non-finite" in str(e)
         return
     assert np.all(np.isfinite(np.asarray(mesh.x)))
-    assert all(np.isfinite(s["energy"]) for s in info.stages)
+    assert all(np.isfinite(s.energy) for s in info.stages)
     assert mask.shape == img.shape
 
 
@@ -193,4 +194,4 @@ def test_gradient_fit_with_a_model_on_mni(mni_loo, preset, start, target):
     cfg = GradientConfig() if preset == "default" else getattr(GradientConfig, preset)()
     mask, mesh, info = jm.segment(img, init, method="gradient", model=model, config=cfg, dtype="float32")
     assert dice(mask, ref) >= target, (dice(init, ref), dice(mask, ref), info.stages)
-    assert [s["stage"] for s in info.stages][1:] == [g for g, _ in cfg.stages]
+    assert [s.name for s in info.stages][1:] == [g for g, _ in cfg.stages]

@@ -123,7 +123,7 @@ def test_constant_image_gives_zero_force_no_nan():
 def test_polygon_force_is_gradient_of_energy(blob):
     mesh = jm.ribbon(n_medial=6, length=40.0, width=20.0, center=(30.0, 40.0), dtype="float64")
     term = PolygonEdgeForce.create(image_potential(blob, sigma=2.0, dtype="float64"), mesh, k_ext=2.0)
-    assert int(term.a.shape[0]) >= 0.9 * float(np.sum(np.linalg.norm(np.diff(
+    assert int(term.samples.a.shape[0]) >= 0.9 * float(np.sum(np.linalg.norm(np.diff(
         np.asarray(mesh.boundary_polygon()), axis=0, append=np.asarray(mesh.boundary_polygon())[:1]), axis=1)))
     x = mesh.x.T
     f = np.asarray(term(x, mesh.v.T, 0.0, mesh))

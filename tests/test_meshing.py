@@ -19,6 +19,7 @@ import jaxmesh as jm
 from jaxmesh import meshing
 from jaxmesh.cli import main as cli_main
 from jaxmesh.data import cc_phantom, load_mni_slice
+from jaxmesh.meshing import medial
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -193,9 +194,9 @@ def test_spurs_are_removed_and_the_pruned_skeleton_is_a_path():
     bar[20:23, 50:53] = True
     _, info = jm.mesh_from_mask(bar, n_medial=20, return_info=True)
     g = info.geometry
-    _, nbrs, _ = meshing._skeleton_graph(g.skeleton)
+    _, nbrs, _ = medial._skeleton_graph(g.skeleton)
     assert max(len(n) for n in nbrs) >= 3  # the raw skeleton branches
-    _, nbrs, _ = meshing._skeleton_graph(g.pruned)
+    _, nbrs, _ = medial._skeleton_graph(g.pruned)
     deg = np.array([len(n) for n in nbrs])
     assert deg.max() <= 2 and (deg == 1).sum() == 2  # one simple path
     # the medial axis is the bar's centre line, from tip to tip (blunt ends: the middle of each end edge)
@@ -422,9 +423,9 @@ def test_skeleton_with_loops():
     skel[15, 2:17] = True  # ... with a tail on each side
     skel[15, 33:48] = True
     dist = np.full(skel.shape, 3.0)
-    pts, nbrs, wts = meshing._skeleton_graph(skel)
-    alive = meshing._prune_spurs(pts, nbrs, wts, dist)
-    path = pts[meshing._longest_path(pts, nbrs, wts, alive)]
+    pts, nbrs, wts = medial._skeleton_graph(skel)
+    alive = medial._prune_spurs(pts, nbrs, wts, dist)
+    path = pts[medial._longest_path(pts, nbrs, wts, alive)]
     assert {tuple(path[0]), tuple(path[-1])} == {(15, 2), (15, 47)}
     assert len({tuple(p) for p in path}) == len(path)  # simple: no pixel twice
     steps = np.abs(np.diff(path, axis=0)).max(1)

@@ -46,16 +46,17 @@ def test_contrast_inversion_flips_polarity(mni0):
 
 def test_grid_search_second_polarity_is_the_negated_pass(mni0):
     """The polarity energy is linear in the polarity: grid_search's shortcut equals a second explicit pass."""
-    from jaxmesh.fit import _Fields, _grid_energies, grid_search
+    from jaxmesh.fitting.common import FieldCache, grid_energies, grid_search
 
     img, ref, other = mni0
     mesh = jm.mesh_from_mask(other, n_medial=20)
     c0 = jnp.mean(mesh.x, axis=0)
     grid = np.array([[tr, tc, a, s] for tr in (-4.0, 0.0, 4.0) for tc in (-4.0, 0.0, 4.0) for a in (-0.1, 0.0)
                      for s in (0.0, 0.1)])
-    fields = _Fields(jm.DynamicConfig(k_reg=0.05), normalize_image(img), other, mesh.x.dtype)
-    e, pol, pose, _ = grid_search(fields, 2.0, mesh, c0, grid, [1.0, -1.0], 4)
-    both = {p: np.asarray(_grid_energies(fields.terms(2.0, mesh, polarity=p, per_edge=4), mesh.x, c0,
+    fields = FieldCache(jm.DynamicConfig(k_reg=0.05), normalize_image(img), other, mesh.x.dtype)
+    best = grid_search(fields, 2.0, mesh, c0, grid, [1.0, -1.0], 4)
+    e, pol, pose = best.energy, best.polarity, best.pose
+    both = {p: np.asarray(grid_energies(fields.terms(2.0, mesh, polarity=p, per_edge=4), mesh.x, c0,
                                          jnp.asarray(grid, mesh.x.dtype))) for p in (1.0, -1.0)}
     np.testing.assert_allclose(both[-1.0], -both[1.0], rtol=1e-6, atol=1e-9)
     assert pol == 1.0  # a bright CC
@@ -64,7 +65,7 @@ def test_grid_search_second_polarity_is_the_negated_pass(mni0):
 
 
 def test_choose_polarity_keeps_the_estimate_on_a_near_tie():
-    from jaxmesh.fit import POLARITY_MARGIN, choose_polarity
+    from jaxmesh.fitting.common import POLARITY_MARGIN, choose_polarity
 
     # grid minima measured on MNI x = 6 (a tie with the dark band below the CC) and phantom 101 (wrong estimate)
     assert choose_polarity({1.0: -512.68, -1.0: -512.72}, [1.0, -1.0]) == 1.0
@@ -83,14 +84,14 @@ def test_settle_halves_dt_when_the_guard_catches_a_step():
     img = gaussian(np.asarray(img, float), sigma=1.5, preserve_range=True)
     init = jm.transform_mask(data.load_mni_slice(1)[1], angle=np.deg2rad(3.0), scale=0.95, translation=(2.0, 2.0))
     mask, mesh, info = jm.segment(img, init, dtype="float32")  # the float32 run the experiment hit
-    halved = [s for s in info.stages if "halved" in s["status"]]
-    assert halved and all(s["dt"] < 0.1 for s in halved), info.stages
+    halved = [s for s in info.stages if "halved" in s.status]
+    assert halved and all(s.dt < 0.1 for s in halved), info.stages
     assert dice(mask, ref) >= 0.9 and np.all(np.isfinite(np.asarray(mesh.x)))
 
 
 def test_settle_gives_up_with_a_clear_error(monkeypatch):
-    from jaxmesh import fit
-    from jaxmesh.integrate import Status
+    from jaxmesh.fitting import dynamic as fit
+    from jaxmesh.stability import Status
 
     real = fit.simulate
     calls = []

@@ -604,13 +604,13 @@ def test_segment_with_model_far_and_near_starts(mni0, mni_model):
     mask, mesh, info = segment(img, init, model=mni_model)
     assert dice(mask, ref) >= 0.90, (dice(mask, ref), info.stages)
     assert info.method == "dynamic+model"
-    names = [st["stage"] for st in info.stages]
+    names = [st.name for st in info.stages]
     assert names[:3] == ["place model", "pose grid", "pose dynamics"] and "model level 0" in names
     assert names[-1] == "relax (model rest lengths)"
     np.testing.assert_array_equal(mask, jm.rasterize(mesh, img.shape))
     for st in info.stages:
-        if st["stage"].startswith("model level") and st.get("modes"):
-            assert np.isfinite(st["mahalanobis"])
+        if st.name.startswith("model level") and st.details.get("modes"):
+            assert np.isfinite(st.details["mahalanobis"])
     near = jm.transform_mask(data.load_mni_slice(6)[1], translation=(2.0, 2.0), angle=np.deg2rad(3.0), scale=0.95)
     mask, _, _ = segment(img, near, model=mni_model)
     assert dice(mask, ref) >= 0.93
@@ -618,7 +618,7 @@ def test_segment_with_model_far_and_near_starts(mni0, mni_model):
 
 def test_projected_dynamics_projects_clips_and_sets_rest_lengths(mni_model):
     """Paper sec. 3.4 schedule, step 2: every k steps project the lengths, clip the weights, set the rest lengths."""
-    from jaxmesh.model_fit import projected_dynamics
+    from jaxmesh.fitting.model_dynamic import projected_dynamics
 
     placed = mni_model.place(mni_model.template_mesh(95.0 * mni_model.mean_shape, np.ones(len(_springs())),
                                                      dtype="float64"))

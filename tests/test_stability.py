@@ -209,10 +209,10 @@ def test_composite_terms_contribute_their_parts():
         def __call__(self, x, v, t, m):
             return sum(s(x, v, t, m) for s in self.terms)
 
-    one = float(jm.integrate.terms_stiffness((term,), mesh))
+    one = float(jm.stability.terms_stiffness((term,), mesh))
     assert one > 0
-    np.testing.assert_allclose(float(jm.integrate.terms_stiffness((Pair((term, term)),), mesh)), 2 * one, rtol=1e-12)
-    assert float(jm.integrate.terms_stiffness((jm.TranslationForce(jnp.zeros(2)),), mesh)) == 0.0
+    np.testing.assert_allclose(float(jm.stability.terms_stiffness((Pair((term, term)),), mesh)), 2 * one, rtol=1e-12)
+    assert float(jm.stability.terms_stiffness((jm.TranslationForce(jnp.zeros(2)),), mesh)) == 0.0
 
 
 def test_user_force_stiffness_enters_the_bound():

@@ -1,7 +1,7 @@
 """Segmentation by dynamics constrained by a statistical shape model (paper sec. 3.3-3.4).
 
 :func:`segment_with_model` (``jm.segment(image, init, model=model)``) follows the
-paper's schedule, reusing the stages of the dynamic fit (:mod:`jaxmesh.fit`):
+paper's schedule, reusing the stages of the dynamic fit (:mod:`jaxmesh.fitting.dynamic`):
 
 1. **Placement.** The init mask is meshed with the model's template and the
    model's mean shape is placed on it by a least-squares similarity
@@ -12,11 +12,11 @@ paper's schedule, reusing the stages of the dynamic fit (:mod:`jaxmesh.fit`):
    the placed mean shape.
 3. **Projected deformation** (sec. 3.4). Full mesh dynamics under the image
    forces; every ``project_every`` steps the current spring lengths are
-   projected onto the active regional models (:func:`jaxmesh.shape_model.project`),
-   the weights clipped to ``+-bound sqrt(lambda)``, and the rest lengths set to
-   that projection (:func:`jaxmesh.shape_model.rest_lengths`, the scale being
+   projected onto the active regional models (:func:`jaxmesh.shape.project`),
+   the weights clipped to ``+-mode_bound sqrt(lambda)``, and the rest lengths set to
+   that projection (:func:`jaxmesh.shape.rest_lengths`, the scale being
    the current medial length and the turn signs the current mesh's). One level
-   of the hierarchy is active at a time (``levels``; by default level 0 only,
+   of the hierarchy is active at a time (``model_levels``; by default level 0 only,
    the whole-axis models of S, B, TL and TR); a level's clipped deviation is
    then frozen into the offset of the next. Level 0 runs over the deformation sigmas
    (``config.sigmas[1:]``, coarse to fine), finer levels at the finest sigma.
@@ -38,62 +38,56 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .integrate import NonFiniteError, Status, simulate
-from .shape_model import (
-    DEFAULT_BOUND,
-    ShapeModel,
-    clip_weights,
-    load_model,
-    mahalanobis,
-    modelled_lengths,
-    project,
-    rest_lengths,
-    turn_signs,
-)
-
-RELAX_MODES = ("settle", "creep")
+from ..meshing import mesh_from_mask
+from ..shape import ShapeModel, clip_weights, load_model, mahalanobis, modelled_lengths, project, rest_lengths
+from ..shape.modes import turn_signs
+from ..simulate import simulate
+from ..stability import NonFiniteError, Status
+from .common import Stage, boundary_energy_fn, check_inputs, warn_renamed
+from .dynamic import DeformContext, DynamicConfig, segment_dynamic, settle
 
 __all__ = ["RELAX_MODES", "ModelSchedule", "as_model", "projected_dynamics", "segment_with_model"]
+
+RELAX_MODES = ("settle", "creep")
 
 
 @dataclasses.dataclass(frozen=True)
 class ModelSchedule:
     """Options of the model-driven stage of :func:`segment_with_model`.
 
+    Which modes are active, and their bound, are the fit's configuration
+    (:class:`jaxmesh.DynamicConfig` ``model_levels``, ``model_modes``, ``mode_bound``), as for the
+    gradient fit. The default is level 0 only (the whole-CC models of S, B, TL and TR): on the MNI
+    x = 0 slice with the model of x = 1..6 mm, level 0 reached Dice 0.953-0.957 from 16 far inits,
+    while levels ``(0, 1)`` reached 0.952-0.955 on 15 of them and 0.874 on one (its level-1 stage
+    pulled the rostrum tip out); see ``results/pca/segment.md``.
+
     Attributes
     ----------
-    levels : tuple of int
-        Hierarchy levels activated in turn (each alone), coarse first. The
-        default is level 0 only (the whole-CC models of S, B, TL and TR): on
-        the MNI x = 0 slice with the model of x = 1..6 mm, ``(0,)`` reached Dice
-        0.953-0.957 from 16 far inits, while ``(0, 1)`` reached 0.952-0.955 on
-        15 of them and 0.874 on one (its level-1 stage pulled the rostrum tip
-        out); see ``results/pca/segment.md``.
     project_every : int
         Simulation steps between projections (k).
     rounds : int
         Projections per stage (a stage: one level at one sigma).
-    bound : float
-        Weight bound in standard deviations (``|w| <= bound sqrt(lambda)``).
-    modes : "kept", "all" or int
-        Modes of each active model (see :meth:`jaxmesh.ShapeModel.basis`).
     relax : str
         The closing relaxation under the image forces. ``"settle"`` (default):
-        the dynamics run to equilibrium (``config.tol``) with the last
+        the dynamics run to equilibrium (``config.speed_tol``) with the last
         projected rest lengths at full stiffness, so the shape stays near the
         model's span. ``"creep"``: the dynamic fit's relaxation rounds (rest
         lengths reset to the current lengths, springs softened by
         ``config.relax_ks``), which lets the boundary leave the model's span;
         on the MNI x = 0 slice with a model of x = 1..6 it follows the fornix
         and lowers Dice by about 0.02 (``experiments/figures_pca.py``).
+    levels, modes, bound
+        Deprecated: set ``model_levels``, ``model_modes`` and ``mode_bound`` of the config
+        instead (given here, they override the config's, with a DeprecationWarning).
     """
 
-    levels: tuple[int, ...] = (0,)
     project_every: int = 40
     rounds: int = 10
-    bound: float = DEFAULT_BOUND
-    modes: object = "kept"
     relax: str = "settle"
+    levels: tuple[int, ...] | None = None
+    modes: object = None
+    bound: float | None = None
 
     def __post_init__(self):
         if self.relax not in RELAX_MODES:
@@ -102,10 +96,19 @@ class ModelSchedule:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"ModelSchedule {name}={v!r} must be a positive int")
-        if not (np.isfinite(self.bound) and self.bound >= 0):
+        if self.bound is not None and not (np.isfinite(self.bound) and self.bound >= 0):
             raise ValueError(f"ModelSchedule bound={self.bound!r} must be a finite number >= 0")
-        if not self.levels or any(int(v) < 0 for v in self.levels):
+        if self.levels is not None and (not self.levels or any(int(v) < 0 for v in self.levels)):
             raise ValueError(f"ModelSchedule levels={self.levels!r} must be a non-empty tuple of levels >= 0")
+
+    def overrides(self) -> dict:
+        """The config fields the deprecated ``levels``/``modes``/``bound`` set (each with a warning)."""
+        out = {}
+        for old, new in (("levels", "model_levels"), ("modes", "model_modes"), ("bound", "mode_bound")):
+            if getattr(self, old) is not None:
+                warn_renamed("ModelSchedule", old, f"DynamicConfig.{new}")
+                out[new] = getattr(self, old)
+        return out
 
 
 def as_model(model) -> ShapeModel:
@@ -150,28 +153,24 @@ def projected_dynamics(mesh, term, basis, dt, kv, bound, *, project_every, round
     return mesh, w, log_s, status
 
 
-def _model_stage(model: ShapeModel, schedule: ModelSchedule, cfg, mesh, *, fields, polarity, per_edge, stages):
-    from .fit import boundary_energy_fn, settle
-
+def model_stage(model: ShapeModel, schedule: ModelSchedule, cfg: DynamicConfig, mesh, ctx: DeformContext):
+    """The projected deformation (step 3) and the ``"settle"`` relaxation; ``(mesh, energy, stages)``."""
     dtype = mesh.x.dtype
     offset = model.mean_lengths
-    energy = stages[-1]["energy"] if stages else float("nan")
-    sigmas = tuple(cfg.sigmas[1:]) or tuple(cfg.sigmas[:1])
-    for i, level in enumerate(schedule.levels):
+    energy, stages = ctx.energy, []
+    sigmas = cfg.stage_sigmas
+    for i, level in enumerate(cfg.model_levels):
         if int(level) >= model.n_levels:
-            raise ValueError(f"ModelSchedule level {level} does not exist; the model has levels "
-                             f"0..{model.n_levels - 1}")
-        basis = model.basis(int(level), modes=schedule.modes, offset=offset, dtype=dtype)
+            raise ValueError(f"model level {level} does not exist; the model has levels 0..{model.n_levels - 1}")
+        basis = model.basis(int(level), modes=cfg.model_modes, offset=offset, dtype=dtype)
         if basis.n_weights == 0:  # nothing to fit at this level (e.g. a tiny training set)
-            stages.append(dict(stage=f"model level {level}", sigma=sigmas[-1], steps=0, status="OK", energy=energy,
-                               modes=0))
             continue
         w = basis.zeros()
         for sigma in sigmas if i == 0 else sigmas[-1:]:
-            term = fields.terms(sigma, mesh, polarity=polarity, per_edge=per_edge)
+            term = ctx.term(sigma, mesh)
             mesh, ws, log_s, status = projected_dynamics(
                 mesh, term, basis, jnp.asarray(cfg.dt, dtype), jnp.asarray(cfg.kv, dtype),
-                jnp.asarray(schedule.bound, dtype), project_every=schedule.project_every, rounds=schedule.rounds)
+                jnp.asarray(cfg.mode_bound, dtype), project_every=schedule.project_every, rounds=schedule.rounds)
             codes = np.asarray(status)
             bad = codes[(codes == Status.NONFINITE) | (codes == Status.DIVERGED)]
             if bad.size or not np.all(np.isfinite(np.asarray(mesh.x))):
@@ -179,19 +178,21 @@ def _model_stage(model: ShapeModel, schedule: ModelSchedule, cfg, mesh, *, field
                                      f"diverged; lower dt (now {cfg.dt}) or k_ext (now {cfg.k_ext})")
             w = ws[-1]
             energy = float(boundary_energy_fn(term)(mesh.x))
-            lim = schedule.bound * np.sqrt(np.asarray(basis.lam))
-            stages.append(dict(
-                stage=f"model level {level}", sigma=float(sigma), steps=schedule.rounds * schedule.project_every,
-                status="OK", energy=energy, modes=int(basis.n_weights),
-                mahalanobis=float(mahalanobis(basis, w)), at_bound=int(np.sum(np.abs(np.asarray(w)) >= lim * 0.999)),
-                medial_length_px=float(np.exp(log_s[-1]))))
+            lim = cfg.mode_bound * np.sqrt(np.asarray(basis.lam))
+            stages.append(Stage(
+                name=f"model level {level}", sigma=float(sigma), steps=schedule.rounds * schedule.project_every,
+                status="OK", energy=energy,
+                details=dict(modes=int(basis.n_weights), mahalanobis=float(mahalanobis(basis, w)),
+                             at_bound=int(np.sum(np.abs(np.asarray(w)) >= lim * 0.999)),
+                             medial_length_px=float(np.exp(log_s[-1])))))
         offset = np.asarray(modelled_lengths(basis, w), np.float64)  # freeze this level's deviation
     if schedule.relax == "settle":
         # relaxation under the image forces: the last projected rest lengths, dynamics to equilibrium
         sigma = sigmas[-1]
-        term = fields.terms(sigma, mesh, polarity=polarity, per_edge=per_edge)
-        mesh, energy = settle(mesh, term, cfg, stages, name="relax (model rest lengths)", sigma=float(sigma))
-    return mesh, energy
+        mesh, st = settle(mesh, ctx.term(sigma, mesh), cfg, name="relax (model rest lengths)", sigma=float(sigma))
+        stages.append(st)
+        energy = st.energy
+    return mesh, energy, stages
 
 
 def segment_with_model(image, init_mask, model, config=None, *, schedule: ModelSchedule | None = None,
@@ -206,8 +207,9 @@ def segment_with_model(image, init_mask, model, config=None, *, schedule: ModelS
     model : ShapeModel or path
         The statistical shape model (``jaxmesh train`` writes one).
     config : jm.DynamicConfig or None
-        Image terms, sigmas, dt, kv, pose grid and relaxation; ``**options``
-        override single fields. ``n_medial`` must be the model's (it is by default).
+        Image terms, sigmas, dt, kv, pose grid, relaxation and the active modes
+        (``model_levels``, ``model_modes``, ``mode_bound``); ``**options`` override single
+        fields. ``n_medial`` must be the model's (it is by default).
     schedule : ModelSchedule or None
     init_mesh : Mesh or None
         A mesh to place the model on instead of the init mask's mesh.
@@ -218,22 +220,19 @@ def segment_with_model(image, init_mask, model, config=None, *, schedule: ModelS
     mask, mesh, info
         As :func:`jaxmesh.segment`; ``info.method`` is ``"dynamic+model"``.
     """
-    from .fit import DynamicConfig, _check_inputs, _segment_dynamic
-    from .meshing import mesh_from_mask
-
     model = as_model(model)
     schedule = schedule if schedule is not None else ModelSchedule()
     cfg = config if config is not None else DynamicConfig(n_medial=model.n_medial)
     if "n_medial" in options and int(options["n_medial"]) != model.n_medial:
         raise ValueError(f"n_medial={options['n_medial']} does not match the shape model (n_medial="
                          f"{model.n_medial}); pass n_medial={model.n_medial} or retrain the model")
-    cfg = DynamicConfig.resolve(cfg, "segment option", **options)
+    cfg = DynamicConfig.resolve(cfg, "segment option", **{**schedule.overrides(), **options})
     if cfg.n_medial != model.n_medial:
         if config is not None and config.n_medial != model.n_medial:
             raise ValueError(f"config.n_medial={config.n_medial} does not match the shape model (n_medial="
                              f"{model.n_medial}); use n_medial={model.n_medial} or retrain the model")
         cfg = dataclasses.replace(cfg, n_medial=model.n_medial)
-    _, m = _check_inputs(image, init_mask)
+    _, m = check_inputs(image, init_mask)
     if init_mesh is None:
         meshing = model.template.get("meshing", {})
         init_mesh = mesh_from_mask(m, n_medial=model.n_medial, sampling=meshing.get("sampling", "uniform"),
@@ -241,9 +240,9 @@ def segment_with_model(image, init_mask, model, config=None, *, schedule: ModelS
     if schedule.relax == "settle":
         cfg = dataclasses.replace(cfg, relax_ks=None)
     placed = model.place(init_mesh, dtype=dtype if dtype is not None else init_mesh.x.dtype)
-    deform = functools.partial(_model_stage, model, schedule, cfg)
-    mask, mesh, info = _segment_dynamic(image, m, cfg, init_mesh=placed.mesh, dtype=dtype, deform=deform)
-    info.method = "dynamic+model"
-    info.stages.insert(0, dict(stage="place model", sigma=float("nan"), steps=0, status="OK",
-                               energy=float("nan"), scale=placed.scale, angle=placed.angle, rms=placed.rms))
+    deform = functools.partial(model_stage, model, schedule, cfg)
+    mask, mesh, info = segment_dynamic(image, m, cfg, init_mesh=placed.mesh, dtype=dtype, deform=deform,
+                                       method="dynamic+model")
+    info.stages.insert(0, Stage(name="place model", sigma=float("nan"), steps=0, status="OK", energy=float("nan"),
+                                details=dict(scale=placed.scale, angle=placed.angle, rms=placed.rms)))
     return mask, mesh, info

@@ -27,10 +27,8 @@ Schedule: pose grid (the global first step, as in the dynamic fit), then
 gradient stages (configurable; default ``pose -> pose+modes``, and
 :meth:`GradientConfig.with_operators` adds ``pose+modes+ops``); each stage
 updates only the parameters it names. Every Adam stage is one compiled
-``lax.while_loop`` that stops on the tolerance; all stages share that program.
-
-Batched fits (:func:`fit_batch`) run the optimisation over many images (or
-several starts on one image) with the same compiled program, called once per stage.
+``lax.while_loop`` that stops on :func:`stalled`; all stages share that program.
+Many images at once: :func:`jaxmesh.fitting.batch.fit_batch`.
 """
 
 from __future__ import annotations
@@ -44,12 +42,26 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .equilibrium import equilibrium
-from .fit import ImageEnergyConfig, _check_inputs, _Fields, _per_edge, _similarity, grid_search
-from .image import estimate_polarity
-from .mesh import Mesh
+from .. import operators as ops_
+from ..equilibrium import equilibrium
+from ..geometry import pose_transform
+from ..mesh import Mesh
+from ..meshing import mesh_from_mask, rasterize
+from ..shape import rest_lengths, turn_signs
+from .common import (
+    FieldCache,
+    FitConfig,
+    SegmentInfo,
+    Stage,
+    check_inputs,
+    polarity_candidates,
+    pose_search,
+    samples_per_edge,
+)
 
-__all__ = ["GradientConfig", "OperatorSpec", "fit_gradient", "fit_batch", "make_energy"]
+__all__ = ["DEFAULT_OPERATORS", "GradientConfig", "ModelShape", "OperatorSpec", "Prepared", "Problem",
+           "apply_operators", "fit_gradient", "gradient_stages", "initial_theta", "make_energy", "make_problem",
+           "place_model", "posed_shape", "prepare", "runner", "stage_learning_rates", "stalled"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,13 +93,17 @@ DEFAULT_OPERATORS = (
 
 
 @dataclasses.dataclass(frozen=True)
-class GradientConfig(ImageEnergyConfig):
+class GradientConfig(FitConfig):
     """Options of the gradient fit (``segment(..., method="gradient")``).
 
     Attributes
     ----------
-    n_medial, sigmas, image_term, polarity, k_ext, k_reg, shift, shift_step, angles, scales, spacing
-        The image energy and the pose grid, shared with the dynamic fit (:class:`jaxmesh.fit.ImageEnergyConfig`).
+    n_medial, sigmas, image_term, polarity, k_ext, k_reg, spacing, shift, shift_step, angles, scales
+        The mesh, the image energy and the pose grid, shared with the dynamic fit
+        (:class:`jaxmesh.fitting.common.FitConfig`).
+    model_levels, model_modes, mode_bound
+        The shape model's active modes and their bound (standardised weights within
+        ``+-mode_bound``), shared with the dynamic fit.
     equilibrium : str
         ``"implicit"`` (Newton + implicit gradient) or ``"bptt"`` (eq. 4 + backprop through the scan).
     eps : float
@@ -105,15 +121,11 @@ class GradientConfig(ImageEnergyConfig):
     operators : tuple of OperatorSpec
     prior_weight, op_weight : float
         Weights of ``sum z^2`` and ``sum (log K)^2``.
-    bound : float
-        Standardised mode weights are kept within ``+-bound`` (``|w| <= bound sqrt(lambda)``).
-    model_levels : tuple of int
-        Levels of the shape model's hierarchy whose regional models are fitted
-        (0: one model per spring type over the whole axis).
-    model_modes : "kept", "all" or int
-        Modes per regional model (see :meth:`jaxmesh.ShapeModel.basis`).
-    tol : float
-        Stop a stage when the relative energy change over 5 iterations is below ``tol``.
+    energy_rtol : float
+        A stage stops when the energy changed by less than this fraction over the last 5
+        iterations (:func:`stalled`).
+    tol, bound
+        Deprecated names of ``energy_rtol`` and ``mode_bound``.
     """
 
     equilibrium: str = "implicit"
@@ -130,13 +142,14 @@ class GradientConfig(ImageEnergyConfig):
     operators: tuple[OperatorSpec, ...] = DEFAULT_OPERATORS
     prior_weight: float = 1.0
     op_weight: float = 50.0
-    bound: float = 3.0
-    model_levels: tuple[int, ...] = (0,)
-    model_modes: Any = "kept"
-    tol: float = 1e-3
+    energy_rtol: float = 1e-3
+    tol: float | None = None
+    bound: float | None = None
 
     def __post_init__(self):
         super().__post_init__()
+        self.alias("tol", "energy_rtol")
+        self.alias("bound", "mode_bound")
         if self.equilibrium not in ("implicit", "bptt"):
             raise ValueError(f"equilibrium={self.equilibrium!r} is unknown; use 'implicit' or 'bptt'")
         if self.optimizer not in ("adam", "lbfgs"):
@@ -153,13 +166,13 @@ class GradientConfig(ImageEnergyConfig):
         +-16 px, 5 angles, 4 scales), half the iterations and a looser tolerance. The pose grid is
         most of the default's time. ``experiments/speed_accuracy.py`` measures it beside the default."""
         return cls(**{**dict(shift=8.0, angles=(-5.0, 0.0, 5.0), scales=(0.95, 1.05),
-                             stages=(("pose", 10), ("pose+modes", 15)), tol=3e-3), **overrides})
+                             stages=(("pose", 10), ("pose+modes", 15)), energy_rtol=3e-3), **overrides})
 
     @classmethod
     def with_operators(cls, **overrides) -> GradientConfig:
         """The full schedule: pose, then pose + modes, then pose + modes + the operator amplitudes
         (``operators``), with more Newton iterations and a tighter tolerance."""
-        return cls(**{**dict(stages=(("pose", 20), ("pose+modes", 40), ("pose+modes+ops", 30)), tol=3e-4,
+        return cls(**{**dict(stages=(("pose", 20), ("pose+modes", 40), ("pose+modes+ops", 30)), energy_rtol=3e-4,
                              newton_iters=3), **overrides})
 
 
@@ -172,7 +185,7 @@ class ModelShape:
     """A shape model's active modes as the fit's rest-length map (statistical actuation, eq. 15).
 
     ``rest(w, scale) = rest_lengths(basis, w, log_scale + log(scale), turn_sign)``
-    (:func:`jaxmesh.shape_model.rest_lengths`): the modelled springs from
+    (:func:`jaxmesh.shape.rest_lengths`): the modelled springs from
     ``r_bar + M w``, boundary and shear springs from the geometry they imply.
     """
 
@@ -189,15 +202,11 @@ class ModelShape:
         return self.basis.lam
 
     def rest(self, w, scale):
-        from .shape_model import rest_lengths
-
         return rest_lengths(self.basis, w, self.log_scale + jnp.log(scale), turn_sign=self.turn_sign)
 
 
 def place_model(model, mask, *, levels=(0,), modes="kept", dtype=None):
     """Place ``model`` on an init mask and build its :class:`ModelShape` (the active levels' models)."""
-    from .shape_model import turn_signs
-
     placed = model.place(mask, dtype=dtype)
     base = placed.mesh
     keys = [k for lv in levels for k in model.keys(level=int(lv))]
@@ -206,46 +215,41 @@ def place_model(model, mask, *, levels=(0,), modes="kept", dtype=None):
                        turn_sign=turn_signs(base.x, model.n_medial).astype(base.x.dtype))
     rest = shape.rest(jnp.zeros((shape.n_modes,), base.x.dtype), jnp.asarray(1.0, base.x.dtype))
     return dataclasses.replace(base, rest=rest), shape
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class _Problem:
+class Problem:
     """Everything the energy needs, as a pytree (one per image; vmappable)."""
 
     base: Mesh  # the starting shape (positions and rest lengths), at rest
     c0: Any  # (2,) pose centre
     term: Any  # image term with an ``energy((2, N) x)``
-    shape: Any  # shape-model adapter or None
+    shape: Any  # ModelShape or None
     sqrt_lam: Any  # (n_modes,) or (0,)
 
 
-def _apply_operators(mesh, ops_logk, specs):
-    from . import operators as O
-
+def apply_operators(mesh, ops_logk, specs):
+    """The rest lengths of ``mesh`` changed by each operator of ``specs`` at amplitude ``exp(ops_logk)``."""
     med = mesh.x[mesh.medial]
     seg = jnp.sqrt(jnp.sum((med[1:] - med[:-1]) ** 2, axis=-1))
     length = jnp.sum(seg)
     for k, spec in enumerate(specs):
-        c = O.medial_point(mesh, spec.fraction)
+        c = ops_.medial_point(mesh, spec.fraction)
         amp = jnp.exp(ops_logk[k])
         r = spec.radius * length
-        if spec.kind == "local_scale":
-            mesh = O.local_scale(mesh, center=c, radius=r, amplitude=amp)
-        elif spec.kind == "bulge":
-            mesh = O.bulge(mesh, center=c, radius=r, amplitude=amp)
-        elif spec.kind == "bend":
-            mesh = O.bend(mesh, center=c, radius=r, amplitude=amp)
-        elif spec.kind == "taper":
-            mesh = O.taper(mesh, center=c, radius=r, amplitude=amp)
-        else:
+        if spec.kind == "stretch":
             i = jnp.clip(jnp.round(spec.fraction * (med.shape[0] - 1)).astype(jnp.int32), 0, med.shape[0] - 2)
-            mesh = O.stretch(mesh, center=c, radius=r, amplitude=amp, direction=med[i + 1] - med[i])
+            mesh = ops_.stretch(mesh, center=c, radius=r, amplitude=amp, direction=med[i + 1] - med[i])
+        else:
+            mesh = getattr(ops_, spec.kind)(mesh, center=c, radius=r, amplitude=amp)
     return mesh
 
 
-def _shape(theta, prob: _Problem, specs):
-    """Posed anchor mesh with the rest lengths theta implies."""
+def posed_shape(theta, prob: Problem, specs):
+    """The posed anchor mesh with the rest lengths ``theta`` implies."""
     pose = theta["pose"]
-    anchor = _similarity(prob.base.x, prob.c0, pose)
+    anchor = pose_transform(prob.base.x, prob.c0, pose)
     scale = jnp.exp(pose[3])
     if prob.shape is not None and theta["modes"].shape[0]:
         rest = prob.shape.rest(theta["modes"] * prob.sqrt_lam, scale)
@@ -253,7 +257,7 @@ def _shape(theta, prob: _Problem, specs):
         rest = prob.base.rest * scale
     mesh = dataclasses.replace(prob.base, x=anchor, rest=rest)
     if specs:
-        mesh = _apply_operators(mesh, theta["ops"], specs)
+        mesh = apply_operators(mesh, theta["ops"], specs)
     return mesh
 
 
@@ -261,7 +265,7 @@ def make_energy(cfg: GradientConfig, specs):
     """``energy(theta, prob, x_warm) -> (E, x*)`` for the configuration (pure, jit/vmap/grad-friendly)."""
 
     def energy(theta, prob, x_warm):
-        mesh = _shape(theta, prob, specs)
+        mesh = posed_shape(theta, prob, specs)
         if cfg.equilibrium == "implicit":
             x = equilibrium(mesh, anchor=mesh.x, eps=cfg.eps, method="newton", x0=x_warm,
                             iters=cfg.newton_iters)
@@ -275,7 +279,29 @@ def make_energy(cfg: GradientConfig, specs):
     return energy
 
 
-def _lr_tree(theta, cfg, group):
+# ------------------------------------------------------------------------------------------
+# the stages
+# ------------------------------------------------------------------------------------------
+def gradient_stages(cfg: GradientConfig, n_modes: int) -> list[tuple[str, int, float]]:
+    """The stages a fit runs: ``(group, iterations, sigma)``, the stage k at ``stage_sigmas[k]`` (the last
+    sigma for later stages); a stage of 0 iterations, or of modes only without modes, is skipped."""
+    sig = cfg.stage_sigmas
+    out = []
+    for k, (group, iters) in enumerate(cfg.stages):
+        if not iters or (group == "modes" and not n_modes):
+            continue
+        out.append((group, int(iters), sig[min(k, len(sig) - 1)]))
+    return out
+
+
+def stalled(e, e_old, k, rtol):
+    """The early-stop rule of every gradient stage (Adam and L-BFGS): after at least 5 iterations, the
+    energy changed by at most ``rtol * max(|E|, 1)`` over the last 5."""
+    return (k >= 5) & (jnp.abs(e - e_old) <= rtol * jnp.maximum(jnp.abs(e), 1.0))
+
+
+def stage_learning_rates(theta, cfg, group):
+    """Adam step sizes of a stage: the configured ones for the groups it names, 0 for the others."""
     active = set(group.split("+"))
     dt = theta["pose"].dtype
     pose_lr = jnp.array([cfg.lr_pose, cfg.lr_pose, 0.02 * cfg.lr_pose, 0.02 * cfg.lr_pose], dt)
@@ -286,7 +312,7 @@ def _lr_tree(theta, cfg, group):
     }
 
 
-def _stage_runner(cfg, specs, *, batched=False):
+def stage_runner(cfg, specs, *, batched=False):
     """A pure function running up to ``iters`` Adam steps with an early stop (one ``lax.while_loop``).
 
     ``iters`` is a traced argument, so every stage of a fit (and every stage
@@ -307,11 +333,9 @@ def _stage_runner(cfg, specs, *, batched=False):
         (e, x), g = vg(theta, prob, x_warm)
         upd, state_new = adam.update(g, state, theta)
         new = jax.tree_util.tree_map(lambda p, u, s: p - s * u, theta, upd, lr)
-        new = {**new, "modes": jnp.clip(new["modes"], -cfg.bound, cfg.bound)}
-        # early stop: relative change of E over the last 5 steps below tol (that step is not taken)
-        old = hist[k % 5]
-        conv = (k >= 5) & (jnp.abs(e - old) <= cfg.tol * jnp.maximum(jnp.abs(e), 1.0))
-        done_new = done | conv | ~jnp.isfinite(e)
+        new = {**new, "modes": jnp.clip(new["modes"], -cfg.mode_bound, cfg.mode_bound)}
+        # early stop: hist[k % 5] holds E of 5 steps ago (the step that stops is not taken)
+        done_new = done | stalled(e, hist[k % 5], k, cfg.energy_rtol) | ~jnp.isfinite(e)
         keep = lambda a, b: jnp.where(done_new, a, b)  # noqa: E731
         theta = jax.tree_util.tree_map(keep, theta, new)
         state = jax.tree_util.tree_map(keep, state, state_new)
@@ -338,15 +362,16 @@ def _stage_runner(cfg, specs, *, batched=False):
 _RUNNERS: dict = {}
 
 
-def _runner(cfg, specs, batched=False):
+def runner(cfg, specs, batched=False):
+    """The jitted :func:`stage_runner` for a configuration (cached: one compiled program per configuration)."""
     key = (cfg, specs, batched)
     if key not in _RUNNERS:
-        _RUNNERS[key] = jax.jit(_stage_runner(cfg, specs, batched=batched))
+        _RUNNERS[key] = jax.jit(stage_runner(cfg, specs, batched=batched))
     return _RUNNERS[key]
 
 
-def _lbfgs_stage(cfg, specs, iters, theta, x_warm, prob, group):
-    """L-BFGS on the active group (the others frozen), optax's standard loop, jitted steps."""
+def lbfgs_stage(cfg, specs, iters, theta, x_warm, prob, group):
+    """L-BFGS on the active group (the others frozen), optax's standard loop, jitted steps, :func:`stalled`."""
     energy = make_energy(cfg, specs)
     active = set(group.split("+"))
     frozen = {k: v for k, v in theta.items() if k not in active}
@@ -365,12 +390,13 @@ def _lbfgs_stage(cfg, specs, iters, theta, x_warm, prob, group):
         upd, state = opt.update(grad, state, p, value=value, grad=grad, value_fn=f)
         return optax.apply_updates(p, upd), state, value
 
-    hist = []  # the same stopping rule as Adam's: relative change of E over the last 5 iterations
+    hist = []
     n = 0
     for n in range(1, iters + 1):  # noqa: B007 - n is the iteration count returned
         free, state, value = step(free, state)
         value = float(value)
-        if not np.isfinite(value) or (len(hist) >= 5 and abs(hist[-5] - value) <= cfg.tol * max(abs(value), 1.0)):
+        if not np.isfinite(value) or (hist and bool(stalled(value, hist[max(len(hist) - 5, 0)], len(hist),
+                                                            cfg.energy_rtol))):
             break
         hist.append(value)
     theta = {**frozen, **free}
@@ -379,48 +405,81 @@ def _lbfgs_stage(cfg, specs, iters, theta, x_warm, prob, group):
 
 
 # ------------------------------------------------------------------------------------------
-# public entry points
+# preparation and the fit
 # ------------------------------------------------------------------------------------------
-def _prepare(image, init_mask, cfg, *, model=None, init_mesh=None, dtype=None, per_edge=None):
-    """Numpy-side preparation of one image: starting mesh, polarity and pose grid, fields."""
-    from .meshing import mesh_from_mask
+@dataclasses.dataclass(frozen=True)
+class Prepared:
+    """The numpy-side preparation of one image: the starting shape, the fields, the polarity and pose.
 
-    img, m = _check_inputs(image, init_mask)
+    Attributes
+    ----------
+    image : (H, W) float
+    mask : (H, W) bool
+        The init mask.
+    base : Mesh
+        The starting shape at rest (the init's mesh, or the model's mean placed on it).
+    shape : ModelShape or None
+    fields : FieldCache
+    c0 : (2,) array
+        The pose centre.
+    polarity : float
+    pose0 : (4,) array
+        The best pose of the grid.
+    per_edge : int
+        Boundary samples per polygon edge.
+    grid_energy : float
+    grid_poses : int
+        Poses the grid evaluated.
+    """
+
+    image: Any
+    mask: Any
+    base: Mesh
+    shape: Any
+    fields: FieldCache
+    c0: Any
+    polarity: float
+    pose0: Any
+    per_edge: int
+    grid_energy: float
+    grid_poses: int
+
+
+def prepare(image, init_mask, cfg, *, model=None, init_mesh=None, dtype=None, per_edge=None) -> Prepared:
+    """Numpy-side preparation of one image: starting mesh, polarity and pose grid, fields."""
+    img, m = check_inputs(image, init_mask)
     if init_mesh is not None:
         base, shape = init_mesh, None
     elif model is not None:
         base, shape = place_model(model, m, levels=cfg.model_levels, modes=cfg.model_modes, dtype=dtype)
     else:
         base, shape = mesh_from_mask(m, n_medial=cfg.n_medial, dtype=dtype), None
-    dt_ = base.x.dtype
-    per_edge = per_edge or _per_edge(base, cfg.spacing)
-    fields = _Fields(cfg, img, m, dt_)
+    per_edge = per_edge or samples_per_edge(base, cfg.spacing)
+    fields = FieldCache(cfg, img, m, base.x.dtype)
     c0 = jnp.mean(base.x, axis=0)
-    shifts = np.arange(-cfg.shift, cfg.shift + 1e-9, cfg.shift_step)
-    grid = np.array([[tr, tc, np.deg2rad(a), np.log(s)] for tr in shifts for tc in shifts for a in cfg.angles
-                     for s in cfg.scales])
-    guess = estimate_polarity(img, m)
-    candidates = [float(cfg.polarity)] if cfg.polarity is not None else [guess, -guess]
     # the grid needs only a coarse view: half the boundary samples
-    best = grid_search(fields, cfg.sigmas[0], base, c0, grid, candidates, max(1, per_edge // 2))
-    return dict(img=img, mask=m, base=base, shape=shape, fields=fields, c0=c0, polarity=best[1], pose0=best[2],
-                per_edge=per_edge, grid_energy=best[0])
+    best = pose_search(fields, cfg, base, c0, polarity_candidates(cfg, img, m), per_edge=max(1, per_edge // 2),
+                       refine=False)
+    return Prepared(image=img, mask=m, base=base, shape=shape, fields=fields, c0=c0, polarity=best.polarity,
+                    pose0=best.pose, per_edge=per_edge, grid_energy=best.energy, grid_poses=best.evaluated)
 
 
-def _theta0(prep, cfg, specs):
-    dt_ = prep["base"].x.dtype
-    n_modes = 0 if prep["shape"] is None else prep["shape"].n_modes
-    return {"pose": jnp.asarray(prep["pose0"], dt_), "modes": jnp.zeros((n_modes,), dt_),
+def initial_theta(prep: Prepared, specs):
+    """The parameters at the start of the gradient stages: the grid's pose, zero modes, zero log-amplitudes."""
+    dt_ = prep.base.x.dtype
+    n_modes = 0 if prep.shape is None else prep.shape.n_modes
+    return {"pose": jnp.asarray(prep.pose0, dt_), "modes": jnp.zeros((n_modes,), dt_),
             "ops": jnp.zeros((len(specs),), dt_)}
 
 
-def _problem(prep, sigma):
-    base = prep["base"]
-    term = prep["fields"].terms(sigma, base, polarity=prep["polarity"], per_edge=prep["per_edge"])
-    shape = prep["shape"]
+def make_problem(prep: Prepared, sigma) -> Problem:
+    """The :class:`Problem` of a prepared image at smoothing ``sigma``."""
+    base = prep.base
+    term = prep.fields.terms(sigma, base, polarity=prep.polarity, per_edge=prep.per_edge)
+    shape = prep.shape
     sq = (jnp.sqrt(jnp.asarray(shape.eigenvalues, base.x.dtype)) if shape is not None
           else jnp.zeros((0,), base.x.dtype))
-    return _Problem(base=base, c0=prep["c0"], term=term, shape=shape, sqrt_lam=sq)
+    return Problem(base=base, c0=prep.c0, term=term, shape=shape, sqrt_lam=sq)
 
 
 def fit_gradient(image, init_mask, *, model=None, config: GradientConfig | None = None, init_mesh=None, dtype=None,
@@ -445,110 +504,37 @@ def fit_gradient(image, init_mask, *, model=None, config: GradientConfig | None 
         ``rasterize(mesh, image.shape)``.
     mesh : Mesh
         The fitted equilibrium mesh.
-    info : jaxmesh.fit.SegmentInfo
+    info : jaxmesh.SegmentInfo
     """
-    from .fit import SegmentInfo
-    from .meshing import rasterize
-
     cfg = GradientConfig.resolve(config, "gradient option", **options)
     specs = tuple(cfg.operators)
     t0 = time.perf_counter()
-    prep = _prepare(image, init_mask, cfg, model=model, init_mesh=init_mesh, dtype=dtype)
-    theta = _theta0(prep, cfg, specs)
-    x_warm = _similarity(prep["base"].x, prep["c0"], theta["pose"])
-    stages = [dict(stage="pose grid", sigma=cfg.sigmas[0], steps=0, status="OK", energy=prep["grid_energy"])]
-    sig = list(cfg.sigmas[1:]) or list(cfg.sigmas)
-    for k, (group, iters) in enumerate(cfg.stages):
-        if not iters or (group == "modes" and not theta["modes"].shape[0]):
-            continue
-        sigma = sig[min(k, len(sig) - 1)]
-        prob = _problem(prep, sigma)
+    prep = prepare(image, init_mask, cfg, model=model, init_mesh=init_mesh, dtype=dtype)
+    theta = initial_theta(prep, specs)
+    x_warm = pose_transform(prep.base.x, prep.c0, theta["pose"])
+    stages = [Stage(name="pose grid", sigma=cfg.sigmas[0], steps=prep.grid_poses, status="OK",
+                    energy=prep.grid_energy)]
+    for group, iters, sigma in gradient_stages(cfg, int(theta["modes"].shape[0])):
+        prob = make_problem(prep, sigma)
         if cfg.optimizer == "adam":
-            lr = _lr_tree(theta, cfg, group)
-            theta, x, e, n = _runner(cfg, specs)(theta, x_warm, prob, lr, jnp.asarray(int(iters), jnp.int32))
+            lr = stage_learning_rates(theta, cfg, group)
+            theta, x, e, n = runner(cfg, specs)(theta, x_warm, prob, lr, jnp.asarray(iters, jnp.int32))
         else:
-            theta, x, e, n = _lbfgs_stage(cfg, specs, int(iters), theta, x_warm, prob, group)
+            theta, x, e, n = lbfgs_stage(cfg, specs, iters, theta, x_warm, prob, group)
         x_warm = x
         ok = bool(jnp.all(jnp.isfinite(x))) and np.isfinite(float(e))
-        stages.append(dict(stage=group, sigma=sigma, steps=int(n), status="OK" if ok else "NONFINITE",
-                           energy=float(e)))
+        stages.append(Stage(name=group, sigma=float(sigma), steps=int(n), status="OK" if ok else "NONFINITE",
+                            energy=float(e)))
         if not ok:
             raise FloatingPointError(f"gradient fit: stage {group!r} produced a non-finite energy or shape; "
                                      "lower the learning rates (lr_*) or use equilibrium='bptt'")
-    mesh = dataclasses.replace(_shape(theta, _problem(prep, sig[-1]), specs), x=x_warm)
+    mesh = dataclasses.replace(posed_shape(theta, make_problem(prep, cfg.stage_sigmas[-1]), specs), x=x_warm)
     mesh = dataclasses.replace(mesh, v=jnp.zeros_like(mesh.x))
     seconds = time.perf_counter() - t0
     pose = np.asarray(theta["pose"], np.float64)
-    info = SegmentInfo(method="gradient", polarity=prep["polarity"],
+    info = SegmentInfo(method="gradient", polarity=prep.polarity,
                        pose=dict(translation=(float(pose[0]), float(pose[1])), angle=float(pose[2]),
                                  scale=float(np.exp(pose[3])), modes=np.asarray(theta["modes"]).tolist(),
                                  ops=np.asarray(theta["ops"]).tolist()),
-                       stages=stages, seconds=seconds, energy=stages[-1]["energy"], init_mesh=prep["base"])
-    return rasterize(mesh, prep["img"].shape), mesh, info
-
-
-def fit_batch(images, init_masks, *, model=None, config: GradientConfig | None = None, dtype=None, progress=None,
-              batch_mode: str = "map", **options):
-    """Fit many images at once: the gradient fit mapped over the batch in one compiled program.
-
-    Every image must have the same shape; the per-image preparation (meshing
-    the init, pose grid, fields) runs in numpy first, then each gradient stage
-    is one compiled call over the whole batch (each image stops on its own
-    tolerance).
-
-    Parameters
-    ----------
-    images, init_masks : sequences of (H, W) arrays
-    progress : callable or None
-        Called as ``progress(done, total, label)`` during the preparation and
-        after each stage (e.g. to draw a progress bar).
-    batch_mode : str
-        ``"map"`` (default): one compiled program fits the images one after the
-        other (``lax.map``); ``"vmap"``: vectorised over the batch (faster when
-        it runs, but XLA's CPU runtime was seen to deadlock on it).
-
-    Returns
-    -------
-    list of (mask, mesh) tuples
-    """
-    from .meshing import rasterize
-
-    cfg = GradientConfig.resolve(config, "gradient option", **options)
-    specs = tuple(cfg.operators)
-    if len(images) != len(init_masks) or not len(images):
-        raise ValueError(f"fit_batch needs as many init masks as images (got {len(images)} and {len(init_masks)})")
-    shapes = {np.asarray(a).shape for a in images}
-    if len(shapes) != 1:
-        raise ValueError(f"fit_batch needs images of one shape; got {sorted(shapes)}")
-    preps = []
-    for k, (img, m) in enumerate(zip(images, init_masks)):
-        first = preps[0]["per_edge"] if preps else None
-        preps.append(_prepare(img, m, cfg, model=model, dtype=dtype, per_edge=first))
-        if progress:
-            progress(k + 1, len(images), "prepared")
-    def stack(*leaves):  # on the host: one transfer per leaf, no per-shape compilation
-        return jnp.asarray(np.stack([np.asarray(a) for a in leaves]))
-
-    thetas = jax.tree_util.tree_map(stack, *[_theta0(p, cfg, specs) for p in preps])
-    x_warm = jnp.stack([_similarity(p["base"].x, p["c0"], jnp.asarray(p["pose0"], p["base"].x.dtype))
-                        for p in preps])
-    sig = list(cfg.sigmas[1:]) or list(cfg.sigmas)
-    for k, (group, iters) in enumerate(cfg.stages):
-        if not iters or (group == "modes" and not thetas["modes"].shape[-1]):
-            continue
-        sigma = sig[min(k, len(sig) - 1)]
-        probs = jax.tree_util.tree_map(stack, *[_problem(p, sigma) for p in preps])
-        lr = _lr_tree(jax.tree_util.tree_map(lambda a: a[0], thetas), cfg, group)
-        if batch_mode not in ("map", "vmap"):
-            raise ValueError(f"batch_mode={batch_mode!r} is unknown; use 'map' or 'vmap'")
-        run = _runner(cfg, specs, batched="vmap" if batch_mode == "vmap" else True)
-        thetas, x_warm, _, _ = run(thetas, x_warm, probs, lr, jnp.asarray(int(iters), jnp.int32))
-        if progress:
-            jax.block_until_ready(x_warm)
-            progress(k + 1, len(cfg.stages), f"stage {group}")
-    out = []
-    for b, p in enumerate(preps):
-        theta = jax.tree_util.tree_map(lambda a, b=b: a[b], thetas)
-        mesh = dataclasses.replace(_shape(theta, _problem(p, sig[-1]), specs), x=x_warm[b])
-        out.append((rasterize(mesh, p["img"].shape), mesh))
-    return out
+                       stages=stages, seconds=seconds, energy=stages[-1].energy, init_mesh=prep.base)
+    return rasterize(mesh, prep.image.shape), mesh, info

@@ -1,0 +1,478 @@
+"""What every fitting method shares: options, input checks, the image-energy terms, the pose grid and
+the polarity rule, and the typed records a fit returns.
+
+A fit sees the image only through a boundary energy ``E(x)`` of the mesh's node positions: the
+polarity-aware edge term (or paper eq. 3 along the polygon, or eq. 3 at the nodes) plus an
+optional region term, at a smoothing ``sigma`` that runs coarse to fine (:class:`FieldCache`
+computes each field once). Every method starts the same way (:func:`pose_search`): a grid over
+translation, rotation and scale of the starting mesh at the coarsest sigma, for the polarity that
+:func:`choose_polarity` picks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..geometry import pose_transform
+from ..image import (
+    EdgeForce,
+    PolarityEdgeForce,
+    PolygonEdgeForce,
+    RegionForce,
+    as_image,
+    binarize,
+    estimate_polarity,
+    image_potential,
+    intensity_field,
+    region_field,
+)
+
+__all__ = [
+    "IMAGE_TERMS",
+    "POLARITY_MARGIN",
+    "FieldCache",
+    "FitConfig",
+    "GridResult",
+    "ImageEnergyConfig",
+    "Options",
+    "PoseGridConfig",
+    "SegmentInfo",
+    "Stage",
+    "TermSum",
+    "boundary_energy_fn",
+    "check_inputs",
+    "choose_polarity",
+    "grid_energies",
+    "grid_search",
+    "polarity_candidates",
+    "pose_search",
+    "samples_per_edge",
+    "warn_renamed",
+]
+
+IMAGE_TERMS = ("polarity", "potential", "nodes")
+
+
+def warn_renamed(owner: str, old: str, new: str):
+    """The DeprecationWarning of a renamed option (the old name keeps working); ``new`` may name another class."""
+    where = new if "." in new else f"{owner}.{new}"
+    warnings.warn(f"{owner}.{old} is deprecated; use {where} (same meaning)", DeprecationWarning, stacklevel=4)
+
+
+@dataclasses.dataclass(frozen=True)
+class Options:
+    """Base of the fit configurations: one-line checks and single-field overrides (:meth:`resolve`)."""
+
+    @classmethod
+    def resolve(cls, config=None, what="option", **options):
+        """``config`` (default ``cls()``) with single fields overridden by ``options``.
+
+        An unknown name raises one ValueError that lists it and names the class.
+        """
+        cfg = config if config is not None else cls()
+        if options:
+            unknown = set(options) - {f.name for f in dataclasses.fields(cls)}
+            if unknown:
+                raise ValueError(f"unknown {what}(s) {sorted(unknown)}; see jm.{cls.__name__}")
+            cfg = dataclasses.replace(cfg, **options)
+        return cfg
+
+    def check_positive(self, *names, zero_ok=()):
+        """ValueError unless each named field is a positive finite number (or 0 for ``zero_ok``)."""
+        for name in names:
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0) and not (name in zero_ok and v == 0):
+                raise ValueError(f"{name}={v!r} must be a positive finite number")
+
+
+@dataclasses.dataclass(frozen=True)
+class ImageEnergyConfig(Options):
+    """The image energy every fit minimises.
+
+    Attributes
+    ----------
+    sigmas : tuple of float
+        Smoothing schedule, px, coarse to fine: ``sigmas[0]`` for the pose
+        search (and pose dynamics), the rest for the later stages.
+    image_term : str
+        ``"polarity"`` (default), ``"potential"`` (eq. 3 along the polygon) or
+        ``"nodes"`` (eq. 3 at the nodes).
+    polarity : float or None
+        +1 bright object, -1 dark object; None estimates it from the init.
+    k_ext : float
+        Image force strength (on normalised images, so it means the same on any
+        contrast, bit depth or size).
+    k_reg : float
+        Strength of the region term (:class:`jaxmesh.image.RegionForce`); 0 turns it off.
+    spacing : float
+        Boundary samples per px of arc length (about).
+    """
+
+    sigmas: tuple[float, ...] = (3.0, 2.0, 1.0)
+    image_term: str = "polarity"
+    polarity: float | None = None
+    k_ext: float = 20.0
+    k_reg: float = 0.05
+    spacing: float = 1.0
+
+    def __post_init__(self):
+        if self.image_term not in IMAGE_TERMS:
+            raise ValueError(f"image_term={self.image_term!r} is unknown; choose one of {IMAGE_TERMS}")
+        if not self.sigmas or any(not (s > 0 and np.isfinite(s)) for s in self.sigmas):
+            raise ValueError(f"sigmas={self.sigmas!r} must be a non-empty tuple of positive px values")
+        self.check_positive("k_ext", "spacing", zero_ok=("k_ext",))
+
+    @property
+    def stage_sigmas(self) -> tuple[float, ...]:
+        """The sigmas of the stages after the pose search (``sigmas[1:]``, or ``sigmas`` if there is one)."""
+        return tuple(self.sigmas[1:]) or tuple(self.sigmas)
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseGridConfig(Options):
+    """The pose grid of the first stage of every fit.
+
+    Attributes
+    ----------
+    shift, shift_step : float
+        Translations in ``[-shift, shift]`` px every ``shift_step`` px (rows and columns).
+    angles : tuple of float
+        Rotations, degrees.
+    scales : tuple of float
+        Scale factors.
+    """
+
+    shift: float = 16.0
+    shift_step: float = 4.0
+    angles: tuple[float, ...] = (-10.0, -5.0, 0.0, 5.0, 10.0)
+    scales: tuple[float, ...] = (0.9, 1.0, 1.1, 1.25)
+
+    def __post_init__(self):
+        self.check_positive("shift_step")
+        if not (np.isfinite(self.shift) and self.shift >= 0):
+            raise ValueError(f"shift={self.shift!r} must be a finite number >= 0 (px)")
+        if not self.angles or not self.scales or any(not s > 0 for s in self.scales):
+            raise ValueError(f"angles={self.angles!r} and scales={self.scales!r} must be non-empty, scales > 0")
+
+    def coarse_grid(self) -> np.ndarray:
+        """Every pose of the grid, (K, 4): ``(t_row, t_col, angle rad, log scale)``."""
+        shifts = np.arange(-self.shift, self.shift + 1e-9, self.shift_step)
+        return np.array([[tr, tc, np.deg2rad(a), np.log(s)] for tr in shifts for tc in shifts
+                         for a in self.angles for s in self.scales])
+
+    def fine_grid(self, q) -> np.ndarray:
+        """A finer grid around pose ``q``: +-half a step in translation, angle and scale, (K, 4)."""
+        half = self.shift_step / 2
+        da = np.deg2rad(np.diff(self.angles).min() / 2) if len(self.angles) > 1 else 0.0
+        ds = np.log(self.scales[1] / self.scales[0]) / 2 if len(self.scales) > 1 else 0.0
+        steps = np.linspace(-half, half, 5)
+        return np.array([np.asarray(q) + np.array([a, b, c, d]) for a in steps for b in steps for c in (-da, 0.0, da)
+                         for d in (-ds, 0.0, ds)])
+
+
+@dataclasses.dataclass(frozen=True)
+class FitConfig(ImageEnergyConfig, PoseGridConfig):
+    """Options of every fit: the mesh, the image energy (:class:`ImageEnergyConfig`), the pose grid
+    (:class:`PoseGridConfig`) and the shape model's active modes when a model is given.
+
+    Attributes
+    ----------
+    n_medial : int
+        Medial nodes of the mesh built from the init mask (a model's own when a model is given).
+    model_levels : tuple of int
+        Levels of the shape model's hierarchy whose regional models are fitted
+        (0: one model per spring type over the whole axis).
+    model_modes : "kept", "all" or int
+        Modes per regional model (see :meth:`jaxmesh.ShapeModel.basis`).
+    mode_bound : float
+        Mode weights are kept within ``+-mode_bound`` standard deviations
+        (``|w| <= mode_bound sqrt(lambda)``).
+    """
+
+    n_medial: int = 30
+    model_levels: tuple[int, ...] = (0,)
+    model_modes: Any = "kept"
+    mode_bound: float = 3.0
+
+    def __post_init__(self):
+        ImageEnergyConfig.__post_init__(self)
+        PoseGridConfig.__post_init__(self)
+        if not (np.isfinite(self.mode_bound) and self.mode_bound >= 0):
+            raise ValueError(f"mode_bound={self.mode_bound!r} must be a finite number >= 0 (standard deviations)")
+        if not self.model_levels or any(int(v) < 0 for v in self.model_levels):
+            raise ValueError(f"model_levels={self.model_levels!r} must be a non-empty tuple of levels >= 0")
+
+    def alias(self, old: str, new: str):
+        """Map a deprecated field onto its new name (warns), then clear it (so ``replace`` keeps the new one)."""
+        value = getattr(self, old)
+        if value is not None:
+            warn_renamed(type(self).__name__, old, new)
+            object.__setattr__(self, new, value)
+            object.__setattr__(self, old, None)
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    """One stage of a fit, as :attr:`SegmentInfo.stages` reports it.
+
+    Attributes
+    ----------
+    name : str
+        ``"pose grid"``, ``"pose dynamics"``, ``"deform"``, ``"relax"``, ``"pose+modes"``, ...
+    sigma : float
+        Smoothing of the image energy, px (NaN for stages without one).
+    steps : int
+        Time steps, iterations or grid poses the stage took.
+    status : str
+        ``"OK"``, ``"CONVERGED"``, or what went wrong and what was done about it.
+    energy : float
+        Boundary energy at the end of the stage.
+    dt : float or None
+        Time step used by a dynamic stage.
+    details : dict
+        Method-specific numbers (e.g. modes, Mahalanobis distance, equilibrium residual).
+    """
+
+    name: str
+    sigma: float
+    steps: int
+    status: str
+    energy: float
+    dt: float | None = None
+    details: dict = dataclasses.field(default_factory=dict)
+
+    def __getitem__(self, key):
+        """Deprecated dict-style access (``stage["status"]``); use the attributes."""
+        warnings.warn("Stage is a dataclass now; use stage.name, stage.status, ... instead of stage[...]",
+                      DeprecationWarning, stacklevel=2)
+        if key == "stage":
+            return self.name
+        if key in self.details:
+            return self.details[key]
+        if key in {f.name for f in dataclasses.fields(self)}:
+            return getattr(self, key)
+        raise KeyError(key)
+
+    def get(self, key, default=None):
+        """Deprecated dict-style access with a default; use the attributes."""
+        try:
+            return self[key]
+        except KeyError:
+            return default
+
+
+@dataclasses.dataclass
+class SegmentInfo:
+    """What :func:`jaxmesh.segment` reports besides the mask and mesh.
+
+    Attributes
+    ----------
+    method : str
+        ``"dynamic"``, ``"dynamic+model"`` or ``"gradient"``.
+    polarity : float
+    pose : dict
+        ``translation`` (row, col) px, ``angle`` rad, ``scale`` found by the pose stages
+        (the gradient fit adds ``modes`` and ``ops``).
+    stages : list of Stage
+    seconds : float
+        Wall time of the fit (after meshing the init).
+    energy : float
+        Final boundary energy at the finest sigma.
+    init_mesh : Mesh or None
+        The starting mesh (the init's own, or the placed model).
+    """
+
+    method: str
+    polarity: float
+    pose: dict
+    stages: list
+    seconds: float
+    energy: float
+    init_mesh: Any = None
+
+
+def check_inputs(image, init_mask):
+    """``(image, mask)``: the image as (H, W) float64 and the init mask binarised, both checked.
+
+    Raises a one-line ValueError for a mask of another shape, an empty mask, or a mask covering
+    the whole image (and for every bad image, see :func:`jaxmesh.image.as_image`).
+    """
+    img = as_image(image)
+    m = np.asarray(init_mask)
+    if m.shape != img.shape:
+        raise ValueError(f"init mask has shape {m.shape} but the image has shape {img.shape}; pass a mask of the "
+                         "image's shape")
+    m = binarize(m, name="init mask")
+    if not m.any():
+        raise ValueError("init mask is empty; draw a rough outline of the object")
+    if m.all():
+        raise ValueError("init mask covers the whole image; draw a rough outline of the object")
+    return img, m
+
+
+def samples_per_edge(mesh, spacing):
+    """Fixed boundary samples per polygon edge, quantised so that similar meshes share compiled programs."""
+    poly = np.asarray(mesh.boundary_polygon(), np.float64)
+    per = np.linalg.norm(np.roll(poly, -1, axis=0) - poly, axis=1).mean() / float(spacing)
+    for q in (1, 2, 3, 4, 6, 8, 12, 16):
+        if q >= per:
+            return q
+    return 16
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class TermSum:
+    """A sum of force terms that all have energies (the edge term plus the region term)."""
+
+    terms: tuple
+
+    def energy(self, x):
+        return sum(t.energy(x) for t in self.terms)
+
+    def __call__(self, x, v, t, mesh):
+        return sum(term(x, v, t, mesh) for term in self.terms)
+
+
+class FieldCache:
+    """The image fields of one fit, computed once per (kind, sigma) in numpy, outside jit.
+
+    Parameters
+    ----------
+    cfg : ImageEnergyConfig
+    image : (H, W) float
+    init_mask : (H, W) bool
+        For the region term's local threshold.
+    dtype : floating dtype of the fields
+    """
+
+    def __init__(self, cfg, image, init_mask, dtype):
+        self.cfg, self.image, self.init_mask, self.dtype = cfg, image, init_mask, dtype
+        self._cache = {}
+
+    def get(self, kind, sigma):
+        """The ``"intensity"``, ``"potential"`` or ``"region"`` field at ``sigma``."""
+        key = (kind, float(sigma))
+        if key not in self._cache:
+            if kind == "intensity":
+                f = intensity_field(self.image, sigma, dtype=self.dtype)
+            elif kind == "potential":
+                f = image_potential(self.image, sigma, dtype=self.dtype)
+            else:
+                f = region_field(self.image, sigma, self.init_mask, polarity=1.0, dtype=self.dtype)
+            self._cache[key] = f
+        return self._cache[key]
+
+    def terms(self, sigma, mesh, *, polarity, per_edge):
+        """The scene's image term at ``sigma``: the edge term, plus the region term if ``k_reg > 0``."""
+        cfg = self.cfg
+        if cfg.image_term == "polarity":
+            edge = PolarityEdgeForce.create(self.get("intensity", sigma), mesh, polarity=polarity, k_ext=cfg.k_ext,
+                                            spacing=cfg.spacing, per_edge=per_edge)
+        elif cfg.image_term == "potential":
+            edge = PolygonEdgeForce.create(self.get("potential", sigma), mesh, k_ext=cfg.k_ext, spacing=cfg.spacing,
+                                           per_edge=per_edge)
+        else:
+            edge = EdgeForce.create(self.get("potential", sigma), mesh, k_ext=cfg.k_ext)
+        if not cfg.k_reg:
+            return edge
+        region = RegionForce.create(self.get("region", sigma), mesh, k_reg=cfg.k_reg * polarity,
+                                    spacing=cfg.spacing, per_edge=per_edge)
+        return TermSum((edge, region))
+
+
+def boundary_energy_fn(term):
+    """Scalar boundary energy ``E(x)`` of an image term, for (N, 2) positions.
+
+    Polygon terms have an exact energy; for eq. 3 at nodes it is ``-k_ext sum P(x_i)``.
+    """
+    if hasattr(term, "energy"):
+        return lambda x: term.energy(x.T)
+    return lambda x: -term.k_ext * jnp.sum(term.field.value(x[term.nodes]))
+
+
+@jax.jit
+def grid_energies(term, x0, c0, qs):
+    """The boundary energy of ``x0`` moved by each pose ``q`` of ``qs`` (K, 4) about ``c0``, (K,)."""
+    energy = boundary_energy_fn(term)
+    return jax.vmap(lambda q: energy(pose_transform(x0, c0, q)))(qs)
+
+
+#: The init's own contrast (:func:`jaxmesh.estimate_polarity`) decides the polarity unless the
+#: opposite polarity's best grid energy is lower by more than this fraction of it. Near ties
+#: happen where a dark band borders the bright object (the CC's lower edge is also the upper edge
+#: of the dark band below it); a wrong estimate (an init lying mostly over a dark ventricle) loses
+#: by 30-80% on the bundled slices and phantoms. Tuned on the bundled MNI slices x = 6 (a near
+#: tie) and phantom seed 101 (a wrong estimate).
+POLARITY_MARGIN = 0.05
+
+
+def choose_polarity(minima, order):
+    """The polarity to fit, from the best grid energy of each candidate (see :data:`POLARITY_MARGIN`).
+
+    ``order[0]`` is the estimate; another candidate wins only if its energy is lower by more than
+    ``POLARITY_MARGIN * |E(estimate)|``.
+    """
+    best = order[0]
+    for pol in order[1:]:
+        if minima[pol] < minima[best] - POLARITY_MARGIN * abs(minima[best]):
+            best = pol
+    return best
+
+
+def polarity_candidates(cfg, image, mask) -> list[float]:
+    """The polarities the pose grid tries: the configured one, or the init's estimate and its opposite."""
+    if cfg.polarity is not None:
+        return [float(cfg.polarity)]
+    guess = estimate_polarity(image, mask)
+    return [guess, -guess]
+
+
+@dataclasses.dataclass(frozen=True)
+class GridResult:
+    """The best pose of a grid: its energy, the polarity chosen, the pose ``q`` and the image term."""
+
+    energy: float
+    polarity: float
+    pose: np.ndarray
+    term: Any
+    evaluated: int = 0
+
+
+def grid_search(fields, sigma, mesh, c0, grid, polarities, per_edge) -> GridResult:
+    """The lowest boundary energy over a pose grid, for the polarity :func:`choose_polarity` picks.
+
+    ``polarities[0]`` is the estimate (the others are tried too). With ``image_term="polarity"``
+    the energy (edge and region terms alike) is linear in the polarity, so ``E(-p) = -E(p)`` and
+    the second polarity costs no second pass over the grid.
+    """
+    grid = jnp.asarray(grid, mesh.x.dtype)
+    linear = fields.cfg.image_term == "polarity"
+    seen, terms = {}, {}
+    for pol in polarities:
+        terms[pol] = fields.terms(sigma, mesh, polarity=pol, per_edge=per_edge)
+        if linear and -pol in seen:
+            seen[pol] = -seen[-pol]
+        else:
+            seen[pol] = np.asarray(grid_energies(terms[pol], mesh.x, c0, grid))
+    pol = choose_polarity({p: float(e.min()) for p, e in seen.items()}, list(polarities))
+    k = int(np.argmin(seen[pol]))
+    return GridResult(float(seen[pol][k]), pol, np.asarray(grid[k]), terms[pol], len(grid) * len(polarities))
+
+
+def pose_search(fields, cfg, mesh, c0, candidates, *, per_edge, refine: bool) -> GridResult:
+    """The first stage of every fit: the pose grid at ``cfg.sigmas[0]`` over the polarity candidates,
+    then (``refine``) a finer grid around the best pose for the chosen polarity."""
+    best = grid_search(fields, cfg.sigmas[0], mesh, c0, cfg.coarse_grid(), candidates, per_edge)
+    if not refine:
+        return best
+    fine = cfg.fine_grid(best.pose)
+    energies = np.asarray(grid_energies(best.term, mesh.x, c0, jnp.asarray(fine, mesh.x.dtype)))
+    k = int(np.argmin(energies))
+    return GridResult(float(energies[k]), best.polarity, fine[k], best.term, best.evaluated + len(fine))

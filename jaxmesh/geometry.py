@@ -1,0 +1,279 @@
+"""Geometry shared by every layer: gradient-safe norms, rotations, the similarity transform and its
+least-squares fit (Umeyama), and numpy polyline helpers.
+
+Coordinates are ``(row, col)`` pixels throughout (scikit-image's convention); angles are radians,
+positive counterclockwise as displayed (from +col toward -row). The JAX functions here are pure and
+jit/vmap/grad-safe (STYLE item 6: square first, guard with ``where``, then ``sqrt``); the numpy
+helpers serve the data-dependent code that runs outside jit (meshing, phantoms, measures).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "TINY",
+    "arclength",
+    "cross2",
+    "dedupe",
+    "first_exit",
+    "interp_path",
+    "left_normal",
+    "perp",
+    "pose_transform",
+    "ray_hits",
+    "resample_path",
+    "rotation_matrix",
+    "safe_norm",
+    "safe_sqrt",
+    "signed_area",
+    "similarity_fit",
+    "transform_points",
+    "unit",
+]
+
+#: Squared-length guard of the safe square roots (below it a length is 0, with a zero gradient).
+TINY = 1e-30
+
+
+# ------------------------------------------------------------------------------------------
+# gradient-safe JAX geometry
+# ------------------------------------------------------------------------------------------
+def safe_sqrt(h):
+    """``sqrt(h)`` that is 0 with a zero gradient for ``h <= TINY`` (never NaN or inf)."""
+    ok = h > TINY
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, h, 1.0)), 0.0)
+
+
+def safe_norm(d, axis=-1, keepdims=False):
+    """Euclidean norm that is 0 with a zero gradient at ``d = 0`` (never NaN).
+
+    The square is guarded before the square root, so both the value and the
+    gradient stay finite for coincident nodes.
+    """
+    return safe_sqrt(jnp.sum(d * d, axis=axis, keepdims=keepdims))
+
+
+def perp(d, axis=-1):
+    """Rotate vectors by +90 degrees counterclockwise as displayed: ``(r, c) -> (-c, r)``.
+
+    In ``(row, col)`` coordinates with rows growing downward, this takes +col to
+    -row, i.e. the medial tangent to its "left" normal.
+    """
+    r = jnp.take(d, 0, axis=axis)
+    c = jnp.take(d, 1, axis=axis)
+    return jnp.stack([-c, r], axis=axis)
+
+
+# -----------------------------------------------------------------------------------------
+# Direct, differentiable pose transforms
+# -----------------------------------------------------------------------------------------
+def rotation_matrix(angle):
+    """2x2 matrix rotating ``(row, col)`` vectors by ``angle`` counterclockwise as displayed.
+
+    ``R = [[cos, -sin], [sin, cos]]`` acting on ``(row, col)``: it takes +col,
+    ``(0, 1)``, to ``(-sin, cos)`` (toward -row, i.e. up on screen, for a small
+    positive angle).
+
+    Parameters
+    ----------
+    angle : float, radians
+
+    Returns
+    -------
+    (2, 2) float
+    """
+    a = jnp.asarray(angle)
+    c, s = jnp.cos(a), jnp.sin(a)
+    return jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
+
+
+def transform_points(points, *, angle=0.0, scale=1.0, translation=(0.0, 0.0), center=None):
+    """Similarity transform of points: ``p' = c + scale R(angle) (p - c) + translation``.
+
+    Pure and differentiable in every argument (jit/vmap/grad).
+
+    Parameters
+    ----------
+    points : (..., N, 2) float, (row, col) pixels
+    angle : float, radians
+        Counterclockwise as displayed.
+    scale : float
+        Isotropic scale factor (> 0 for a proper similarity).
+    translation : (2,) float, (row, col) pixels
+    center : (2,) float or None
+        The fixed point of the rotation and scaling; the centroid of ``points``
+        (mean over N) when None.
+
+    Returns
+    -------
+    (..., N, 2) float
+        Same shape and dtype as ``points``.
+
+    Examples
+    --------
+    >>> import jaxmesh as jm
+    >>> mesh = jm.ribbon(n_medial=11)
+    >>> x = jm.transform_points(mesh.x, angle=0.3, scale=1.2, translation=(5.0, -3.0))
+    """
+    p = jnp.asarray(points)
+    if p.ndim < 2 or p.shape[-1] != 2:
+        raise ValueError(f"transform_points: points has shape {p.shape}; expected (..., N, 2) (row, col) points")
+    dtype = p.dtype if jnp.issubdtype(p.dtype, jnp.floating) else jnp.zeros(()).dtype
+    p = p.astype(dtype)
+    t = jnp.asarray(translation, dtype)
+    if t.shape != (2,):
+        raise ValueError(f"transform_points: translation has shape {t.shape}; expected (2,) (row, col)")
+    if center is None:
+        c = jnp.mean(p, axis=-2, keepdims=True)
+    else:
+        c = jnp.asarray(center, dtype)
+        if c.shape != (2,):
+            raise ValueError(f"transform_points: center has shape {c.shape}; expected (2,) (row, col)")
+        c = jnp.reshape(c, (1,) * (p.ndim - 1) + (2,))
+    rot = rotation_matrix(jnp.asarray(angle, dtype)).astype(dtype)
+    s = jnp.asarray(scale, dtype)
+    return c + s * jnp.einsum("ij,...nj->...ni", rot, p - c) + jnp.reshape(t, c.shape[:-1] + (2,))
+
+
+
+def pose_transform(points, center, q):
+    """The similarity transform in the fits' generalised coordinates ``q = (t_row, t_col, angle, log S)``.
+
+    ``x = c + t + exp(log S) R(angle) (p - c)``: :func:`transform_points` with
+    ``angle = q[2]``, ``scale = exp(q[3])``, ``translation = q[:2]`` and ``center = c``.
+    Pure and differentiable in ``q`` (the pose grid and the pose dynamics use it).
+
+    Parameters
+    ----------
+    points : (N, 2) float, (row, col) pixels
+    center : (2,) float, (row, col) pixels
+    q : (4,) float
+
+    Returns
+    -------
+    (N, 2) float
+    """
+    return transform_points(points, angle=q[2], scale=jnp.exp(q[3]), translation=q[:2], center=center)
+
+
+# ------------------------------------------------------------------------------------------
+# numpy: the least-squares similarity and polylines
+# ------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------------------
+# numpy geometry
+# ---------------------------------------------------------------------------------------------
+def similarity_fit(src, dst, *, scale: bool = True):
+    """Least-squares similarity ``dst ~ s R src + t`` (Umeyama; a proper rotation, no reflection).
+
+    Parameters
+    ----------
+    src, dst : (N, 2) float, (row, col) pixels
+        Corresponding points.
+    scale : bool
+        Fit the scale (else s = 1: a rigid fit).
+
+    Returns
+    -------
+    s : float
+    rot : (2, 2) float
+        Acts on (row, col) column vectors; ``rot = jm.rotation_matrix(angle)``.
+    t : (2,) float
+    angle : float
+        Radians, counterclockwise as displayed.
+    """
+    a = np.asarray(src, np.float64)
+    b = np.asarray(dst, np.float64)
+    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 2:
+        raise ValueError(f"similarity_fit: src {a.shape} and dst {b.shape} must be matching (N, 2) point sets")
+    ma, mb = a.mean(0), b.mean(0)
+    a0, b0 = a - ma, b - mb
+    h = a0.T @ b0
+    u, sv, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
+    dd = np.diag([1.0, d])
+    rot = vt.T @ dd @ u.T
+    var = float(np.sum(a0 * a0))
+    s = float(np.trace(np.diag(sv) @ dd) / var) if (scale and var > 0) else 1.0
+    t = mb - s * rot @ ma
+    angle = float(np.arctan2(rot[1, 0], rot[0, 0]))
+    return s, rot, t, angle
+
+
+
+# ---------------------------------------------------------------------------------------------
+# small geometry helpers (numpy, (row, col))
+# ---------------------------------------------------------------------------------------------
+def cross2(a, b):
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def signed_area(poly):
+    """Shoelace area of a closed (first == last) polyline in (row, col) coordinates."""
+    return 0.5 * float(np.sum(cross2(poly[:-1], poly[1:])))
+
+
+def arclength(path):
+    seg = np.sqrt(np.sum(np.diff(path, axis=0) ** 2, axis=1))
+    return np.concatenate([[0.0], np.cumsum(seg)])
+
+
+def dedupe(path, eps=1e-9):
+    keep = np.concatenate([[True], np.sum(np.diff(path, axis=0) ** 2, axis=1) > eps**2])
+    return path[keep]
+
+
+def interp_path(path, s_path, s):
+    return np.stack([np.interp(s, s_path, path[:, 0]), np.interp(s, s_path, path[:, 1])], axis=-1)
+
+
+def resample_path(path, step):
+    path = dedupe(path)
+    s = arclength(path)
+    n = max(2, int(np.ceil(s[-1] / step)) + 1)
+    return interp_path(path, s, np.linspace(0.0, s[-1], n))
+
+
+def left_normal(t):
+    """Left normal n = (-t_col, t_row) of unit tangents t, (..., 2) (row, col)."""
+    return np.stack([-t[..., 1], t[..., 0]], axis=-1)
+
+
+def unit(v):
+    nrm = np.sqrt(np.sum(v * v, axis=-1, keepdims=True))
+    return v / np.where(nrm > 0, nrm, 1.0)
+
+
+def ray_hits(origin, direction, a, b):
+    """Intersections of the ray ``origin + s * direction`` (s > 0) with segments a->b.
+
+    Returns (s, u, seg_index, exits) for every hit; ``u`` in [0, 1] is the
+    position on the segment, ``exits`` is the sign of cross(edge, direction).
+    """
+    e = b - a
+    denom = cross2(direction[None, :], e)
+    ok = np.abs(denom) > 1e-12
+    rel = a - origin[None, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(ok, cross2(rel, e) / np.where(ok, denom, 1.0), -1.0)
+        u = np.where(ok, cross2(rel, direction[None, :]) / np.where(ok, denom, 1.0), -1.0)
+    hit = ok & (s > 1e-9) & (u >= 0.0) & (u <= 1.0)
+    idx = np.nonzero(hit)[0]
+    return s[idx], u[idx], idx, np.sign(cross2(e[idx], direction[None, :]))
+
+
+def first_exit(origin, direction, poly, area_sign):
+    """First point where the ray leaves the closed (row, col) polygon ``poly`` (first == last).
+
+    ``area_sign`` is the sign of the polygon's shoelace area: the ray leaves
+    through an edge e when ``cross(e, d) * area_sign < 0``. Returns (point,
+    segment index, u) or None.
+    """
+    s, u, idx, sgn = ray_hits(origin, direction, poly[:-1], poly[1:])
+    out = sgn * area_sign < 0
+    if not out.any():
+        return None
+    k = np.argmin(np.where(out, s, np.inf))
+    return origin + s[k] * direction, int(idx[k]), float(u[k])
+

@@ -1,0 +1,281 @@
+"""Image fields sampled with C1 cubic convolution (paper eq. 3's ``||grad I_s||`` and ``I_s``), in JAX.
+
+An :class:`ImageField` holds one or more channels and interpolates them with Keys' cubic
+convolution kernel (a = -1/2), which is C1: values and first derivatives are continuous across
+pixel boundaries (bilinear is only C0, which breaks Newton solves, implicit gradients and
+finite-difference tests). Outside the image positions are clamped to the border: the field is
+constant there and exerts no force. The channels are precomputed in numpy (outside jit).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .preprocess import as_image, dilate, normalize_image, smooth
+
+__all__ = ["STIFFNESS_REACH", "ImageField", "image_force", "image_potential", "intensity_field", "region_field"]
+
+
+def _grad(a):
+    gr, gc = np.gradient(a)
+    return gr, gc
+
+
+# ------------------------------------------------------------------------------------------
+# C1 sampling (JAX)
+# ------------------------------------------------------------------------------------------
+def _keys_weights(t):
+    """Keys (a = -1/2) cubic convolution weights for taps at -1, 0, 1, 2 given frac t in [0, 1)."""
+    t2, t3 = t * t, t * t * t
+    w0 = -0.5 * t3 + t2 - 0.5 * t
+    w1 = 1.5 * t3 - 2.5 * t2 + 1.0
+    w2 = -1.5 * t3 + 2.0 * t2 + 0.5 * t
+    w3 = 0.5 * t3 - 0.5 * t2
+    return jnp.stack([w0, w1, w2, w3], axis=-1)
+
+
+def _keys_derivatives(t):
+    """First and second derivatives in t of the Keys weights, (..., 4) each."""
+    t2 = t * t
+    d1 = jnp.stack([-1.5 * t2 + 2.0 * t - 0.5, 4.5 * t2 - 5.0 * t, -4.5 * t2 + 4.0 * t + 0.5, 1.5 * t2 - t], axis=-1)
+    d2 = jnp.stack([-3.0 * t + 2.0, 9.0 * t - 5.0, -9.0 * t + 4.0, 3.0 * t - 1.0], axis=-1)
+    return d1, d2
+
+
+#: Sub-pixel lattice (per axis, in each cell) on which :meth:`ImageField.derivative_bounds` samples.
+_BOUND_LATTICE = 5
+
+
+#: Image force terms bound their stiffness by the field's curvature within this many px of the
+#: mesh's bounding box (where the mesh is and moves in a typical run), not over the whole image,
+#: whose strongest edges may lie far away. A mesh that travels further can meet stiffer edges
+#: than the bound saw; :func:`jaxmesh.simulate`'s energy check after the scan covers that.
+STIFFNESS_REACH = 8.0
+
+
+@jax.jit
+def _derivative_bounds(data, box):
+    """Max of ``|grad u|`` and ``||Hessian u||_2`` of each channel's interpolant ``u`` over the cells in ``box``."""
+    h, w = data.shape[-2] - 4, data.shape[-1] - 4
+    rows = jnp.arange(h, dtype=data.dtype)[:, None]
+    cols = jnp.arange(w, dtype=data.dtype)[None, :]
+    # a cell (row, col) covers [row, row + 1] x [col, col + 1]
+    inside = (rows + 1 >= box[0]) & (rows <= box[1]) & (cols + 1 >= box[2]) & (cols <= box[3])
+    t = jnp.linspace(0.0, 1.0, _BOUND_LATTICE).astype(data.dtype)
+    ts = jnp.stack(jnp.meshgrid(t, t, indexing="ij"), -1).reshape(-1, 2)
+
+    def at(tt):
+        w0r, w0c = _keys_weights(tt[0]), _keys_weights(tt[1])
+        (w1r, w2r), (w1c, w2c) = _keys_derivatives(tt[0]), _keys_derivatives(tt[1])
+        acc = {k: 0.0 for k in ("r", "c", "rr", "cc", "rc")}
+        for a in range(4):
+            for b in range(4):
+                f = data[:, 1 + a:1 + a + h, 1 + b:1 + b + w]  # f at (row + a - 1, col + b - 1)
+                acc["r"] = acc["r"] + w1r[a] * w0c[b] * f
+                acc["c"] = acc["c"] + w0r[a] * w1c[b] * f
+                acc["rr"] = acc["rr"] + w2r[a] * w0c[b] * f
+                acc["cc"] = acc["cc"] + w0r[a] * w2c[b] * f
+                acc["rc"] = acc["rc"] + w1r[a] * w1c[b] * f
+        grad = jnp.sqrt(acc["r"] ** 2 + acc["c"] ** 2)
+        hess = jnp.abs(0.5 * (acc["rr"] + acc["cc"])) + jnp.sqrt(0.25 * (acc["rr"] - acc["cc"]) ** 2 + acc["rc"] ** 2)
+        return (jnp.max(jnp.where(inside[None], grad, 0.0), axis=(1, 2)),
+                jnp.max(jnp.where(inside[None], hess, 0.0), axis=(1, 2)))
+
+    grads, hessians = jax.lax.map(at, ts)
+    return jnp.max(grads, axis=0), jnp.max(hessians, axis=0)
+
+
+def _reach_box(x, reach=STIFFNESS_REACH):
+    """(row_min, row_max, col_min, col_max) of (N, 2) positions, widened by ``reach`` px."""
+    lo, hi = jnp.min(x, axis=0), jnp.max(x, axis=0)
+    return jnp.stack([lo[0] - reach, hi[0] + reach, lo[1] - reach, hi[1] + reach])
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ImageField:
+    """Channels of an image, sampled with C1 cubic convolution at (row, col) points.
+
+    Attributes
+    ----------
+    data : (C, H + 4, W + 4) float
+        The channels, edge-padded by 2 px on each side (for the 4 x 4 kernel).
+    scale : float
+        The normaliser the potential was divided by (informational).
+    """
+
+    data: Any
+    scale: Any = 1.0
+
+    @classmethod
+    def from_arrays(cls, *channels, dtype=None, scale=1.0) -> ImageField:
+        """Build a field from (H, W) numpy arrays (padded here)."""
+        stack = np.stack([np.asarray(c, np.float64) for c in channels])
+        padded = np.pad(stack, ((0, 0), (2, 2), (2, 2)), mode="edge")
+        dtype = jnp.dtype(dtype) if dtype is not None else jnp.zeros(()).dtype
+        return cls(data=jnp.asarray(padded, dtype), scale=jnp.asarray(scale, dtype))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(H, W) of the underlying image."""
+        return (self.data.shape[-2] - 4, self.data.shape[-1] - 4)
+
+    def sample(self, pts):
+        """Values of every channel at ``pts``.
+
+        Parameters
+        ----------
+        pts : (..., 2) float, (row, col) pixels
+
+        Returns
+        -------
+        (C, ...) float
+        """
+        pts = jnp.asarray(pts, self.data.dtype)
+        h, w = self.shape
+        flat = pts.reshape(-1, 2)
+        r = jnp.clip(flat[:, 0], 0.0, h - 1.0)
+        c = jnp.clip(flat[:, 1], 0.0, w - 1.0)
+        r0, c0 = jnp.floor(r), jnp.floor(c)
+        wr, wc = _keys_weights(r - r0), _keys_weights(c - c0)
+        ri = r0.astype(jnp.int32)[:, None] + jnp.arange(-1, 3)[None, :] + 2
+        ci = c0.astype(jnp.int32)[:, None] + jnp.arange(-1, 3)[None, :] + 2
+        patch = self.data[:, ri[:, :, None], ci[:, None, :]]  # (C, P, 4, 4)
+        vals = jnp.einsum("cpab,pa,pb->cp", patch, wr, wc)
+        return vals.reshape((self.data.shape[0],) + pts.shape[:-1])
+
+    def value(self, pts, channel: int = 0):
+        """One channel at ``pts`` (..., 2) -> (...)."""
+        return self.sample(pts)[channel]
+
+    def derivative_bounds(self, box=None):
+        """Largest gradient norm and Hessian norm of every interpolated channel.
+
+        The exact first and second derivatives of the cubic-convolution
+        interpolant, maximised over a 5 x 5 lattice of every pixel cell (the
+        second derivative jumps at pixel boundaries: each cell's own polynomial
+        is used up to its edges); a sampled maximum, tight in practice rather
+        than a proof. They give the stiffness of the image force
+        terms (``max_stiffness``), which :func:`jaxmesh.simulate` adds to its
+        stability bound. Pure JAX: works on concrete and traced fields.
+
+        Parameters
+        ----------
+        box : (4,) float or None
+            ``(row_min, row_max, col_min, col_max)`` pixels: only cells meeting
+            this box count; None takes the whole image.
+
+        Returns
+        -------
+        grad : (C,) float
+            ``max |grad u|``, channel units per px.
+        hess : (C,) float
+            ``max ||Hessian u||_2``, channel units per px^2.
+        """
+        if box is None:
+            box = jnp.asarray([-jnp.inf, jnp.inf, -jnp.inf, jnp.inf], self.data.dtype)
+        return _derivative_bounds(self.data, jnp.asarray(box, self.data.dtype))
+
+    def reach_bounds(self, mesh):
+        """:meth:`derivative_bounds` within :data:`STIFFNESS_REACH` px of the mesh's bounding box."""
+        return self.derivative_bounds(_reach_box(jnp.asarray(mesh.x, self.data.dtype)))
+
+    def gradient(self, pts, channel: int = 0):
+        """Spatial gradient ``(d/drow, d/dcol)`` of one channel at ``pts`` (..., 2) -> (..., 2).
+
+        The exact derivative of the C1 interpolant (autodiff), so it is
+        continuous and consistent with :meth:`value`.
+        """
+        pts = jnp.asarray(pts, self.data.dtype)
+        flat = pts.reshape(-1, 2)
+        g = jax.vmap(jax.grad(lambda p: self.sample(p)[channel]))(flat)
+        return g.reshape(pts.shape)
+
+
+def image_potential(image, sigma: float = 2.0, *, normalize: bool = True, dtype=None) -> ImageField:
+    """The potential ``P = ||grad I_s||`` of paper eq. 3 as an :class:`ImageField`.
+
+    Parameters
+    ----------
+    image : (H, W) array-like
+        Any numeric dtype (RGB is converted to gray).
+    sigma : float
+        Gaussian smoothing width, pixels.
+    normalize : bool
+        Normalise intensities (:func:`normalize_image`) and divide ``P`` by its
+        99th percentile, so that ``k_ext`` means the same on images of
+        different contrast, bit depth and size. A constant image gives P = 0.
+
+    Returns
+    -------
+    ImageField
+        One channel, ``P``.
+    """
+    a = normalize_image(image) if normalize else as_image(image)
+    gr, gc = _grad(smooth(a, sigma))
+    p = np.sqrt(gr * gr + gc * gc)
+    scale = 1.0
+    if normalize:
+        q = float(np.percentile(p, 99.0))
+        scale = q if q > 1e-12 else 1.0
+        p = p / scale
+    return ImageField.from_arrays(p, dtype=dtype, scale=scale)
+
+
+def intensity_field(image, sigma: float = 2.0, *, normalize: bool = True, dtype=None) -> ImageField:
+    """``I_s`` and its derivatives as a 3-channel :class:`ImageField`: ``(I_s, dI_s/drow, dI_s/dcol)``.
+
+    The derivative channels are precomputed (central differences of ``I_s``)
+    and interpolated with the same C1 kernel, so the signed normal derivative
+    used by :class:`PolarityEdgeForce` is itself C1. Derivatives are divided by
+    the 99th percentile of ``||grad I_s||`` (as in :func:`image_potential`).
+    """
+    a = normalize_image(image) if normalize else as_image(image)
+    s = smooth(a, sigma)
+    gr, gc = _grad(s)
+    scale = 1.0
+    if normalize:
+        q = float(np.percentile(np.sqrt(gr * gr + gc * gc), 99.0))
+        scale = q if q > 1e-12 else 1.0
+    return ImageField.from_arrays(s, gr / scale, gc / scale, dtype=dtype, scale=scale)
+
+
+def region_field(image, sigma: float, init_mask, *, polarity: float = 1.0, window: int = 12, dtype=None):
+    """Field of the region term: channel 0 is ``G(r, c) = integral_{-1/2}^{r} f(rho, c) d rho``.
+
+    ``f = polarity (I_s - tau) / contrast`` with ``tau`` the Otsu threshold of
+    ``I_s`` within ``window`` px of the init mask (a local object/background
+    split that tolerates a shifted init) and ``contrast`` the difference of the
+    two classes' medians, so ``f`` is about +-1/2 on either side.
+
+    Returns
+    -------
+    ImageField
+        One channel, ``G`` (its row derivative is ``f``).
+    """
+    from skimage.filters import threshold_otsu
+
+    a = normalize_image(image)
+    s = smooth(a, sigma)
+    m = np.asarray(init_mask).astype(bool)
+    if m.shape != a.shape:
+        raise ValueError(f"init mask has shape {m.shape}; expected the image's shape {a.shape}")
+    roi = dilate(m, int(window)) if m.any() else np.ones_like(m)
+    vals = s[roi]
+    tau = float(threshold_otsu(vals)) if np.ptp(vals) > 1e-12 else float(vals.mean())
+    hi, lo = vals[vals > tau], vals[vals <= tau]
+    contrast = float(np.median(hi) - np.median(lo)) if hi.size and lo.size else 1.0
+    f = float(polarity) * (s - tau) / max(contrast, 1e-6)
+    g = np.cumsum(f, axis=0) - 0.5 * f
+    return ImageField.from_arrays(g, dtype=dtype, scale=contrast)
+
+
+def image_force(field: ImageField, x, k_ext):
+    """Paper eq. 3: ``f_i = k_ext grad P(x_i)`` at points ``x`` (..., 2) (row, col) -> (..., 2)."""
+    return k_ext * field.gradient(x)
+

@@ -1,0 +1,62 @@
+"""The house rules, checked from the source: layers, no cycles, no private names across modules, size."""
+
+import importlib.util
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _architecture():
+    spec = importlib.util.spec_from_file_location("architecture", ROOT / "experiments" / "architecture.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_every_import_points_down_a_layer():
+    arch = _architecture()
+    mods = arch.modules()
+    bad = arch.violations(mods, arch.imports(mods))
+    assert not bad, "\n".join(bad)
+    # the check sees imports inside functions: a module of the bottom layer reaching up would be caught
+    edges = arch.imports(mods)
+    assert "simulate" in edges["fitting.dynamic"] and "fitting.dynamic" in edges["fitting.segment"]
+
+
+def test_violation_is_detected(tmp_path, monkeypatch):
+    """The check can fail: a fake bottom-layer module importing the fitting package is reported."""
+    arch = _architecture()
+    mods = dict(arch.modules())
+    fake = tmp_path / "geometry_extra.py"
+    fake.write_text("def f():\n    from .fitting import segment\n    return segment\n")
+    monkeypatch.setattr(arch, "PKG", tmp_path)  # resolve the fake as if it lived in jaxmesh/
+    mods["geometry"] = fake
+    edges = arch.imports(mods)
+    assert any("geometry" in line and "fitting" in line for line in arch.violations(mods, edges))
+
+
+def test_module_table_is_current():
+    """results/architecture/modules.md (copied into the README) lists exactly today's modules."""
+    arch = _architecture()
+    assert (ROOT / "results" / "architecture" / "modules.md").read_text() == arch.module_table(arch.modules()), (
+        "run python experiments/architecture.py and python experiments/update_readme.py")
+
+
+def test_no_cycles_private_names_or_long_modules():
+    arch = _architecture()
+    mods = arch.modules()
+    edges = arch.imports(mods)
+    assert not arch.cycles(mods, edges)
+    assert not arch.private_uses(mods)
+    long = {m: p.read_text().count("\n") for m, p in mods.items() if p.read_text().count("\n") > arch.MAX_LINES}
+    assert not long
+
+
+def test_cycle_and_private_use_are_detected(tmp_path):
+    arch = _architecture()
+    a, b = tmp_path / "a.py", tmp_path / "b.py"
+    a.write_text("from .b import g\n\ndef f():\n    return g()\n")
+    b.write_text("def g():\n    from .a import f\n    from . import a as mod\n    return mod._hidden\n")
+    mods = {"a": a, "b": b}
+    assert arch.cycles(mods, arch.imports(mods))
+    assert arch.private_uses(mods) == ["b uses mod._hidden"]

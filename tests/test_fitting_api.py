@@ -1,0 +1,128 @@
+"""The fitting package's public surface: configs, renamed options (deprecated aliases that warn), typed
+records, the one binarisation rule, and the one similarity transform."""
+
+import dataclasses
+import warnings
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmesh as jm
+from jaxmesh.fitting.common import pose_search
+from jaxmesh.geometry import pose_transform, similarity_fit, transform_points
+from jaxmesh.image import binarize
+
+
+def test_configs_share_the_image_energy_and_pose_grid():
+    for cls in (jm.DynamicConfig, jm.GradientConfig):
+        assert issubclass(cls, jm.ImageEnergyConfig) and issubclass(cls, jm.PoseGridConfig)
+        assert issubclass(cls, jm.FitConfig)
+    names = {f.name for f in dataclasses.fields(jm.ImageEnergyConfig)}
+    assert "n_medial" not in names and "shift" not in names  # the image energy holds only the image energy
+    grid = jm.DynamicConfig(shift=4.0, shift_step=4.0, angles=(0.0, 5.0), scales=(1.0,)).coarse_grid()
+    assert grid.shape == (3 * 3 * 2 * 1, 4)
+    np.testing.assert_allclose(grid[:, 2].max(), np.deg2rad(5.0))
+
+
+@pytest.mark.parametrize("cls, old, new, value", [
+    (jm.DynamicConfig, "tol", "speed_tol", 0.05),
+    (jm.GradientConfig, "tol", "energy_rtol", 2e-3),
+    (jm.GradientConfig, "bound", "mode_bound", 2.0),
+])
+def test_renamed_options_warn_and_keep_working(cls, old, new, value):
+    with pytest.warns(DeprecationWarning, match=rf"{cls.__name__}\.{old} is deprecated; use {cls.__name__}\.{new}"):
+        cfg = cls(**{old: value})
+    assert getattr(cfg, new) == value
+    # replace() keeps the new value and does not warn again
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        cfg2 = dataclasses.replace(cfg, k_ext=10.0)
+    assert getattr(cfg2, new) == value and getattr(cfg2, old) is None
+
+
+def test_model_schedule_mode_options_moved_to_the_config():
+    sched = jm.ModelSchedule(levels=(0, 1), bound=2.0)
+    with pytest.warns(DeprecationWarning, match="ModelSchedule.levels is deprecated"):
+        over = sched.overrides()
+    assert over == {"model_levels": (0, 1), "mode_bound": 2.0}
+    assert jm.ModelSchedule().overrides() == {}
+    with pytest.raises(ValueError, match="bound=-1"):
+        jm.ModelSchedule(bound=-1.0)
+    with pytest.raises(ValueError, match="mode_bound=-1"):
+        jm.DynamicConfig(mode_bound=-1.0)
+
+
+def test_stage_is_typed_and_reads_like_the_old_dict():
+    st = jm.Stage(name="deform", sigma=2.0, steps=10, status="CONVERGED", energy=-3.0, details=dict(modes=4))
+    assert st.name == "deform" and st.details["modes"] == 4
+    with pytest.warns(DeprecationWarning, match="Stage is a dataclass"):
+        assert st["stage"] == "deform" and st["modes"] == 4 and st["status"] == "CONVERGED"
+    with pytest.warns(DeprecationWarning):
+        assert st.get("missing", 7) == 7
+
+
+def test_shape_model_alias_is_the_shape_package():
+    assert jm.shape_model is jm.shape
+    assert jm.shape_model.rest_lengths is jm.shape.rest_lengths
+    assert jm.shape_model.similarity_fit is similarity_fit
+
+
+def test_one_binarisation_rule():
+    a = np.array([[0, 255], [255, 0]], np.uint8)
+    np.testing.assert_array_equal(binarize(a), a > 0)
+    b16 = np.array([[0, 65535], [0, 0]], np.uint16)  # a two-valued 16-bit mask is binary, no warning
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        np.testing.assert_array_equal(binarize(b16), b16 > 0)
+    soft = np.array([[0.0, 0.2], [0.7, 1.0]])
+    with pytest.warns(UserWarning, match="not binary.*thresholding it at 0.5"):
+        np.testing.assert_array_equal(binarize(soft), soft > 0.5)
+    with pytest.raises(ValueError, match="NaN"):
+        binarize(np.array([[0.0, np.nan], [1.0, 0.0]]))
+    inp = soft.copy()
+    binarize(inp, 0.1)
+    np.testing.assert_array_equal(inp, soft)  # the input is never modified
+
+
+def test_one_similarity_transform():
+    """pose_transform (the fits' q), transform_points and transform_mesh agree; similarity_fit inverts them."""
+    rng = np.random.default_rng(0)
+    p = jnp.asarray(rng.normal(size=(12, 2)) * 10.0 + 50.0)
+    c = jnp.asarray([50.0, 48.0])
+    q = jnp.asarray([3.0, -2.0, 0.2, np.log(1.1)])
+    a = pose_transform(p, c, q)
+    b = transform_points(p, angle=0.2, scale=1.1, translation=(3.0, -2.0), center=c)
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12)
+    # independent numpy formula: c + t + s R (p - c) with R = [[cos, -sin], [sin, cos]] on (row, col)
+    ca, sa = np.cos(0.2), np.sin(0.2)
+    d = np.asarray(p) - np.asarray(c)
+    ref = np.asarray(c) + np.array([3.0, -2.0]) + 1.1 * np.stack([ca * d[:, 0] - sa * d[:, 1],
+                                                                   sa * d[:, 0] + ca * d[:, 1]], axis=1)
+    np.testing.assert_allclose(np.asarray(a), ref, rtol=1e-12)
+    s, rot, t, angle = similarity_fit(np.asarray(p), np.asarray(a))
+    np.testing.assert_allclose([s, angle], [1.1, 0.2], rtol=1e-9)
+
+
+def test_transform_mask_matches_transform_points():
+    m = np.zeros((40, 60), bool)
+    m[15:25, 10:40] = True
+    out = jm.transform_mask(m, angle=np.pi / 2, center=(19.5, 24.5))
+    rr, cc = np.nonzero(out)
+    # a quarter turn about the centre swaps the extents: 10 rows x 30 cols -> 30 rows x 10 cols
+    assert rr.max() - rr.min() + 1 == 30 and cc.max() - cc.min() + 1 == 10
+
+
+def test_pose_search_refines_the_grid(small_ribbon):
+    """The fine grid never ends above the coarse grid's best energy (it contains the coarse pose)."""
+    from jaxmesh.fitting.common import FieldCache
+
+    img = np.zeros((100, 100))
+    img[np.asarray(jm.rasterize(small_ribbon, (100, 100)))] = 1.0
+    mask = jm.transform_mask(img > 0, translation=(3.0, 2.0))
+    cfg = jm.DynamicConfig(shift=4.0, angles=(0.0,), scales=(1.0,), k_reg=0.0)
+    fields = FieldCache(cfg, img, mask, small_ribbon.x.dtype)
+    c0 = jnp.mean(small_ribbon.x, axis=0)
+    coarse = pose_search(fields, cfg, small_ribbon, c0, [1.0], per_edge=2, refine=False)
+    fine = pose_search(fields, cfg, small_ribbon, c0, [1.0], per_edge=2, refine=True)
+    assert fine.energy <= coarse.energy + 1e-12 and fine.evaluated > coarse.evaluated
