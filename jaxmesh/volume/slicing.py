@@ -104,12 +104,16 @@ def extract_slice(volume: Volume, plane: Plane, pixel_mm: float = 1.0, *, order:
     if not (np.isfinite(pixel_mm) and 0.1 <= pixel_mm <= 5.0):
         raise ValueError(f"pixel_mm={pixel_mm!r} must be a pixel size in mm between 0.1 and 5")
     ant, sup = slice_axes(plane)
-    rel = volume.world_corners() - plane.point
-    a_lo, a_hi = (rel @ ant).min(), (rel @ ant).max()
-    s_lo, s_hi = (rel @ sup).min(), (rel @ sup).max()
-    h = int(np.floor((s_hi - s_lo) / pixel_mm)) + 1
-    w = int(np.floor((a_hi - a_lo) / pixel_mm)) + 1
-    origin = plane.point + a_lo * ant + s_hi * sup
+    # pixel centres on the lattice u = p . ant, v = p . sup in multiples of pixel_mm (world-anchored: a plane
+    # along voxel axes samples voxel centres exactly, and slices of one head on nearby planes share a lattice)
+    corners = volume.world_corners()
+    u_lo = np.floor((corners @ ant).min() / pixel_mm) * pixel_mm
+    u_hi = (corners @ ant).max()
+    v_hi = np.ceil((corners @ sup).max() / pixel_mm) * pixel_mm
+    v_lo = (corners @ sup).min()
+    h = int(np.floor((v_hi - v_lo) / pixel_mm)) + 1
+    w = int(np.floor((u_hi - u_lo) / pixel_mm)) + 1
+    origin = plane.point + (u_lo - plane.point @ ant) * ant + (v_hi - plane.point @ sup) * sup
     aff = np.eye(4)
     aff[:3, 0] = -pixel_mm * sup
     aff[:3, 1] = pixel_mm * ant

@@ -1,0 +1,388 @@
+"""From a T1 volume to the corpus callosum: plane, slice, automatic init, fit, files.
+
+:func:`segment_volume` runs the job in memory and returns a :class:`VolumeResult`;
+:func:`run_subject` runs it for one input file and writes the subject's folder (the function
+the ``jaxmesh cc`` runner calls once per input). The steps, in world mm throughout:
+
+1. :func:`~jaxmesh.volume.load_volume` (RAS+, the input's world kept in the affine);
+2. :func:`~jaxmesh.volume.detect_midsagittal_plane`;
+3. :func:`~jaxmesh.volume.extract_slice` (square ``pixel_mm`` pixels, superior up, anterior +col);
+4. :func:`~jaxmesh.volume.locate_cc` (or a given init mask);
+5. ``jm.segment`` on a fixed-size window around the init (:data:`FIT_WINDOW_MM`: every subject
+   reuses the same compiled programs), the mesh moved back to slice pixels;
+6. checks: a fit that leaves the init far behind or has an implausible area is not a CC.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .autoinit import AutoInit, locate_cc
+from .nifti import Volume, load_volume, save_nifti
+from .plane import Plane, detect_midsagittal_plane
+from .slicing import Slice, extract_slice, resample_mask
+
+__all__ = ["FIT_WINDOW_MM", "VolumeResult", "qc_figure", "run_subject", "segment_volume", "subject_measures"]
+
+#: The fit runs on this window of the slice (rows, cols mm) centred on the init: it holds a CC 1.3x the
+#: template's plus the pose search's +-16 px, at every pixel size.
+FIT_WINDOW_MM = (112.0, 160.0)
+#: Plausible mid-sagittal CC areas, mm^2 (adult CCs are about 450-900 mm^2); outside: no CC was found.
+AREA_RANGE_MM2 = (150.0, 2000.0)
+#: qc_flags thresholds. Dev: posed and perturbed MNI152 volumes (experiments/volume_poses.py):
+#: symmetry score there is 0.9-1.0 and about 0.5 in real heads with skull; template correlation >= 0.6.
+WEAK_SYMMETRY, WEAK_MATCH, LOW_CONTRAST, AREA_QC_MM2, FIT_MOVED = 0.3, 0.5, 0.08, (300.0, 1300.0), 0.6
+#: Below this Dice between fit and init the fit has left the CC: an error, not a mask.
+FIT_LOST = 0.3
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class VolumeResult:
+    """Everything :func:`segment_volume` found.
+
+    Attributes
+    ----------
+    volume : Volume
+    plane : Plane
+        The mid-sagittal plane, world mm.
+    slice : Slice
+        The extracted slice with its pixel-to-world affine.
+    init_mask : (H, W) bool
+        The start of the fit, slice pixels.
+    autoinit : AutoInit or None
+        How the CC was located (None when an init mask was given).
+    mask : (H, W) bool
+        ``jm.rasterize(mesh, slice.shape)``.
+    mesh : Mesh
+        Fitted mesh, (row, col) pixels of the slice.
+    info : SegmentInfo
+        The fit's report (``jm.segment``).
+    method : str
+    fit_status : str
+        ``"ok"``, or what went wrong in a fit stage.
+    qc_flags : tuple of str
+        Warnings for a reader (weak plane symmetry, weak template match, low contrast, ...).
+    seconds : dict
+        Wall time of each step, s.
+    """
+
+    volume: Volume
+    plane: Plane
+    slice: Slice
+    init_mask: np.ndarray
+    autoinit: AutoInit | None
+    mask: np.ndarray
+    mesh: object
+    info: object
+    method: str
+    fit_status: str
+    qc_flags: tuple
+    seconds: dict
+
+    @property
+    def area_mm2(self) -> float:
+        """CC area: mask pixels x pixel area, mm^2."""
+        return float(self.mask.sum()) * self.slice.pixel_mm ** 2
+
+    @property
+    def energy(self) -> float:
+        return float(self.info.energy)
+
+
+def _preset_config(method, preset):
+    import jaxmesh as jm
+
+    presets = {"default": None, "fast": "fast", "operators": "with_operators"}
+    if preset not in presets:
+        raise ValueError(f"preset={preset!r} is unknown; choose one of {sorted(presets)}")
+    if method == "dynamic":
+        if preset != "default":
+            raise ValueError(f"preset={preset!r} is a gradient-fit preset; use method='gradient' or preset='default'")
+        return None
+    if method != "gradient":
+        raise ValueError(f"method={method!r} is unknown; use method='dynamic' or 'gradient'")
+    name = presets[preset]
+    return jm.GradientConfig() if name is None else getattr(jm.GradientConfig, name)()
+
+
+def _window(mask, shape, pixel_mm):
+    """Top-left (r0, c0) and size (h, w) of the fit window centred on ``mask``."""
+    h = int(round(FIT_WINDOW_MM[0] / pixel_mm))
+    w = int(round(FIT_WINDOW_MM[1] / pixel_mm))
+    rr, cc = np.nonzero(mask)
+    return int(round(rr.mean() - h / 2)), int(round(cc.mean() - w / 2)), h, w
+
+
+def _crop(a, r0, c0, h, w):
+    """``a[r0:r0+h, c0:c0+w]`` with zero padding where the window leaves ``a``."""
+    out = np.zeros((h, w), a.dtype)
+    rs, cs = max(r0, 0), max(c0, 0)
+    re, ce = min(r0 + h, a.shape[0]), min(c0 + w, a.shape[1])
+    if re > rs and ce > cs:
+        out[rs - r0:re - r0, cs - c0:ce - c0] = a[rs:re, cs:ce]
+    return out
+
+
+def _init_from(init_mask, slc: Slice):
+    """A given init mask as slice pixels: an (H, W) array on the slice grid, a 3-D mask Volume or a NIfTI path."""
+    if isinstance(init_mask, (str, Path)):
+        init_mask = load_volume(init_mask)
+    if isinstance(init_mask, Volume):
+        m = resample_mask(init_mask.data, init_mask.affine, slc)
+    else:
+        m = np.asarray(init_mask)
+        if m.ndim == 3 and m.shape[2] == 1:
+            m = m[..., 0]
+        if m.shape != slc.shape:
+            raise ValueError(f"init_mask has shape {m.shape} but the slice is {slc.shape}; pass a mask on the slice "
+                             "grid (e.g. a cc_mask.nii.gz of an earlier run) or a 3-D NIfTI mask in the input's world")
+        m = m > 0
+    if not m.any():
+        raise ValueError("init_mask is empty on the mid-sagittal slice; pass a mask that covers the CC")
+    return m
+
+
+def _status(info):
+    bad = [str(s.get("status", "")) for s in getattr(info, "stages", []) if isinstance(s, dict)
+           and not str(s.get("status", "OK")).startswith(("OK", "CONVERGED", "REVERTED"))]
+    return "ok" if not bad else "stage status: " + "; ".join(bad)
+
+
+def _contrast(image, mask):
+    """(mean inside - mean of a 3 px ring outside) / 99th percentile of the slice."""
+    from scipy import ndimage as ndi
+
+    ring = ndi.binary_dilation(mask, iterations=3) & ~mask
+    hi = float(np.percentile(image[image > 0], 99)) if (image > 0).any() else 1.0
+    return (float(image[mask].mean()) - float(image[ring].mean())) / max(hi, 1e-9)
+
+
+def segment_volume(volume, *, model=None, method: str = "dynamic", preset: str = "default", pixel_mm: float = 1.0,
+                   init_mask=None, plane: Plane | None = None) -> VolumeResult:
+    """Segment the corpus callosum of a T1 head volume on its mid-sagittal plane, with no init mask needed.
+
+    Parameters
+    ----------
+    volume : Volume, str or Path
+        The T1 volume (a path is read with :func:`load_volume`; it is never modified).
+    model : jm.ShapeModel, path or None
+        Shape model for the fit (``jm.segment``'s ``model``).
+    method : {"dynamic", "gradient"}
+    preset : {"default", "fast", "operators"}
+        Gradient-fit schedule (``jm.GradientConfig``, ``.fast()``, ``.with_operators()``).
+    pixel_mm : float
+        Pixel size of the extracted slice, mm (default 1).
+    init_mask : None, (H, W) array on the slice grid, 3-D mask Volume or NIfTI path
+        Overrides the automatic initialisation.
+    plane : Plane or None
+        Overrides the plane detection.
+
+    Returns
+    -------
+    VolumeResult
+
+    Raises
+    ------
+    ValueError
+        For bad volumes (see :func:`load_volume`, :func:`detect_midsagittal_plane`), bad options, or when no
+        corpus callosum is found.
+
+    Examples
+    --------
+    >>> import jaxmesh as jm
+    >>> res = jm.segment_volume(jm.volume.itk_subject_path())   # doctest: +SKIP
+    >>> res.plane.normal, res.area_mm2                          # doctest: +SKIP
+    """
+    import jaxmesh as jm
+    from jaxmesh.metrics import dice
+
+    t = {"start": time.perf_counter()}
+    config = _preset_config(method, preset)
+    vol = volume if isinstance(volume, Volume) else load_volume(volume)
+    t["load"] = time.perf_counter()
+    if plane is None:
+        plane = detect_midsagittal_plane(vol)
+    t["plane"] = time.perf_counter()
+    slc = extract_slice(vol, plane, pixel_mm)
+    t["slice"] = time.perf_counter()
+    if init_mask is None:
+        ai = locate_cc(slc.image, pixel_mm)
+        init = ai.init_mask
+    else:
+        ai, init = None, _init_from(init_mask, slc)
+    t["init"] = time.perf_counter()
+    r0, c0, h, w = _window(init, slc.shape, pixel_mm)
+    opts = {} if config is None else {"config": config}
+    _, mesh_w, info = jm.segment(_crop(slc.image, r0, c0, h, w), _crop(init, r0, c0, h, w), method=method,
+                                 model=model, **opts)
+    mesh = dataclasses.replace(mesh_w, x=mesh_w.x + np.asarray([r0, c0], dtype=np.asarray(mesh_w.x).dtype))
+    mask = np.asarray(jm.rasterize(mesh, slc.shape))
+    t["fit"] = time.perf_counter()
+
+    area = float(mask.sum()) * pixel_mm ** 2
+    overlap = dice(mask, init)
+    if not (AREA_RANGE_MM2[0] <= area <= AREA_RANGE_MM2[1]) or overlap < FIT_LOST:
+        raise ValueError(f"no corpus callosum found: the fit on the mid-sagittal slice has area {area:.0f} mm^2 "
+                         f"(plausible {AREA_RANGE_MM2[0]:.0f}-{AREA_RANGE_MM2[1]:.0f}) and Dice {overlap:.2f} with "
+                         "its start; check that the input is a T1 head volume, or pass an init mask")
+    flags = []
+    if not plane.score >= WEAK_SYMMETRY:
+        flags.append(f"plane symmetry weak ({plane.score:.2f})")
+    if ai is not None and ai.score < WEAK_MATCH:
+        flags.append(f"template match weak ({ai.score:.2f})")
+    con = _contrast(slc.image, mask)
+    if con < LOW_CONTRAST:
+        flags.append(f"low contrast ({con:.2f})")
+    if not (AREA_QC_MM2[0] <= area <= AREA_QC_MM2[1]):
+        flags.append(f"area unusual ({area:.0f} mm^2)")
+    if overlap < FIT_MOVED:
+        flags.append(f"fit far from its start (Dice {overlap:.2f})")
+    if (mask & ~slc.inside).any():
+        flags.append("CC reaches outside the volume")
+    stamps = list(t.items())
+    secs = {k: round(v - stamps[i - 1][1], 3) for i, (k, v) in enumerate(stamps) if i > 0}
+    secs["total"] = round(t["fit"] - t["start"], 3)
+    return VolumeResult(vol, plane, slc, init, ai, mask, mesh, info, method, _status(info), tuple(flags), secs)
+
+
+def subject_measures(result: VolumeResult) -> dict:
+    """The scalar measures of one subject, for measures.json and the cohort's measures.csv.
+
+    This is the one place where morphometry is merged into measures.json: the measures of
+    ``jaxmesh.measure`` (length, thickness profile, subdivisions, ...) are added to this dict.
+    Until then: the area, and the mesh's medial length and mean thickness (mean distance between
+    the left and right boundary nodes at each medial station), mm.
+    """
+    x = np.asarray(result.mesh.x, np.float64) * result.slice.pixel_mm
+    med = x[np.asarray(result.mesh.medial)]
+    thick = np.linalg.norm(x[np.asarray(result.mesh.left)] - x[np.asarray(result.mesh.right)], axis=1)
+    return {"area_mm2": round(result.area_mm2, 2),
+            "length_mm": round(float(np.linalg.norm(np.diff(med, axis=0), axis=1).sum()), 2),
+            "thickness_mean_mm": round(float(thick.mean()), 3)}
+
+
+def qc_figure(result: VolumeResult, *, title: str | None = None):
+    """QC figure: the whole slice with the CC box, and a zoom with the fitted contour, medial axis and init.
+
+    Returns the matplotlib Figure.
+    """
+    import jaxmesh.viz  # noqa: F401 - selects the Agg backend
+    import matplotlib.pyplot as plt
+
+    img = result.slice.image
+    vmax = float(np.percentile(img[img > 0], 99.5)) if (img > 0).any() else 1.0
+    poly = np.asarray(result.mesh.boundary_polygon(), np.float64)
+    poly = np.concatenate([poly, poly[:1]])
+    med = np.asarray(result.mesh.x, np.float64)[np.asarray(result.mesh.medial)]
+    fig, (a0, a1) = plt.subplots(1, 2, figsize=(11, 5), gridspec_kw=dict(width_ratios=[1, 1.5]))
+    a0.imshow(img, cmap="gray", vmin=0, vmax=vmax)
+    r0, r1, c0, c1 = poly[:, 0].min() - 15, poly[:, 0].max() + 15, poly[:, 1].min() - 15, poly[:, 1].max() + 15
+    a0.plot([c0, c1, c1, c0, c0], [r0, r0, r1, r1, r0], "-", color="#ffcc00", lw=1)
+    a0.plot(poly[:, 1], poly[:, 0], "-", color="#d62728", lw=1)
+    a0.set_title("mid-sagittal slice (superior up, anterior right)", fontsize=8)
+    a1.imshow(img, cmap="gray", vmin=0, vmax=vmax, interpolation="nearest")
+    a1.contour(result.init_mask.astype(float), [0.5], colors="#ffcc00", linestyles="--", linewidths=1)
+    a1.plot([], [], "--", color="#ffcc00", label="automatic init" if result.autoinit is not None else "init")
+    a1.plot(poly[:, 1], poly[:, 0], "-", color="#d62728", lw=1.5, label="fitted contour")
+    a1.plot(med[:, 1], med[:, 0], ".-", color="#1f77b4", lw=1, ms=3, label="medial axis")
+    a1.set_xlim(c0, c1)
+    a1.set_ylim(r1, r0)
+    a1.legend(loc="lower left", fontsize=7)
+    n, p = result.plane.normal, result.plane.point
+    m = subject_measures(result)
+    a1.set_title((title + "\n" if title else "") + f"area {m['area_mm2']:.0f} mm², length {m['length_mm']:.0f} mm, "
+                 f"plane n=({n[0]:.3f}, {n[1]:.3f}, {n[2]:.3f}) through ({p[0]:.0f}, {p[1]:.0f}, {p[2]:.0f}) mm"
+                 + ("\nQC: " + "; ".join(result.qc_flags) if result.qc_flags else ""), fontsize=8)
+    for a in (a0, a1):
+        a.set_xticks([])
+        a.set_yticks([])
+    return fig
+
+
+def _version():
+    import jaxmesh
+
+    return getattr(jaxmesh, "__version__", "unknown")
+
+
+def run_subject(input_path, subject_dir, *, model=None, method="dynamic", preset="default", pixel_mm=1.0,
+                init_mask=None) -> dict:
+    """Fit one T1 volume and write its folder.
+
+    Writes ``subject_dir/{midsagittal.nii.gz, cc_mask.nii.gz, mesh.json, measures.json, qc.png}``, each
+    atomically (temp file, then ``os.replace``), only after the whole fit succeeded. ``midsagittal.nii.gz``
+    is a one-slice 3-D NIfTI (voxel ``(row, col, 0)``) whose affine maps each pixel to the input's world
+    mm; ``cc_mask.nii.gz`` (uint8 0/1) is on the same grid; ``mesh.json`` is in that slice's pixels, with
+    its affine in ``meta``.
+
+    Parameters
+    ----------
+    input_path : str or Path
+        NIfTI T1 volume (never modified).
+    subject_dir : str or Path
+        Output folder (created).
+    model, method, preset, pixel_mm, init_mask
+        As :func:`segment_volume`.
+
+    Returns
+    -------
+    dict
+        ``fit_status``, ``qc_flags``, ``seconds``, ``plane`` (normal, point, symmetry), ``energy``,
+        ``area_mm2`` and the other scalar measures, ``method``, ``files``: JSON-ready.
+
+    Raises
+    ------
+    ValueError
+        One line naming the value and the fix, for bad input (not NIfTI, 2-D, constant, NaN voxels, smaller
+        than a head, singular affine) or when no corpus callosum is found. Nothing is written then.
+    """
+    import io
+
+    import matplotlib.pyplot as plt
+
+    import jaxmesh as jm
+    from jaxmesh.io import atomic_write
+
+    t0 = time.perf_counter()
+    res = segment_volume(input_path, model=model, method=method, preset=preset, pixel_mm=pixel_mm,
+                         init_mask=init_mask)
+    out = Path(subject_dir)
+    measures = subject_measures(res)
+    record = {
+        "version": _version(),
+        "input": str(input_path),
+        "method": method,
+        "fit_status": res.fit_status,
+        "qc_flags": list(res.qc_flags),
+        "energy": round(res.energy, 6),
+        "plane": res.plane.to_dict(),
+        "pixel_mm": float(pixel_mm),
+        "orientation": "rows superior -> inferior, cols posterior -> anterior",
+        "slice_shape": list(res.slice.shape),
+        "init": ("automatic" if res.autoinit is not None else "given"),
+        "init_score": None if res.autoinit is None else round(res.autoinit.score, 4),
+        **measures,
+    }
+    fig = qc_figure(res, title=f"jaxmesh cc: {Path(str(input_path)).name}")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    aff = res.slice.affine
+    out.mkdir(parents=True, exist_ok=True)
+    save_nifti(out / "midsagittal.nii.gz", res.slice.image[:, :, None], aff, dtype=np.float32)
+    save_nifti(out / "cc_mask.nii.gz", res.mask[:, :, None].astype(np.uint8), aff)
+    jm.save_mesh(out / "mesh.json", res.mesh, meta={
+        "command": "jaxmesh cc", "input": str(input_path), "coordinates": "(row, col) pixels of midsagittal.nii.gz",
+        "affine": np.round(aff, 6).tolist(), "pixel_mm": float(pixel_mm)})
+    with atomic_write(out / "qc.png", "wb") as f:
+        f.write(buf.getvalue())
+    record["seconds"] = round(time.perf_counter() - t0, 3)
+    record["files"] = ["midsagittal.nii.gz", "cc_mask.nii.gz", "mesh.json", "measures.json", "qc.png"]
+    with atomic_write(out / "measures.json", "w") as f:
+        f.write(json.dumps(record, indent=1))
+    return record
