@@ -173,6 +173,11 @@ def _cmd_train(args) -> int:
 
 
 def _cmd_demo(args) -> int:
+    if not args.mni_slice:
+        from jaxmesh.volume.demo import run_demo
+
+        print(run_demo(Path(args.out)))
+        return 0
     import jaxmesh as jm
     from jaxmesh import data
     from jaxmesh.fit import transform_mask
@@ -410,8 +415,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxmesh", description="Physics-based medial deformable models in JAX.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    d = sub.add_parser("demo", help="segment the corpus callosum on the bundled MNI slice (the main job)")
+    d = sub.add_parser("demo", help="the whole job on the bundled T1 volume: plane, slice, automatic init, CC fit",
+                       description="From the bundled real T1 volume (ITK examples) to OUT/SUBJECT/{midsagittal.nii.gz, "
+                                   "cc_mask.nii.gz, mesh.json, measures.json, qc.png}; prints the plane, the CC area "
+                                   "and thickness, the Dice against the bundled reference and the time.")
     d.add_argument("--out", default="jaxmesh-demo", help="output folder (default: ./jaxmesh-demo)")
+    d.add_argument("--mni-slice", action="store_true",
+                   help="the earlier 2-D demo instead: the bundled MNI152 slice from an offset init mask")
     d.set_defaults(func=_cmd_demo)
 
     sg = sub.add_parser("segment", help="segment an image from a rough initial mask",

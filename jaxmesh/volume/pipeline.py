@@ -27,7 +27,8 @@ from .nifti import Volume, load_volume, save_nifti
 from .plane import Plane, detect_midsagittal_plane
 from .slicing import Slice, extract_slice, resample_mask
 
-__all__ = ["FIT_WINDOW_MM", "VolumeResult", "qc_figure", "run_subject", "segment_volume", "subject_measures"]
+__all__ = ["FIT_WINDOW_MM", "VolumeResult", "qc_figure", "run_subject", "segment_volume", "subject_measures",
+           "write_subject"]
 
 #: The fit runs on this window of the slice (rows, cols mm) centred on the init: it holds a CC 1.3x the
 #: template's plus the pose search's +-16 px, at every pixel size.
@@ -341,6 +342,17 @@ def run_subject(input_path, subject_dir, *, model=None, method="dynamic", preset
         One line naming the value and the fix, for bad input (not NIfTI, 2-D, constant, NaN voxels, smaller
         than a head, singular affine) or when no corpus callosum is found. Nothing is written then.
     """
+    t0 = time.perf_counter()
+    res = segment_volume(input_path, model=model, method=method, preset=preset, pixel_mm=pixel_mm,
+                         init_mask=init_mask)
+    return write_subject(res, subject_dir, input_path=input_path, started=t0)
+
+
+def write_subject(res: VolumeResult, subject_dir, *, input_path=None, started=None) -> dict:
+    """Write a :class:`VolumeResult` to ``subject_dir`` (the files of :func:`run_subject`); returns its record.
+
+    ``started`` is the ``time.perf_counter()`` at which the job began (for the record's ``seconds``).
+    """
     import io
 
     import matplotlib.pyplot as plt
@@ -348,9 +360,9 @@ def run_subject(input_path, subject_dir, *, model=None, method="dynamic", preset
     import jaxmesh as jm
     from jaxmesh.io import atomic_write
 
-    t0 = time.perf_counter()
-    res = segment_volume(input_path, model=model, method=method, preset=preset, pixel_mm=pixel_mm,
-                         init_mask=init_mask)
+    t0 = started if started is not None else time.perf_counter() - res.seconds["total"]
+    input_path = input_path if input_path is not None else res.volume.source
+    method, pixel_mm = res.method, res.slice.pixel_mm
     out = Path(subject_dir)
     measures = subject_measures(res)
     record = {
