@@ -199,6 +199,8 @@ def segment_volume(volume, *, model=None, method: str = "dynamic", preset: str =
     >>> res = jm.segment_volume(jm.volume.itk_subject_path())   # doctest: +SKIP
     >>> res.plane.normal, res.area_mm2                          # doctest: +SKIP
     """
+    import jax.numpy as jnp
+
     import jaxmesh as jm
     from jaxmesh.metrics import dice
 
@@ -221,7 +223,8 @@ def segment_volume(volume, *, model=None, method: str = "dynamic", preset: str =
     opts = {} if config is None else {"config": config}
     _, mesh_w, info = jm.segment(_crop(slc.image, r0, c0, h, w), _crop(init, r0, c0, h, w), method=method,
                                  model=model, **opts)
-    mesh = dataclasses.replace(mesh_w, x=mesh_w.x + np.asarray([r0, c0], dtype=np.asarray(mesh_w.x).dtype))
+    mesh = dataclasses.replace(
+        mesh_w, x=jnp.asarray(np.asarray(mesh_w.x) + np.array([[r0, c0]]), dtype=mesh_w.x.dtype))
     mask = np.asarray(jm.rasterize(mesh, slc.shape))
     t["fit"] = time.perf_counter()
 

@@ -1,0 +1,240 @@
+"""The volume pipeline: NIfTI geometry, the mid-sagittal plane under poses, automatic init, bad input."""
+
+from __future__ import annotations
+
+import json
+
+import nibabel
+import numpy as np
+import pytest
+
+from jaxmesh.metrics import dice
+from jaxmesh.volume import (
+    Plane,
+    Volume,
+    detect_midsagittal_plane,
+    extract_slice,
+    itk_cc_reference,
+    itk_reference_plane,
+    itk_subject_path,
+    load_volume,
+    locate_cc,
+    mni_cc_reference,
+    plane_angle_deg,
+    plane_offset_mm,
+    resample_mask,
+    run_subject,
+    segment_volume,
+    volume_from_array,
+)
+from jaxmesh.volume.synth import random_pose, rigid_matrix, transform_volume
+
+MNI_BRAIN_CENTRE = np.array([0.0, -18.0, 18.0])
+
+
+@pytest.fixture(scope="module")
+def mni2():
+    from nilearn import datasets
+
+    t = datasets.load_mni152_template(resolution=2)
+    return volume_from_array(np.asarray(t.get_fdata(), np.float32), t.affine, source="MNI152 2 mm")
+
+
+@pytest.fixture(scope="module")
+def itk():
+    return load_volume(itk_subject_path())
+
+
+def _save(tmp_path, data, affine, name="v.nii.gz"):
+    p = tmp_path / name
+    nibabel.save(nibabel.Nifti1Image(np.asarray(data), np.asarray(affine, float)), str(p))
+    return p
+
+
+# ---------------------------------------------------------------- geometry
+def test_load_keeps_world_and_reorients(tmp_path, itk):
+    raw = nibabel.load(str(itk_subject_path()))
+    assert nibabel.aff2axcodes(raw.affine) == ("L", "S", "A")
+    assert itk.shape == (128, 62, 128)
+    np.testing.assert_allclose(itk.voxel_mm, [2.0, 3.0, 2.0])
+    # a voxel of the canonical volume is at the same world point as the raw voxel holding the same value
+    ijk = np.array([70, 30, 64])
+    xyz = itk.to_world(ijk)
+    raw_ijk = np.round(np.linalg.inv(raw.affine) @ np.r_[xyz, 1])[:3].astype(int)
+    assert itk.data[tuple(ijk)] == np.asarray(raw.dataobj)[tuple(raw_ijk)]
+
+
+def test_slice_affine_round_trip(tmp_path, itk):
+    """A pixel of midsagittal.nii.gz maps to the world point it was sampled from, and holds that value."""
+    plane = Plane([0.98, 0.1, 0.17], itk.center_mm())
+    slc = extract_slice(itk, plane, 1.0)
+    from jaxmesh.volume import save_nifti
+
+    save_nifti(tmp_path / "m.nii.gz", slc.image[:, :, None], slc.affine)
+    img = nibabel.load(str(tmp_path / "m.nii.gz"))
+    data = np.asarray(img.dataobj)[:, :, 0]
+    rng = np.random.default_rng(0)
+    rr, cc = np.nonzero(slc.inside)
+    for k in rng.choice(len(rr), 20, replace=False):
+        r, c = rr[k], cc[k]
+        world = (img.affine @ [r, c, 0, 1])[:3]
+        # the NIfTI header stores the affine in float32: 1e-4 mm is its rounding at a few hundred mm
+        assert abs(plane.distance(world)) < 1e-4
+        np.testing.assert_allclose(world, slc.to_world([r, c]), atol=1e-4)
+        assert data[r, c] == pytest.approx(float(itk.sample(world)), rel=1e-5, abs=1e-4)
+    # orientation: +col toward anterior, +row toward inferior, square pixels
+    a = img.affine[:3, :3]
+    assert a[1, 1] > 0.9 and a[2, 0] < -0.9
+    np.testing.assert_allclose(np.linalg.norm(a, axis=0), [1.0, 1.0, 1.0], atol=1e-9)
+
+
+def test_resample_mask_follows_a_pose():
+    ref, aff = mni_cc_reference()
+    vol = Volume(np.zeros((100, 120, 100), np.float32), np.array(
+        [[2.0, 0, 0, -99], [0, 2.0, 0, -130], [0, 0, 2.0, -80], [0, 0, 0, 1]]), "grid")
+    t = rigid_matrix((12.0, -5.0, 7.0), (4.0, -6.0, 3.0), MNI_BRAIN_CENTRE)
+    plane = Plane([1, 0, 0], [0, 0, 0]).transformed(t)
+    moved = resample_mask(ref, aff, extract_slice(vol, plane), world_transform=t)
+    still = resample_mask(ref, aff, extract_slice(vol, Plane([1, 0, 0], [0, 0, 0])))
+    assert abs(int(moved.sum()) - int(still.sum())) < 0.03 * still.sum()
+    assert abs(int(still.sum()) - int(ref[6].sum())) < 0.03 * ref[6].sum()
+
+
+# ---------------------------------------------------------------- plane
+def test_plane_under_random_poses(mni2):
+    truth = Plane([1, 0, 0], [0, 0, 0])
+    rng = np.random.default_rng(14)
+    errors = []
+    for _ in range(3):
+        t, _, _ = random_pose(rng, center_mm=MNI_BRAIN_CENTRE)
+        p = detect_midsagittal_plane(transform_volume(mni2, t))
+        moved = truth.transformed(t)
+        centre = t[:3, :3] @ MNI_BRAIN_CENTRE + t[:3, 3]
+        errors.append((plane_angle_deg(p, moved), plane_offset_mm(p, moved, centre)))
+    errors = np.array(errors)
+    assert np.all(errors[:, 0] <= 2.0) and np.median(errors[:, 0]) <= 1.0, errors
+    assert np.all(errors[:, 1] <= 1.5), errors
+
+
+def test_plane_of_the_real_subject(itk):
+    p = detect_midsagittal_plane(itk)
+    ref = itk_reference_plane()
+    assert plane_angle_deg(p, ref) <= 2.0
+    info = json.loads((itk_subject_path().parent / "itk_subject.json").read_text())
+    assert plane_offset_mm(p, ref, info["brain_centre_mm"]) <= 1.5
+
+
+# ---------------------------------------------------------------- automatic init and the pipeline
+def test_autoinit_and_fit_on_the_real_subject(tmp_path):
+    rec = run_subject(itk_subject_path(), tmp_path / "s")
+    for f in ("midsagittal.nii.gz", "cc_mask.nii.gz", "mesh.json", "measures.json", "qc.png"):
+        assert (tmp_path / "s" / f).stat().st_size > 0
+    m = json.loads((tmp_path / "s" / "measures.json").read_text())
+    assert m["plane"]["normal"][0] > 0.9 and m["fit_status"] == rec["fit_status"]
+    mask_img = nibabel.load(str(tmp_path / "s" / "cc_mask.nii.gz"))
+    mid = nibabel.load(str(tmp_path / "s" / "midsagittal.nii.gz"))
+    np.testing.assert_allclose(mask_img.affine, mid.affine)
+    mask = np.asarray(mask_img.dataobj)[:, :, 0] > 0
+    ref, aff = itk_cc_reference()
+    from jaxmesh.volume.slicing import Slice
+
+    slc = Slice(np.asarray(mid.dataobj)[:, :, 0], mid.affine, 1.0, Plane(m["plane"]["normal"], m["plane"]["point"]),
+                np.ones(mask.shape, bool))
+    truth = resample_mask(ref, aff, slc)
+    assert dice(mask, truth) >= 0.85
+    assert abs(mask.sum() - truth.sum()) <= 0.10 * truth.sum()
+
+
+def test_autoinit_on_pitched_scaled_mni(mni2):
+    ref, aff = mni_cc_reference()
+    t = rigid_matrix((18.0, 0.0, 0.0), (0.0, 5.0, -5.0), MNI_BRAIN_CENTRE, scale=0.85)
+    vol = transform_volume(mni2, t)
+    res = segment_volume(vol)
+    truth = resample_mask(ref, aff, res.slice, world_transform=t)
+    assert dice(res.init_mask, truth) >= 0.7
+    assert dice(res.mask, truth) >= 0.85
+
+
+# ---------------------------------------------------------------- bad input
+def test_not_nifti(tmp_path):
+    p = tmp_path / "x.png"
+    p.write_bytes(b"\x89PNG not really")
+    with pytest.raises(ValueError, match="not a NIfTI file"):
+        run_subject(p, tmp_path / "o")
+    q = tmp_path / "y.nii.gz"
+    q.write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="not a readable NIfTI file"):
+        run_subject(q, tmp_path / "o")
+    assert not (tmp_path / "o").exists()
+
+
+def test_two_d_image(tmp_path):
+    p = _save(tmp_path, np.ones((64, 64, 1), np.float32) * np.arange(64.0)[:, None, None], np.eye(4))
+    with pytest.raises(ValueError, match="2-D image where a 3-D volume is needed"):
+        run_subject(p, tmp_path / "o")
+
+
+def test_constant_and_empty(tmp_path):
+    p = _save(tmp_path, np.full((80, 80, 80), 7, np.int16), np.diag([2, 2, 2, 1]))
+    with pytest.raises(ValueError, match="is constant"):
+        run_subject(p, tmp_path / "o")
+    e = _save(tmp_path, np.zeros((80, 80, 80), np.uint8), np.diag([2, 2, 2, 1]), "e.nii.gz")
+    with pytest.raises(ValueError, match="is constant"):
+        run_subject(e, tmp_path / "o")
+
+
+def test_nan_voxels(tmp_path):
+    a = np.random.default_rng(0).random((80, 80, 80)).astype(np.float32)
+    a[3, 4, 5] = np.nan
+    p = _save(tmp_path, a, np.diag([2, 2, 2, 1]))
+    with pytest.raises(ValueError, match="1 NaN/inf voxels"):
+        run_subject(p, tmp_path / "o")
+
+
+def test_smaller_than_a_head(tmp_path, itk):
+    p = _save(tmp_path, itk.data[40:80, 10:40, 40:80], itk.affine)
+    with pytest.raises(ValueError, match="smaller than a head"):
+        run_subject(p, tmp_path / "o")
+
+
+def test_singular_affine(tmp_path):
+    a = np.random.default_rng(0).random((60, 60, 60)).astype(np.float32)
+    img = nibabel.Nifti1Image(a, np.eye(4))
+    img.set_qform(None, code=0)
+    img.set_sform(np.diag([2.0, 0.0, 2.0, 1.0]), code=2)  # a header whose voxels have no size along y
+    p = tmp_path / "s.nii.gz"
+    nibabel.save(img, str(p))
+    with pytest.raises(ValueError, match="singular affine"):
+        run_subject(p, tmp_path / "o")
+
+
+def test_no_cc_found(tmp_path):
+    # a symmetric head-sized ellipsoid of smooth noise: a plane is found, a CC is not
+    rng = np.random.default_rng(1)
+    from scipy import ndimage as ndi
+
+    g = np.stack(np.meshgrid(*[np.linspace(-1, 1, 80)] * 3, indexing="ij"))
+    blob = (np.sum(g ** 2, axis=0) < 0.8).astype(np.float32)
+    tex = ndi.gaussian_filter(rng.random((80, 80, 80)).astype(np.float32), 2.0)
+    data = blob * (0.5 + tex + tex[::-1])
+    p = _save(tmp_path, data, np.diag([2.5, 2.5, 2.5, 1]))
+    with pytest.raises(ValueError, match="no corpus callosum found"):
+        run_subject(p, tmp_path / "o")
+    assert not (tmp_path / "o").exists()
+
+
+def test_no_cc_in_a_slice_of_noise():
+    img = np.random.default_rng(2).random((200, 200)).astype(np.float32)
+    with pytest.raises(ValueError, match="no corpus callosum found"):
+        locate_cc(img, 1.0)
+
+
+def test_input_is_not_modified(tmp_path, itk):
+    import shutil
+
+    p = tmp_path / "in.nii.gz"
+    shutil.copy(itk_subject_path(), p)
+    before = p.read_bytes()
+    stat = p.stat().st_mtime_ns
+    extract_slice(load_volume(p), detect_midsagittal_plane(load_volume(p)))
+    assert p.read_bytes() == before and p.stat().st_mtime_ns == stat
