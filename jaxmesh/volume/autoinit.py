@@ -30,6 +30,8 @@ _WINDOW = (52, 152, 58, 200)
 _ANGLES = np.arange(-30.0, 30.1, 5.0)
 _SCALES = np.geomspace(0.70, 1.42, 9)
 _COARSE_MM = 2.0
+#: A window whose normalised-intensity variance is below this is empty (the template window's is about 0.04).
+_MIN_VAR = 0.004
 #: Below this final correlation no CC is reported. Dev: posed / perturbed MNI152 slices score >= 0.6, a slice of
 #: a non-brain volume (noise blob, sphere phantom) <= 0.3 (experiments/volume_poses.py, tests/test_volume.py).
 MIN_SCORE = 0.35
@@ -128,7 +130,14 @@ def _global_search(tmpl, image, pixel_mm):
             if warped.shape[0] < th or warped.shape[1] < tw:
                 continue
             res = cv2.matchTemplate(warped, tpl_c, cv2.TM_CCOEFF_NORMED)
-            res = np.nan_to_num(res, nan=-1.0)
+            # windows of (nearly) constant image, e.g. the empty border of the rotated slice, make the
+            # normalised correlation 0/0: they are no match
+            s1, s2 = cv2.integral2(warped.astype(np.float64))[:2]
+            n = float(th * tw)
+            win1 = s1[th:, tw:] - s1[:-th, tw:] - s1[th:, :-tw] + s1[:-th, :-tw]
+            win2 = s2[th:, tw:] - s2[:-th, tw:] - s2[th:, :-tw] + s2[:-th, :-tw]
+            var = win2 / n - (win1 / n) ** 2
+            res = np.where((var[: res.shape[0], : res.shape[1]] > _MIN_VAR) & np.isfinite(res), res, -1.0)
             _, best, _, loc = cv2.minMaxLoc(res)
             # template coarse px -> warped px (shift by loc) -> coarse image px (inverse of a)
             m_c = _compose(_invert(a), np.array([[1.0, 0, loc[0]], [0, 1.0, loc[1]]]))
