@@ -41,9 +41,9 @@ from jaxmesh.volume import (
     resample_mask,
     segment_volume,
     subject_measures,
+    synth,
     volume_from_array,
 )
-from jaxmesh.volume import synth
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "results/volume"

@@ -275,8 +275,9 @@ def qc_figure(result: VolumeResult, *, title: str | None = None):
 
     Returns the matplotlib Figure.
     """
-    import jaxmesh.viz  # noqa: F401 - selects the Agg backend
     import matplotlib.pyplot as plt
+
+    import jaxmesh.viz  # noqa: F401 - selects the Agg backend
 
     img = result.slice.image
     vmax = float(np.percentile(img[img > 0], 99.5)) if (img > 0).any() else 1.0

@@ -28,7 +28,7 @@ import numpy as np
 
 from .nifti import Volume
 
-__all__ = ["MIN_HEAD_MM", "Plane", "detect_midsagittal_plane", "plane_angle_deg", "plane_offset_mm"]
+__all__ = ["MIN_HEAD_MM", "Plane", "detect_midsagittal_plane", "plane_angle_deg", "plane_offset_mm", "slice_axes"]
 
 #: A head volume must span at least this many mm along each axis (a brain is about 140 x 170 x 120 mm).
 MIN_HEAD_MM = 100.0
@@ -101,6 +101,18 @@ class Plane:
         return {"normal": [round(float(v), 6) for v in self.normal],
                 "point": [round(float(v), 3) for v in self.point],
                 "symmetry": None if not np.isfinite(self.score) else round(self.score, 4)}
+
+
+def slice_axes(plane: Plane) -> tuple[np.ndarray, np.ndarray]:
+    """The in-plane unit axes ``(anterior, superior)`` (3,) each, world RAS+, for ``plane``."""
+    n = plane.normal
+    ant = np.array([0.0, 1.0, 0.0]) - n[1] * n
+    if np.linalg.norm(ant) < 1e-6:
+        raise ValueError(f"plane normal {n.round(3).tolist()} points anterior; a sagittal plane's normal points "
+                         "Right (x)")
+    ant /= np.linalg.norm(ant)
+    sup = np.cross(n, ant)
+    return ant, sup / np.linalg.norm(sup)
 
 
 def plane_angle_deg(a: Plane, b: Plane) -> float:
@@ -213,7 +225,7 @@ def detect_midsagittal_plane(volume: Volume, *, seed: int = 0) -> Plane:
     grid = [(coarse.score(y, r, d), y, r, d) for y in _GRID_ANGLES for r in _GRID_ANGLES for d in _GRID_OFFSETS]
     grid.sort(key=lambda t: -t[0])
     starts = []
-    for s, y, r, d in grid:  # the best few grid points that are not neighbours of a better one
+    for _s, y, r, d in grid:  # the best few grid points that are not neighbours of a better one
         if all(abs(y - y2) > 6.5 or abs(r - r2) > 6.5 or abs(d - d2) > 4.5 for y2, r2, d2 in starts):
             starts.append((y, r, d))
         if len(starts) == 4:
@@ -248,8 +260,6 @@ _FIS_HALF, _FIS_STEP, _FIS_DIP, _FIS_MIN_POINTS, _FIS_MAX_DEG, _FIS_MAX_MM = 8.0
 def _fissure_plane(vol: Volume, sym: Plane, scale: float, c) -> Plane | None:
     """The plane through the interhemispheric fissure near ``sym`` (see the module docstring), or None."""
     from scipy import ndimage as ndi
-
-    from .slicing import slice_axes
 
     ant, sup = slice_axes(sym)
     rel = vol.world_corners() - sym.point

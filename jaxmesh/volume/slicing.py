@@ -18,20 +18,9 @@ import numpy as np
 
 from .nifti import Volume
 from .plane import Plane
+from .plane import slice_axes as slice_axes
 
 __all__ = ["Slice", "extract_slice", "resample_mask", "slice_axes"]
-
-
-def slice_axes(plane: Plane) -> tuple[np.ndarray, np.ndarray]:
-    """The in-plane unit axes ``(anterior, superior)`` (3,) each, world RAS+, for ``plane``."""
-    n = plane.normal
-    ant = np.array([0.0, 1.0, 0.0]) - n[1] * n
-    if np.linalg.norm(ant) < 1e-6:
-        raise ValueError(f"plane normal {n.round(3).tolist()} points anterior; a sagittal plane's normal points "
-                         "Right (x)")
-    ant /= np.linalg.norm(ant)
-    sup = np.cross(n, ant)
-    return ant, sup / np.linalg.norm(sup)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
