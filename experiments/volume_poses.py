@@ -49,17 +49,17 @@ ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "results/volume"
 
 
-def heads():
+def heads(mni_resolution=1):
     from nilearn import datasets
 
-    t = datasets.load_mni152_template(resolution=1)
-    mni = volume_from_array(np.asarray(t.get_fdata(), np.float32), t.affine, source="MNI152 1 mm")
+    t = datasets.load_mni152_template(resolution=mni_resolution)
+    mni = volume_from_array(np.asarray(t.get_fdata(), np.float32), t.affine, source=f"MNI152 {mni_resolution} mm")
     mref, maff = mni_cc_reference()
     itk = load_volume(itk_subject_path())
     iref, iaff = itk_cc_reference()
     info = itk_subject_info()
     return {
-        "MNI152 (dev)": dict(vol=mni, ref=mref, aff=maff, plane=Plane([1, 0, 0], [0, 0, 0]),
+        f"MNI152 {mni_resolution} mm (dev)": dict(vol=mni, ref=mref, aff=maff, plane=Plane([1, 0, 0], [0, 0, 0]),
                              centre=np.array([0.0, -18.0, 18.0]), split="dev"),
         "ITK subject (test)": dict(vol=itk, ref=iref, aff=iaff, plane=itk_reference_plane(),
                                    centre=np.array(info["brain_centre_mm"]), split="test"),
@@ -138,12 +138,17 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--poses", type=int, default=20)
     ap.add_argument("--out", default=str(OUT))
+    ap.add_argument("--mni-resolution", type=int, default=1, choices=[1, 2])
+    ap.add_argument("--itk-first", action="store_true", help="run the test subject first")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     n_poses = 2 if args.quick else args.poses
     table, details = {}, {}
-    for name, h in heads().items():
+    hs = heads(args.mni_resolution)
+    order = sorted(hs, key=lambda k: ("ITK" not in k) if args.itk_first else ("ITK" in k))
+    for name in order:
+        h = hs[name]
         rng = np.random.default_rng(2024)
         rows = []
         worst = None
@@ -171,7 +176,12 @@ def main(argv=None):
             details[name]["as_bundled"] = row
             fig = qc_figure(res, title=f"jaxmesh cc on the bundled ITK subject: Dice {row['dice']:.3f}")
             fig.savefig(out / "qc_itk.png", dpi=100, bbox_inches="tight")
-    meta = dict(command="python experiments/volume_poses.py" + (" --quick" if args.quick else ""),
+        write_tables(out, args, n_poses, table, details)
+
+
+def write_tables(out, args, n_poses, table, details):
+    meta = dict(command="python experiments/volume_poses.py" + (" --quick" if args.quick else "")
+                + f" --poses {n_poses} --mni-resolution {args.mni_resolution}",
                 machine=f"{platform.machine()} CPU, {platform.python_version()}, shared 2-core machine (times noisy)",
                 poses_per_head=n_poses)
     (out / "poses.json").write_text(json.dumps(dict(meta=meta, table=table, details=details), indent=1))
