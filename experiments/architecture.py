@@ -29,13 +29,13 @@ MAX_LINES = 600
 
 #: Layers, bottom first: (name, module prefixes). A module may import from its own layer and the ones below.
 LAYERS = (
-    ("geometry", ("geometry", "mesh", "templates")),
-    ("forces, image, operators, files", ("forces", "image", "operators", "transforms", "io")),
+    ("geometry", ("geometry", "mesh", "templates", "version")),
+    ("forces, image, operators, files, data", ("forces", "image", "operators", "transforms", "io", "viz", "metrics",
+                                               "data", "phantoms")),
     ("dynamics", ("integrators", "stability", "simulate", "actuation", "pose")),
     ("shape, meshing, equilibrium", ("shape", "meshing", "equilibrium")),
     ("fitting", ("fitting",)),
     ("volume, measures", ("volume", "measure")),
-    ("figures, data", ("viz", "data", "phantoms", "metrics")),
     ("commands", ("cli", "bench", "cohort", "studio", "__main__")),
 )
 

@@ -11,6 +11,9 @@ from . import data as data
 # Hierarchical regional PCA of rest lengths (paper sec. 3.4, eq. 11-20), statistical actuation, model fit
 from . import shape as shape
 
+# From a T1 volume to the CC (issue 14): NIfTI geometry, mid-sagittal plane, slices, automatic init
+from . import volume as volume
+
 # Deformation operators and actuation (paper sec. 3.2-3.3, eq. 5-10), affine transforms (sec. 3.3)
 from .actuation import actuate as actuate
 from .fitting import DynamicConfig as DynamicConfig
@@ -96,7 +99,18 @@ from .templates import from_medial as from_medial
 from .templates import ribbon as ribbon
 from .transforms import transform_mask as transform_mask
 from .transforms import transform_mesh as transform_mesh
+from .version import __version__ as __version__
+from .volume import Plane as Plane
+from .volume import Slice as Slice
+from .volume import Volume as Volume
+from .volume import VolumeResult as VolumeResult
+from .volume import detect_midsagittal_plane as detect_midsagittal_plane
+from .volume import extract_slice as extract_slice
+from .volume import load_volume as load_volume
+from .volume import locate_cc as locate_cc
+from .volume import resample_mask as resample_mask
+from .volume import run_subject as run_subject
+from .volume import save_nifti as save_nifti
+from .volume import segment_volume as segment_volume
 
 shape_model = shape  # the former module name of jaxmesh.shape, kept as an alias
-
-__version__ = "0.1.0"

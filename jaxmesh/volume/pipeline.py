@@ -20,8 +20,14 @@ import json
 import time
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 
+from ..fitting import GradientConfig, segment
+from ..io import atomic_write, save_mesh
+from ..meshing import rasterize
+from ..metrics import dice
+from ..version import __version__
 from .autoinit import AutoInit, locate_cc
 from .nifti import Volume, load_volume, save_nifti
 from .plane import Plane, detect_midsagittal_plane
@@ -96,8 +102,6 @@ class VolumeResult:
 
 
 def _preset_config(method, preset):
-    import jaxmesh as jm
-
     presets = {"default": None, "fast": "fast", "operators": "with_operators"}
     if preset not in presets:
         raise ValueError(f"preset={preset!r} is unknown; choose one of {sorted(presets)}")
@@ -108,7 +112,7 @@ def _preset_config(method, preset):
     if method != "gradient":
         raise ValueError(f"method={method!r} is unknown; use method='dynamic' or 'gradient'")
     name = presets[preset]
-    return jm.GradientConfig() if name is None else getattr(jm.GradientConfig, name)()
+    return GradientConfig() if name is None else getattr(GradientConfig, name)()
 
 
 def _window(mask, shape, pixel_mm):
@@ -199,11 +203,6 @@ def segment_volume(volume, *, model=None, method: str = "dynamic", preset: str =
     >>> res = jm.segment_volume(jm.volume.itk_subject_path())   # doctest: +SKIP
     >>> res.plane.normal, res.area_mm2                          # doctest: +SKIP
     """
-    import jax.numpy as jnp
-
-    import jaxmesh as jm
-    from jaxmesh.metrics import dice
-
     t = {"start": time.perf_counter()}
     config = _preset_config(method, preset)
     vol = volume if isinstance(volume, Volume) else load_volume(volume)
@@ -221,11 +220,11 @@ def segment_volume(volume, *, model=None, method: str = "dynamic", preset: str =
     t["init"] = time.perf_counter()
     r0, c0, h, w = _window(init, slc.shape, pixel_mm)
     opts = {} if config is None else {"config": config}
-    _, mesh_w, info = jm.segment(_crop(slc.image, r0, c0, h, w), _crop(init, r0, c0, h, w), method=method,
+    _, mesh_w, info = segment(_crop(slc.image, r0, c0, h, w), _crop(init, r0, c0, h, w), method=method,
                                  model=model, **opts)
     mesh = dataclasses.replace(
         mesh_w, x=jnp.asarray(np.asarray(mesh_w.x) + np.array([[r0, c0]]), dtype=mesh_w.x.dtype))
-    mask = np.asarray(jm.rasterize(mesh, slc.shape))
+    mask = np.asarray(rasterize(mesh, slc.shape))
     t["fit"] = time.perf_counter()
 
     area = float(mask.sum()) * pixel_mm ** 2
@@ -277,7 +276,7 @@ def qc_figure(result: VolumeResult, *, title: str | None = None):
     """
     import matplotlib.pyplot as plt
 
-    import jaxmesh.viz  # noqa: F401 - selects the Agg backend
+    from .. import viz  # noqa: F401 - selects the Agg backend
 
     img = result.slice.image
     vmax = float(np.percentile(img[img > 0], 99.5)) if (img > 0).any() else 1.0
@@ -307,12 +306,6 @@ def qc_figure(result: VolumeResult, *, title: str | None = None):
         a.set_xticks([])
         a.set_yticks([])
     return fig
-
-
-def _version():
-    import jaxmesh
-
-    return getattr(jaxmesh, "__version__", "unknown")
 
 
 def run_subject(input_path, subject_dir, *, model=None, method="dynamic", preset="default", pixel_mm=1.0,
@@ -361,16 +354,13 @@ def write_subject(res: VolumeResult, subject_dir, *, input_path=None, started=No
 
     import matplotlib.pyplot as plt
 
-    import jaxmesh as jm
-    from jaxmesh.io import atomic_write
-
     t0 = started if started is not None else time.perf_counter() - res.seconds["total"]
     input_path = input_path if input_path is not None else res.volume.source
     method, pixel_mm = res.method, res.slice.pixel_mm
     out = Path(subject_dir)
     measures = subject_measures(res)
     record = {
-        "version": _version(),
+        "version": __version__,
         "input": str(input_path),
         "method": method,
         "fit_status": res.fit_status,
@@ -392,7 +382,7 @@ def write_subject(res: VolumeResult, subject_dir, *, input_path=None, started=No
     out.mkdir(parents=True, exist_ok=True)
     save_nifti(out / "midsagittal.nii.gz", res.slice.image[:, :, None], aff, dtype=np.float32)
     save_nifti(out / "cc_mask.nii.gz", res.mask[:, :, None].astype(np.uint8), aff)
-    jm.save_mesh(out / "mesh.json", res.mesh, meta={
+    save_mesh(out / "mesh.json", res.mesh, meta={
         "command": "jaxmesh cc", "input": str(input_path), "coordinates": "(row, col) pixels of midsagittal.nii.gz",
         "affine": np.round(aff, 6).tolist(), "pixel_mm": float(pixel_mm)})
     with atomic_write(out / "qc.png", "wb") as f:
