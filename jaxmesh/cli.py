@@ -467,6 +467,10 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--n-medial", type=int, default=None, help=f"medial nodes (default {DEFAULT_N_MEDIAL})")
     bt.set_defaults(func=_cmd_batch)
 
+    from jaxmesh.cohort.command import add_cc_parser
+
+    add_cc_parser(sub, presets=PRESETS)
+
     b = sub.add_parser("bench", help="dynamics speed/accuracy benchmark (tables to results/bench)", add_help=False)
     b.set_defaults(func=_cmd_bench)
     m = sub.add_parser(

@@ -1,0 +1,235 @@
+"""Many subjects on Dask: ``client.map(fit_subject, tasks)`` plus ``as_completed``; the CSVs in input order.
+
+Resume is decided here, before any task is sent: a subject whose outputs are complete and valid
+(:func:`jaxmesh.cohort.subject.check_complete`) is taken from its marker. Retries are the
+scheduler's: a task whose worker dies is rescheduled on another worker (up to
+``distributed.scheduler.allowed-failures`` deaths, default 3), and a task that raises an
+unexpected exception is rerun ``retries`` times; no loop here resubmits anything.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+import uuid
+from pathlib import Path
+
+from .inputs import discover_inputs, subject_names
+from .progress import Progress, format_duration
+from .record import SubjectRecord, apply_correction, error_record, find_correction, one_line
+from .subject import MARKER, SubjectTask, check_complete, default_subject_fn, fit_subject, run_options
+from .table import write_tables
+
+__all__ = ["CohortResult", "run_cohort"]
+
+METHODS = ("dynamic", "gradient")
+
+
+@dataclasses.dataclass(frozen=True)
+class CohortResult:
+    """The outcome of :func:`run_cohort`.
+
+    Attributes
+    ----------
+    out : Path
+        The output folder.
+    records : tuple of SubjectRecord
+        One per input, in input order (the rows of measures.csv).
+    n_fitted, n_resumed : int
+        Subjects sent to the workers in this run / taken complete from an earlier run.
+    redone : dict
+        Why subjects that had outputs were fitted again: reason -> count (``"half-written"``,
+        ``"options changed"``, ``"input changed"``, ``"forced"``, ...).
+    seconds : float
+        Wall time of the run, cluster start-up included.
+    workers : int
+        Workers that ran the tasks (0: in process; the scheduler's count for an existing cluster).
+    measures_csv, thickness_csv : Path
+    """
+
+    out: Path
+    records: tuple
+    n_fitted: int
+    n_resumed: int
+    redone: dict
+    seconds: float
+    workers: int
+    measures_csv: Path
+    thickness_csv: Path
+
+    @property
+    def n_ok(self) -> int:
+        return sum(r.ok for r in self.records)
+
+    @property
+    def n_failed(self) -> int:
+        return len(self.records) - self.n_ok
+
+    @property
+    def n_corrected(self) -> int:
+        return sum(r.corrected for r in self.records)
+
+    def summary(self) -> str:
+        """The one-line summary ``jaxmesh cc`` prints."""
+        n = len(self.records)
+        parts = [f"{self.n_ok} of {n} subject{'s' if n != 1 else ''} ok"]
+        if self.n_failed:
+            parts.append(f"{self.n_failed} failed (status=error in measures.csv)")
+        parts.append(f"{self.n_fitted} fitted, {self.n_resumed} resumed")
+        if self.redone:
+            parts.append("redone: " + ", ".join(f"{v} {k}" for k, v in sorted(self.redone.items())))
+        if self.n_corrected:
+            parts.append(f"{self.n_corrected} with studio corrections")
+        where = "in process" if self.workers == 0 else f"on {self.workers} worker{'s' if self.workers != 1 else ''}"
+        rate = f", {self.n_fitted / self.seconds:.2f} subjects/s" if self.n_fitted and self.seconds > 0 else ""
+        return (f"jaxmesh cc: {'; '.join(parts)}; {format_duration(self.seconds)} {where}{rate}; "
+                f"wrote {self.measures_csv} and {self.thickness_csv}")
+
+
+def _check_options(method, preset, pixel_mm, model, init_mask, out):
+    if method not in METHODS:
+        raise ValueError(f"method {method!r} is not one of {', '.join(METHODS)}")
+    if not (isinstance(pixel_mm, (int, float)) and math.isfinite(pixel_mm) and pixel_mm > 0):
+        raise ValueError(f"--pixel-mm {pixel_mm!r} must be a positive number of mm (default 1)")
+    for flag, p in (("--model", model), ("--init-mask", init_mask)):
+        if p is not None and not os.path.isfile(p):
+            raise ValueError(f"{flag} {str(p)!r} is not a file; check the path")
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {str(out)!r} is a file; give a folder for the per-subject outputs and the CSVs")
+
+
+def run_cohort(inputs=(), out="cc-out", *, list_file=None, subject_fn=None, model=None, method="dynamic",
+               preset="default", pixel_mm=1.0, init_mask=None, workers=None, scheduler=None, client=None,
+               force=False, retries=2, progress=True, timeout=None) -> CohortResult:
+    """Fit every input (one Dask task a subject), resume finished ones, write the two CSVs.
+
+    Parameters
+    ----------
+    inputs : iterable of str or Path
+        NIfTI files and folders (see :func:`jaxmesh.cohort.discover_inputs`).
+    out : str or Path
+        Output folder: ``out/SUBJECT/`` per input, ``out/measures.csv``, ``out/thickness.csv``.
+    list_file : str or Path or None
+        A text file of further input paths, one a line.
+    subject_fn : callable or None
+        ``subject_fn(input_path, subject_dir, *, model, method, preset, pixel_mm, init_mask) -> dict``,
+        sent to the workers (it must be importable there: a module-level function, a
+        ``functools.partial`` of one, or an instance of a module-level class). None:
+        ``jaxmesh.volume.pipeline.run_subject``, imported when this function is called (not when
+        jaxmesh is imported), and by reference on each worker.
+    model, init_mask : str or Path or None
+        Files passed by path to the subject function (and identified in the markers for resume).
+    method, preset, pixel_mm
+        Passed to the subject function.
+    workers, scheduler, client
+        Where to run: an existing ``distributed.Client``; else a scheduler address; else a
+        LocalCluster (see :func:`jaxmesh.cohort.open_client`).
+    force : bool
+        Refit every subject, even complete ones (studio corrections are kept).
+    retries : int
+        Scheduler retries of a task that raised an unexpected exception (bad inputs are error rows
+        at once; a worker's death is rescheduled by the scheduler regardless).
+    progress : bool
+        Draw the progress bar on stderr.
+    timeout : float or None
+        Seconds to wait for all tasks; past it the remaining tasks are cancelled and TimeoutError
+        is raised (a guard for tests and scripts; the CLI waits).
+
+    Returns
+    -------
+    CohortResult
+
+    Raises
+    ------
+    ValueError
+        Bad arguments: inputs, options, the scheduler (one line naming the value and the fix).
+    """
+    t0 = time.perf_counter()
+    out = Path(os.path.abspath(out))
+    _check_options(method, preset, pixel_mm, model, init_mask, out)
+    if subject_fn is None:  # imported now, so a missing pipeline fails here, not once per subject on the workers
+        subject_fn = default_subject_fn()
+    paths = discover_inputs(inputs, list_file)
+    inside = [p for p in paths if out in p.parents]
+    if inside:
+        raise ValueError(f"input {str(inside[0])!r} lies inside --out {str(out)!r}, where outputs are written; "
+                         "choose an output folder outside the inputs")
+    names = subject_names(paths)
+    options = run_options(model=model, method=method, preset=preset, pixel_mm=pixel_mm, init_mask=init_mask)
+    tasks = [SubjectTask(subject=n, input=str(p), subject_dir=str(out / n), options=options)
+             for n, p in zip(names, paths)]
+    out.mkdir(parents=True, exist_ok=True)
+
+    records: list[SubjectRecord | None] = [None] * len(tasks)
+    pending, redone = [], {}
+    for i, task in enumerate(tasks):
+        if force:
+            rec, why = None, ("forced" if os.path.exists(os.path.join(task.subject_dir, MARKER)) else "new")
+        else:
+            rec, why = check_complete(task)
+        if rec is not None:
+            records[i] = rec
+            continue
+        pending.append(i)
+        if why != "new":
+            redone[why] = redone.get(why, 0) + 1
+    bar = Progress(len(tasks), resumed=len(tasks) - len(pending), enabled=progress)
+    bar.start()
+    n_workers = 0
+    if pending:
+        if client is not None:
+            n_workers = _count_workers(client)
+            _run_tasks(client, tasks, pending, records, subject_fn, retries, timeout, bar)
+        else:
+            from .cluster import default_workers, open_client
+
+            with open_client(workers=workers, scheduler=scheduler, n_tasks=len(pending)) as own:
+                local = default_workers(len(pending)) if workers is None else workers
+                n_workers = _count_workers(own) if scheduler is not None else local
+                _run_tasks(own, tasks, pending, records, subject_fn, retries, timeout, bar)
+    final = []
+    for task, rec in zip(tasks, records):
+        corr = find_correction(task.subject_dir) if rec.ok else None
+        final.append(apply_correction(rec, corr) if corr is not None else rec)
+    measures_csv, thickness_csv = write_tables(out, final)
+    return CohortResult(out=out, records=tuple(final), n_fitted=len(pending), n_resumed=len(tasks) - len(pending),
+                        redone=redone, seconds=time.perf_counter() - t0, workers=n_workers,
+                        measures_csv=measures_csv, thickness_csv=thickness_csv)
+
+
+def _count_workers(client) -> int:
+    return len(client.scheduler_info(n_workers=-1).get("workers", {}))
+
+
+def _run_tasks(client, tasks, pending, records, subject_fn, retries, timeout, bar):
+    """``client.map`` the pending tasks and fill ``records`` as they complete (any order)."""
+    from distributed import as_completed
+
+    token = uuid.uuid4().hex[:8]
+    keys = [f"jaxmesh-cc-{tasks[i].subject}-{token}" for i in pending]
+    futures = client.map(fit_subject, [tasks[i] for i in pending], subject_fn=subject_fn, key=keys,
+                         retries=retries)
+    where = dict(zip(keys, pending))
+    try:
+        for fut in as_completed(futures, timeout=timeout):
+            i = where[fut.key]
+            task = tasks[i]
+            if fut.status == "finished":
+                rec = fut.result()
+            else:
+                rec = error_record(task.subject, task.input, _task_error(fut.exception(), retries))
+            fut.release()
+            records[i] = rec
+            bar.update(rec.ok)
+    except BaseException:
+        client.cancel(futures)
+        raise
+
+
+def _task_error(exc, retries) -> str:
+    if type(exc).__name__ == "KilledWorker":
+        return ("the workers fitting it died repeatedly (killed, or out of memory; "
+                "distributed.scheduler.allowed-failures); rerun to retry it, with fewer --workers if memory is short")
+    return f"{one_line(exc)} (after {retries} retries)"
