@@ -171,6 +171,17 @@ def build() -> str:
               "images, image-force strength × σ, user forces and 1e5-step rollouts. No `SILENT` cell: every "
               "divergence was caught and reported (the tests assert it).", "", totals, "",
               _details("the whole stability table", body), ""]
+
+    # cohorts on Dask ---------------------------------------------------------------------------
+    c = _read("results/cohort/cohort_scale.md")
+    ct = _tables(c)
+    parts += ["### Many subjects on Dask", "",
+              "`python experiments/cohort_scale.py` (results/cohort/cohort_scale.md): `jaxmesh cc`'s runner "
+              "(`jaxmesh.cohort.run_cohort`) on LocalClusters of 1 and 2 worker processes, side by side.", "",
+              _lines_with(c, "Machine:").strip(), "", ct[0], "", _lines_with(c, "2 workers / 1 worker").strip(), "",
+              ct[1], "", "Scheduler overhead per task, measured with no-op tasks:", "", ct[2], "",
+              f"**Projection to 10,000 subjects.** {_lines_with(c, 'Model:').strip()}", "", ct[3], "",
+              _lines_with(c, "Where it stops scaling").strip(), ""]
     return "\n".join(parts).rstrip() + "\n"
 
 

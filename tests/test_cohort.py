@@ -119,6 +119,13 @@ def test_discover_inputs(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match="holds no NIfTI file"):
         discover_inputs([tmp_path / "empty"])
+    # the output folder inside an input folder (BIDS derivatives/) is not scanned
+    (ds / "derivatives" / "cc" / "sub-01").mkdir(parents=True)
+    (ds / "derivatives" / "cc" / "sub-01" / "cc_mask.nii.gz").write_bytes(b"x")
+    assert len(discover_inputs([ds], exclude=ds / "derivatives" / "cc")) == 3
+    assert len(discover_inputs([ds])) == 4
+    with pytest.raises(ValueError, match="is also the output folder"):
+        discover_inputs([ds], exclude=ds)
     with pytest.raises(ValueError, match="no input given"):
         discover_inputs([])
     with pytest.raises(ValueError, match="--list .* is not a file"):
@@ -349,7 +356,9 @@ def test_cli_exit_codes(tmp_path, client, backend, monkeypatch, capsys):
         ([str(good[0]), "--out", o3, "--preset", "fast", *sched], "add --method gradient or drop --preset"),
         ([str(good[0]), "--out", o3, "--model", str(tmp_path / "no.npz"), *sched], "--model .* is not a file"),
         ([str(good[0]), "--out", o3, "--pixel-mm", "0", *sched], "--pixel-mm 0.0 must be a positive number"),
-        ([str(tmp_path / "in"), "--out", str(tmp_path), *sched], "lies inside --out"),
+        ([str(tmp_path / "in"), "--out", str(tmp_path / "in"), *sched], "is also the output folder"),
+        ([str(backend.write_volume(tmp_path / "o4" / "x" / "x.nii.gz")), "--out", str(tmp_path / "o4"), *sched],
+         "lies inside the output folder .*o4/x' of subject 'x'; choose another --out"),
     ]
     for argv, message in cases:
         assert cli.main(["cc", *argv, "--no-progress"]) == 2, argv
@@ -377,6 +386,28 @@ def test_local_cluster_in_process(tmp_path, backend):
     paths = make_inputs(tmp_path / "in", backend, ["solo"])
     res = run_cohort(paths, tmp_path / "out", subject_fn=backend.fn, workers=0, progress=False, timeout=RUN_TIMEOUT)
     assert res.workers == 0 and res.n_ok == 1 and "in process" in res.summary()
+
+
+def test_scale_benchmark_quick(tmp_path):
+    """experiments/cohort_scale.py --quick: its tables and the projection's shape."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "cohort_scale.py"
+    spec = importlib.util.spec_from_file_location("cohort_scale", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.main(["--quick", "--out", str(tmp_path)]) == 0
+    r = json.loads((tmp_path / "cohort_scale.json").read_text())
+    md = (tmp_path / "cohort_scale.md").read_text()
+    assert set(r["side_by_side"]) == {"in process, no Dask", "1 worker", "2 workers"} and len(r["memory"]) == 3
+    assert all(v["subjects_per_s"] > 0 for v in r["side_by_side"].values())
+    assert all(m["peak_rss_mb"] >= m["rss_mb"] * 0.99 > 50 for m in r["memory"])
+    assert 0 < r["noop"]["2 workers"]["per_task_ms"] < 1000
+    rows = r["projection"]["rows"]
+    assert [x["workers"] for x in rows] == list(module.PROJECT_WORKERS)
+    assert all(0 < x["efficiency"] <= 1 for x in rows) and rows[-1]["scheduler_bound"]
+    assert all(a["hours"] >= b["hours"] for a, b in zip(rows, rows[1:]))
+    assert "## Projection: 10,000 subjects on N workers" in md and "Where it stops scaling" in md
 
 
 # ---------------------------------------------------------------- last: kill a worker mid-run

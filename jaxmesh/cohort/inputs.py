@@ -54,7 +54,7 @@ def read_list(path) -> list[str]:
     return out
 
 
-def discover_inputs(inputs=(), list_file=None) -> list[Path]:
+def discover_inputs(inputs=(), list_file=None, *, exclude=None) -> list[Path]:
     """Expand the command line's inputs into an ordered list of distinct NIfTI files.
 
     Parameters
@@ -64,6 +64,9 @@ def discover_inputs(inputs=(), list_file=None) -> list[Path]:
         recursively, in sorted path order (hidden files and folders are skipped).
     list_file : str or Path or None
         A text file with one path a line (see :func:`read_list`), appended after ``inputs``.
+    exclude : str or Path or None
+        A folder that folder scans do not enter: the run's output folder, so that a BIDS
+        ``derivatives/`` output inside the dataset is never read back as input.
 
     Returns
     -------
@@ -73,8 +76,8 @@ def discover_inputs(inputs=(), list_file=None) -> list[Path]:
     Raises
     ------
     ValueError
-        If a path does not exist, a file is not NIfTI, a folder holds no NIfTI file, or nothing at
-        all was given. The message names the path and the fix.
+        If a path does not exist, a file is not NIfTI, a folder holds no NIfTI file, an input folder
+        is ``exclude`` itself, or nothing at all was given. The message names the path and the fix.
     """
     given = [str(p) for p in inputs] + (read_list(list_file) if list_file is not None else [])
     if not given:
@@ -84,11 +87,15 @@ def discover_inputs(inputs=(), list_file=None) -> list[Path]:
         more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
         raise ValueError(f"input {missing[0]!r} does not exist{more}; check the path"
                          + (" and the --list file" if list_file is not None else ""))
+    skip = Path(os.path.abspath(exclude)) if exclude is not None else None
     found, seen = [], set()
     for p in given:
         path = Path(os.path.abspath(p))
         if path.is_dir():
-            files = _nifti_below(path)
+            if path == skip:
+                raise ValueError(f"input folder {p!r} is also the output folder; give --out a folder of its own "
+                                 "(inside the input folder is fine, e.g. derivatives/jaxmesh)")
+            files = _nifti_below(path, skip)
             if not files:
                 raise ValueError(f"folder {p!r} holds no NIfTI file (.nii/.nii.gz), searched recursively; "
                                  "pass a folder of T1 volumes")
@@ -103,10 +110,10 @@ def discover_inputs(inputs=(), list_file=None) -> list[Path]:
     return found
 
 
-def _nifti_below(folder: Path) -> list[Path]:
+def _nifti_below(folder: Path, skip: Path | None) -> list[Path]:
     out = []
     for root, dirs, files in os.walk(folder, followlinks=True):
-        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+        dirs[:] = sorted(d for d in dirs if not d.startswith(".") and Path(root, d) != skip)
         out.extend(Path(root) / f for f in sorted(files) if not f.startswith(".") and is_nifti(f))
     return sorted(out)
 

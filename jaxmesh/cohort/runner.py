@@ -151,12 +151,14 @@ def run_cohort(inputs=(), out="cc-out", *, list_file=None, subject_fn=None, mode
     _check_options(method, preset, pixel_mm, model, init_mask, out)
     if subject_fn is None:  # imported now, so a missing pipeline fails here, not once per subject on the workers
         subject_fn = default_subject_fn()
-    paths = discover_inputs(inputs, list_file)
-    inside = [p for p in paths if out in p.parents]
-    if inside:
-        raise ValueError(f"input {str(inside[0])!r} lies inside --out {str(out)!r}, where outputs are written; "
-                         "choose an output folder outside the inputs")
+    paths = discover_inputs(inputs, list_file, exclude=out)
     names = subject_names(paths)
+    folders = {out / n for n in names}
+    for p in paths:  # outputs are written atomically into out/SUBJECT/; inputs must not live there
+        hit = next((f for f in p.parents if f in folders), None)
+        if hit is not None:
+            raise ValueError(f"input {str(p)!r} lies inside the output folder {str(hit)!r} of subject "
+                             f"{hit.name!r}; choose another --out")
     options = run_options(model=model, method=method, preset=preset, pixel_mm=pixel_mm, init_mask=init_mask)
     tasks = [SubjectTask(subject=n, input=str(p), subject_dir=str(out / n), options=options)
              for n, p in zip(names, paths)]
@@ -213,13 +215,15 @@ def _run_tasks(client, tasks, pending, records, subject_fn, retries, timeout, ba
                          retries=retries)
     where = dict(zip(keys, pending))
     try:
-        for fut in as_completed(futures, timeout=timeout):
+        # with_results: the records come back as the tasks finish, not one round trip per result
+        for fut, res in as_completed(futures, with_results=True, raise_errors=False, timeout=timeout):
             i = where[fut.key]
             task = tasks[i]
-            if fut.status == "finished":
-                rec = fut.result()
-            else:
-                rec = error_record(task.subject, task.input, _task_error(fut.exception(), retries))
+            if isinstance(res, SubjectRecord):
+                rec = res
+            else:  # an error (res is then an exc_info tuple) or a cancellation: one more round trip
+                exc = res if isinstance(res, BaseException) else fut.exception(timeout=60)
+                rec = error_record(task.subject, task.input, _task_error(exc, retries))
             fut.release()
             records[i] = rec
             bar.update(rec.ok)
