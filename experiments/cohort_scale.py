@@ -7,12 +7,14 @@ Usage::
                                        [--inputs VOLUME ...] [--subjects M] [--rounds R]
 
 Everything goes through ``jaxmesh.cohort.run_cohort`` (one task a subject, completion markers, the
-CSVs), on two LocalClusters started side by side: one of 1 worker process and one of 2 (one thread
-each). Both are warmed first (a subject per worker: import and compilation, timed as the cold
-start), then the rounds alternate 1 worker / 2 workers, each fitting the same M subjects from
-scratch (``force=True``), so that a change in the machine's load hits both alike; the table gives
-the median over rounds. The same subjects are also fitted in this process without Dask (the
-baseline that Dask's per-subject overhead is measured against).
+CSVs), on the LocalClusters that ``jaxmesh cc --workers N`` starts (``jaxmesh.cohort.open_client``),
+two of them side by side: one of 1 worker process and one of 2 (one thread each). Every worker is
+warmed first, one at a time (a subject each: import, compilation and the fit, timed as its cold
+start). Then the rounds alternate in process / 1 worker / 2 workers, each fitting the same M
+subjects from scratch (``force=True``), so that a change in the machine's load hits all three
+alike; the table gives the medians over rounds and the machine's load average. "In process" fits
+the same subjects in a plain loop in this process without Dask: the baseline that Dask's cost per
+subject is measured against.
 
 Subject functions:
 
@@ -53,7 +55,7 @@ import numpy as np
 
 import jaxmesh as jm
 from jaxmesh import data
-from jaxmesh.cohort import run_cohort
+from jaxmesh.cohort import open_client, run_cohort
 from jaxmesh.io import atomic_write, write_png
 
 N_PROJECT = 10_000
@@ -165,18 +167,20 @@ def repeat_inputs(folder: Path, given, m: int) -> list[Path]:
     return out
 
 
-def warm(clients, fn, vol: Path, scratch: Path) -> list[float]:
-    """Fit one subject on each worker of ``clients``, one worker at a time (so that each has the
-    machine to itself, as each worker of a cluster has its own core); the seconds each took:
-    import, compilation and the fit."""
-    times = []
+def warm(clients, fn, vol: Path, scratch: Path, *, one_at_a_time: bool = True) -> list[float]:
+    """Fit one subject on each worker of ``clients``; the seconds each took: import, compilation and
+    the fit. One worker at a time (the default) gives each the machine to itself, as each worker of
+    a cluster has its own core; ``--quick`` warms them all at once, to be quick."""
+    futures = []
     for c in clients:
         for addr in sorted(c.scheduler_info()["workers"]):
-            d = scratch / f"warm-{len(times)}"
+            d = scratch / f"warm-{len(futures)}"
             d.mkdir(parents=True, exist_ok=True)
-            f = c.submit(_timed, fn, str(vol), str(d), workers=[addr], allow_other_workers=False, pure=False)
-            times.append(f.result(timeout=900))
-    return times
+            futures.append(c.submit(_timed, fn, str(vol), str(d), workers=[addr], allow_other_workers=False,
+                                    pure=False))
+            if one_at_a_time:
+                futures[-1].result(timeout=900)
+    return [f.result(timeout=900) for f in futures]
 
 
 def _timed(fn, *args):
@@ -272,15 +276,16 @@ def markdown(r: dict) -> str:
         "",
         f"Machine: {r['machine']}. Subject function: `{r['subject_fn']}` ({r['subject_fn_doc']}); "
         f"{r['subjects']} subjects a round, {r['rounds']} rounds alternating in process, 1 worker and 2 workers "
-        "(one process, one thread each), medians over rounds. The machine was shared with other work while this ran: "
+        "(one process, one thread each), medians over rounds. The machine was shared with other work while this ran "
+        "(its load average is in the table; a load above the core count leaves a second worker no core of its own): "
         "compare the ratios, measured side by side, rather than the absolute rates.",
         "",
-        "| configuration | subjects/s | s per subject | vs in process |",
-        "|---|---|---|---|",
+        "| configuration | subjects/s | s per subject | vs in process | machine load (1-min average) |",
+        "|---|---|---|---|---|",
     ]
     for name, row in s.items():
         lines.append(f"| {name} | {row['subjects_per_s']:.3f} | {1 / row['subjects_per_s']:.2f} | "
-                     f"{row['subjects_per_s'] / base['subjects_per_s']:.2f} |")
+                     f"{row['subjects_per_s'] / base['subjects_per_s']:.2f} | {row['load_1min']:.1f} |")
     lines += [
         "",
         f"2 workers / 1 worker: **{two['subjects_per_s'] / one['subjects_per_s']:.2f}x** "
@@ -349,7 +354,6 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=None, help="rounds of 1 and 2 workers (default 3; quick 1)")
     args = ap.parse_args(argv)
     import cloudpickle
-    from distributed import Client, LocalCluster
 
     # imported by name (a test): the workers cannot import this file, so its functions travel by value
     # (as they do when it runs as __main__, or is loaded without a sys.modules entry)
@@ -376,12 +380,10 @@ def main(argv=None) -> int:
         inputs = (repeat_inputs(scratch / "in", args.inputs, m) if which == "pipeline"
                   else make_volumes(scratch / "in", m))
         print(f"cohort_scale: {m} subjects ({which}), {rounds} rounds; scratch {scratch}", file=sys.stderr)
-        kw = dict(processes=True, threads_per_worker=1, dashboard_address=":0")
-        with LocalCluster(n_workers=1, **kw) as k1, Client(k1) as c1, \
-                LocalCluster(n_workers=2, **kw) as k2, Client(k2) as c2:
+        with open_client(workers=1) as c1, open_client(workers=2) as c2:  # the clusters `jaxmesh cc` starts
             c1.wait_for_workers(1, timeout=120)
             c2.wait_for_workers(2, timeout=120)
-            result["cold_start_s"] = warm((c1, c2), fn, inputs[0], scratch)
+            result["cold_start_s"] = warm((c1, c2), fn, inputs[0], scratch, one_at_a_time=not args.quick)
             result["cold_start_in_process_s"] = warm_here(fn, inputs[0], scratch)
             print(f"cohort_scale: cold starts {result['cold_start_s']} s (workers), "
                   f"{result['cold_start_in_process_s']:.1f} s (in process)", file=sys.stderr)
@@ -393,10 +395,12 @@ def main(argv=None) -> int:
                         runs[name].append(timed_run(c, inputs, scratch / f"out-{name[0]}", fn))
                     else:
                         runs[name].append(in_process(fn, inputs, scratch))
-                    print(f"cohort_scale: round {r + 1}, {name}: {runs[name][-1]['subjects_per_s']:.3f} subjects/s",
-                          file=sys.stderr)
+                    runs[name][-1]["load_1min"] = os.getloadavg()[0]  # the machine's load, other work included
+                    print(f"cohort_scale: round {r + 1}, {name}: {runs[name][-1]['subjects_per_s']:.3f} subjects/s "
+                          f"(load {runs[name][-1]['load_1min']:.1f})", file=sys.stderr)
             result["runs"] = runs
-            result["side_by_side"] = {k: {"subjects_per_s": statistics.median(x["subjects_per_s"] for x in v)}
+            result["side_by_side"] = {k: {"subjects_per_s": statistics.median(x["subjects_per_s"] for x in v),
+                                          "load_1min": statistics.median(x["load_1min"] for x in v)}
                                       for k, v in runs.items()}
             result["resume"] = resume_scan(c2, inputs, scratch / "out-2", fn)
             result["bytes"] = bytes_per_subject(inputs, scratch / "out-2")

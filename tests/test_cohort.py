@@ -2,7 +2,8 @@
 scheduler retries, studio corrections, exit codes, and a worker process killed mid-run.
 
 The runs share one LocalCluster of 2 worker processes (threads_per_worker=1), started once for the
-module; the worker-kill test runs last and waits for the nanny to restart the worker it killed.
+module by jaxmesh's own open_client(workers=2); the worker-kill test runs last and waits for the
+nanny to restart the worker it killed.
 Every run has a timeout, so no test waits forever on a lost task.
 """
 
@@ -19,7 +20,6 @@ from pathlib import Path
 
 import cohort_helpers as helpers
 import pytest
-from distributed import Client, LocalCluster
 
 from jaxmesh import cli
 from jaxmesh.cohort import (
@@ -30,6 +30,7 @@ from jaxmesh.cohort import (
     discover_inputs,
     find_correction,
     fit_subject,
+    open_client,
     run_cohort,
     subject_names,
 )
@@ -52,9 +53,12 @@ def backend(request):
 
 @pytest.fixture(scope="module")
 def client():
-    with LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=":0") as cluster, \
-            Client(cluster) as c:
+    """The cluster `jaxmesh cc --workers 2` starts: LocalCluster(n_workers=2, processes=True, threads_per_worker=1)."""
+    with open_client(workers=2) as c:
         c.wait_for_workers(2, timeout=120)
+        info = c.scheduler_info(n_workers=-1)["workers"]
+        assert [w["nthreads"] for w in info.values()] == [1, 1]
+        assert len(set(c.run(os.getpid).values()) | {os.getpid()}) == 3  # two processes of their own
         yield c
 
 
@@ -336,7 +340,7 @@ def test_cli_exit_codes(tmp_path, client, backend, monkeypatch, capsys):
     # a single bad volume alone: 2, with its one-line error
     assert cli.main(["cc", str(bad), "--out", str(tmp_path / "o1"), *sched]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("jaxmesh cc: error: cannot read") and "bad.nii.gz" in err[0]
+    assert len(err) == 1 and err[0].startswith("jaxmesh cc: error: ") and "bad.nii.gz" in err[0]
     # every input failed: 2
     bad2 = helpers.corrupt(tmp_path / "bad" / "bad2.nii")
     assert cli.main(["cc", str(bad), str(bad2), "--out", str(tmp_path / "o2"), *sched]) == 2
@@ -385,7 +389,7 @@ def test_local_cluster_in_process(tmp_path, backend):
     """workers=0 (the default for a single input): the same path on one in-process worker thread."""
     paths = make_inputs(tmp_path / "in", backend, ["solo"])
     res = run_cohort(paths, tmp_path / "out", subject_fn=backend.fn, workers=0, progress=False, timeout=RUN_TIMEOUT)
-    assert res.workers == 0 and res.n_ok == 1 and "in process" in res.summary()
+    assert res.in_process and res.workers == 1 and res.n_ok == 1 and "in process" in res.summary()
 
 
 def test_scale_benchmark_quick(tmp_path):

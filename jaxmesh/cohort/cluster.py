@@ -18,10 +18,14 @@ import contextlib
 import os
 import re
 
-__all__ = ["CONNECT_TIMEOUT", "default_workers", "open_client"]
+__all__ = ["CONNECT_TIMEOUT", "WORKER_CONFIG", "default_workers", "open_client"]
 
 #: Seconds to wait for a scheduler given by address.
 CONNECT_TIMEOUT = 10.0
+
+#: Dask settings of the LocalCluster's workers (for a cluster of your own, set them in its
+#: configuration, e.g. ``DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False`` in the workers' environment).
+WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
 
 _ADDRESS = re.compile(r"^([a-z][a-z0-9+.-]*://)?[^\s/:]+(:\d+)?$|^[a-z][a-z0-9+.-]*://\[[0-9a-fA-F:]+\](:\d+)?$")
 
@@ -77,7 +81,13 @@ def open_client(*, workers: int | None = None, scheduler: str | None = None, n_t
         finally:
             client.close()
         return
+    import dask
+
     n = default_workers(n_tasks) if workers is None else int(workers)
     kw = dict(n_workers=1, processes=False) if n == 0 else dict(n_workers=n, processes=True)
-    with LocalCluster(threads_per_worker=1, dashboard_address=":0", **kw) as cluster, Client(cluster) as client:
+    # the workers' statistical profiler samples every thread's stack every 10 ms; JAX's tracing is
+    # Python-heavy, and a worker's first fit (its compilation) was measured ~30 % slower with it on
+    with dask.config.set(WORKER_CONFIG), \
+            LocalCluster(threads_per_worker=1, dashboard_address=":0", **kw) as cluster, Client(cluster) as client:
+        client.wait_for_workers(kw["n_workers"], timeout=600)
         yield client

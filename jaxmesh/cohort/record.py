@@ -180,7 +180,7 @@ def record_from_result(subject: str, input: str, result, measures_json: dict, wa
         qc_flags=tuple(str(f) for f in flags),
         confidence=_optional_float(result.get("confidence", measures_json.get("confidence")), "confidence"),
         energy=_optional_float(result.get("energy", measures_json.get("energy")), "energy"),
-        seconds=seconds if seconds is not None else round(wall_seconds, 3),
+        seconds=round(seconds if seconds is not None else wall_seconds, 3),
         measures=measures, thickness=thickness,
     )
 

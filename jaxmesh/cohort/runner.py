@@ -45,7 +45,9 @@ class CohortResult:
     seconds : float
         Wall time of the run, cluster start-up included.
     workers : int
-        Workers that ran the tasks (0: in process; the scheduler's count for an existing cluster).
+        Workers of the cluster when the tasks were sent (an adaptive cluster may add more later).
+    in_process : bool
+        The tasks ran on a worker thread of this process (``workers=0``, or one input by default).
     measures_csv, thickness_csv : Path
     """
 
@@ -56,6 +58,7 @@ class CohortResult:
     redone: dict
     seconds: float
     workers: int
+    in_process: bool
     measures_csv: Path
     thickness_csv: Path
 
@@ -82,7 +85,7 @@ class CohortResult:
             parts.append("redone: " + ", ".join(f"{v} {k}" for k, v in sorted(self.redone.items())))
         if self.n_corrected:
             parts.append(f"{self.n_corrected} with studio corrections")
-        where = "in process" if self.workers == 0 else f"on {self.workers} worker{'s' if self.workers != 1 else ''}"
+        where = "in process" if self.in_process else f"on {self.workers} worker{'s' if self.workers != 1 else ''}"
         rate = f", {self.n_fitted / self.seconds:.2f} subjects/s" if self.n_fitted and self.seconds > 0 else ""
         return (f"jaxmesh cc: {'; '.join(parts)}; {format_duration(self.seconds)} {where}{rate}; "
                 f"wrote {self.measures_csv} and {self.thickness_csv}")
@@ -179,7 +182,7 @@ def run_cohort(inputs=(), out="cc-out", *, list_file=None, subject_fn=None, mode
             redone[why] = redone.get(why, 0) + 1
     bar = Progress(len(tasks), resumed=len(tasks) - len(pending), enabled=progress)
     bar.start()
-    n_workers = 0
+    n_workers, in_process = 0, False
     if pending:
         if client is not None:
             n_workers = _count_workers(client)
@@ -187,9 +190,9 @@ def run_cohort(inputs=(), out="cc-out", *, list_file=None, subject_fn=None, mode
         else:
             from .cluster import default_workers, open_client
 
+            in_process = scheduler is None and (default_workers(len(pending)) if workers is None else workers) == 0
             with open_client(workers=workers, scheduler=scheduler, n_tasks=len(pending)) as own:
-                local = default_workers(len(pending)) if workers is None else workers
-                n_workers = _count_workers(own) if scheduler is not None else local
+                n_workers = _count_workers(own)
                 _run_tasks(own, tasks, pending, records, subject_fn, retries, timeout, bar)
     final = []
     for task, rec in zip(tasks, records):
@@ -197,7 +200,7 @@ def run_cohort(inputs=(), out="cc-out", *, list_file=None, subject_fn=None, mode
         final.append(apply_correction(rec, corr) if corr is not None else rec)
     measures_csv, thickness_csv = write_tables(out, final)
     return CohortResult(out=out, records=tuple(final), n_fitted=len(pending), n_resumed=len(tasks) - len(pending),
-                        redone=redone, seconds=time.perf_counter() - t0, workers=n_workers,
+                        redone=redone, seconds=time.perf_counter() - t0, workers=n_workers, in_process=in_process,
                         measures_csv=measures_csv, thickness_csv=thickness_csv)
 
 
