@@ -269,6 +269,11 @@ def project(t_subject: float, overhead_s: float, cold_s: float, mem_mb: float, i
 def markdown(r: dict) -> str:
     s = r["side_by_side"]
     one, two, base = s["1 worker"], s["2 workers"], s["in process, no Dask"]
+    extra_ms = 1000 * (1 / one["subjects_per_s"] - 1 / base["subjects_per_s"])
+    dask_cost = (f"Dask's cost per subject on 1 worker, over the same fits in process (the task, marker, resume "
+                 f"check and CSVs included): {extra_ms:.0f} ms." if extra_ms >= 0 else
+                 f"Dask's cost per subject is below this run's noise: 1 worker was {-extra_ms:.0f} ms per subject "
+                 "faster than the same fits in process.")
     rss = ", ".join(f"{m['rss_mb']:.0f}" for m in r["memory"])
     peak = ", ".join(f"{m['peak_rss_mb']:.0f}" for m in r["memory"])
     lines = [
@@ -289,9 +294,7 @@ def markdown(r: dict) -> str:
     lines += [
         "",
         f"2 workers / 1 worker: **{two['subjects_per_s'] / one['subjects_per_s']:.2f}x** "
-        f"(on {r['cpu_count']} cores). Dask's cost per subject on 1 worker, over the same fits in process "
-        f"(the run's task, marker, resume check and CSVs included): "
-        f"{1000 * (1 / one['subjects_per_s'] - 1 / base['subjects_per_s']):.0f} ms.",
+        f"(on {r['cpu_count']} cores). {dask_cost}",
         "",
         "| per worker | value |",
         "|---|---|",
@@ -335,10 +338,10 @@ def markdown(r: dict) -> str:
         "",
         f"Where it stops scaling: the scheduler alone caps the rate at about 1 / {1000 * p['overhead_s']:.2f} ms = "
         f"{1 / p['overhead_s']:.0f} tasks/s, reached at N ~ {p['t_subject_s'] / p['overhead_s']:.0f} workers for "
-        f"{p['t_subject_s']:.2f} s subjects; well before that the cold start (a fixed {p['cold_s']:.0f} s) dominates "
-        "short runs, and the shared filesystem must serve the I/O column (real 1 mm T1 volumes are ~10 MiB "
-        "gzipped, more than these proxies). Chunking several subjects per task (issue 16 part 2) divides "
-        "the scheduler's share by the chunk size.",
+        f"{p['t_subject_s']:.2f} s subjects. The cold start ({p['cold_s']:.0f} s a worker, paid in parallel) matters "
+        "only for short runs; memory grows with N, and the shared filesystem must serve the I/O column (real "
+        "1 mm T1 volumes are ~10 MiB gzipped, more than these proxies). Chunking several subjects per task "
+        "(issue 16 part 2) divides the scheduler's share by the chunk size.",
         "",
     ]
     return "\n".join(lines)

@@ -86,7 +86,7 @@ def open_client(*, workers: int | None = None, scheduler: str | None = None, n_t
     n = default_workers(n_tasks) if workers is None else int(workers)
     kw = dict(n_workers=1, processes=False) if n == 0 else dict(n_workers=n, processes=True)
     # the workers' statistical profiler samples every thread's stack every 10 ms; JAX's tracing is
-    # Python-heavy, and a worker's first fit (its compilation) was measured ~30 % slower with it on
+    # Python-heavy: a worker's first fit (its compilation) took ~1.45x as long with it on (87 vs 60 s, 71 vs 48 s)
     with dask.config.set(WORKER_CONFIG), \
             LocalCluster(threads_per_worker=1, dashboard_address=":0", **kw) as cluster, Client(cluster) as client:
         client.wait_for_workers(kw["n_workers"], timeout=600)
