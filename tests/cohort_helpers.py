@@ -105,14 +105,28 @@ class Counted:
 
     def __call__(self, input_path, subject_dir, **kw):
         name = Path(subject_dir).name
-        Path(self.log_dir, f"{name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.start").touch()
+        log = Path(self.log_dir, f"{name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.start")
+        t0 = time.time()
+        log.write_text(f"{t0}")
         time.sleep(self.delay)
-        return self.fn(input_path, subject_dir, **kw)
+        out = self.fn(input_path, subject_dir, **kw)
+        log.write_text(f"{t0} {time.time()}")  # the call's interval, once it returned
+        return out
 
 
 def calls(log_dir) -> Counter:
     """Calls of a :class:`Counted` function so far, by SUBJECT."""
     return Counter(p.name.split(".")[0] for p in Path(log_dir).glob("*.start"))
+
+
+def intervals(log_dir) -> list[tuple[int, float, float]]:
+    """(pid, start, end) of every call that returned, in wall-clock seconds."""
+    out = []
+    for p in Path(log_dir).glob("*.start"):
+        times = p.read_text().split()
+        if len(times) == 2:
+            out.append((int(p.name.split(".")[1]), float(times[0]), float(times[1])))
+    return out
 
 
 def callers(log_dir, subject: str) -> list[int]:

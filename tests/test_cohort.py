@@ -261,6 +261,19 @@ def test_resume_force_and_half_written(tmp_path, client, backend):
     assert forced.n_fitted == 4 and forced.redone == {"forced": 4}
 
 
+def test_two_workers_fit_at_once(tmp_path, client, backend):
+    """The subjects are spread over both worker processes and run concurrently (intervals overlap)."""
+    paths = make_inputs(tmp_path / "in", backend, ["p1", "p2", "p3", "p4"])
+    log = tmp_path / "log"
+    log.mkdir()
+    res = run(client, paths, tmp_path / "out", helpers.Counted(backend.fn, log, delay=0.5))
+    assert res.n_ok == 4 and res.workers == 2
+    calls = helpers.intervals(log)
+    assert len(calls) == 4 and len({pid for pid, _, _ in calls}) == 2
+    overlap = [(a, b) for a in calls for b in calls if a[0] != b[0] and a[1] < b[2] and b[1] < a[2]]
+    assert overlap, calls
+
+
 def test_corrupt_input_becomes_error_row(tmp_path, client, backend):
     paths = make_inputs(tmp_path / "in", backend, ["good1", "bad", "good2"])
     helpers.corrupt(paths[1])
