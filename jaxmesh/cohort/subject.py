@@ -38,7 +38,8 @@ import time
 import zlib
 from pathlib import Path
 
-from jaxmesh.io import atomic_write
+from ..io import atomic_write
+from ..version import __version__
 
 from .record import SubjectRecord, error_record, one_line, record_from_result
 
@@ -81,7 +82,7 @@ def default_subject_fn():
     Raises ValueError naming the missing module when this installation does not have it.
     """
     try:
-        from jaxmesh.volume.pipeline import run_subject
+        from ..volume.pipeline import run_subject
     except ImportError as e:
         raise ValueError(f"jaxmesh cc needs jaxmesh.volume.pipeline.run_subject, which this installation cannot "
                          f"import ({e}); reinstall jaxmesh with its volume pipeline") from None
@@ -185,8 +186,6 @@ def fit_subject(task: SubjectTask, subject_fn=None) -> SubjectRecord:
 
 
 def _write_marker(task: SubjectTask, identity: dict, record: SubjectRecord) -> None:
-    import jaxmesh
-
     d = Path(task.subject_dir)
     marker = {
         "format": MARKER_FORMAT, "version": MARKER_VERSION,
@@ -194,7 +193,7 @@ def _write_marker(task: SubjectTask, identity: dict, record: SubjectRecord) -> N
         "files": {f: (d / f).stat().st_size for f in OUTPUT_FILES},
         "record": record.to_dict(),
         "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "host": socket.gethostname(), "pid": os.getpid(), "jaxmesh_version": jaxmesh.__version__,
+        "host": socket.gethostname(), "pid": os.getpid(), "jaxmesh_version": __version__,
     }
     text = json.dumps(marker, indent=1, allow_nan=True)
     with atomic_write(d / MARKER, "w") as f:

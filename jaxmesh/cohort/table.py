@@ -20,7 +20,7 @@ import csv
 import io
 from pathlib import Path
 
-from jaxmesh.io import atomic_write
+from ..io import atomic_write
 
 from .record import N_THICKNESS, SubjectRecord
 
