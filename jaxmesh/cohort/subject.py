@@ -40,7 +40,6 @@ from pathlib import Path
 
 from ..io import atomic_write
 from ..version import __version__
-
 from .record import SubjectRecord, error_record, one_line, record_from_result
 
 __all__ = [

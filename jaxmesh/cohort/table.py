@@ -21,7 +21,6 @@ import io
 from pathlib import Path
 
 from ..io import atomic_write
-
 from .record import N_THICKNESS, SubjectRecord
 
 __all__ = ["BASE_COLUMNS", "MEASURE_COLUMNS", "THICKNESS_COLUMNS", "measure_columns", "write_tables"]
