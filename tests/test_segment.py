@@ -76,14 +76,34 @@ def test_choose_polarity_keeps_the_estimate_on_a_near_tie():
     assert choose_polarity({-1.0: 3.0}, [-1.0]) == -1.0
 
 
-def test_settle_halves_dt_when_the_guard_catches_a_step():
-    """A blurred MNI slice on which eq. 4 at 0.9x the linear bound overshoots the image force (an energy gain)."""
+def test_settle_halves_dt_when_the_guard_catches_a_step(monkeypatch):
+    """A blurred MNI slice (the case where eq. 4 at 0.9x the linear bound once overshot the image force).
+
+    Whether a given float32 run overshoots depends on its rounding, so the overshoot is made certain: the
+    first run of each deformation stage reports an energy gain, as the guard saw it on that case. The stage
+    must rerun at half the dt, say so, and the fit must end well.
+    """
     from skimage.filters import gaussian
 
+    from jaxmesh.fitting import dynamic
+    from jaxmesh.stability import Status
+
+    real, seen = dynamic.simulate, []
+
+    def overshoot_once(mesh, **kw):
+        out, info = real(mesh, **kw)
+        key = float(kw["dt"])
+        if not any(abs(key - d) < 1e-12 for d in seen):  # the first try at this dt: report an energy gain
+            seen.append(key)
+            if len(seen) <= 2:
+                return out, dataclasses.replace(info, status=jnp.asarray(Status.ENERGY_GAIN))
+        return out, info
+
+    monkeypatch.setattr(dynamic, "simulate", overshoot_once)
     img, ref, _ = data.load_mni_slice(5)
     img = gaussian(np.asarray(img, float), sigma=1.5, preserve_range=True)
     init = jm.transform_mask(data.load_mni_slice(1)[1], angle=np.deg2rad(3.0), scale=0.95, translation=(2.0, 2.0))
-    mask, mesh, info = jm.segment(img, init, dtype="float32")  # the float32 run the experiment hit
+    mask, mesh, info = jm.segment(img, init, dtype="float32")
     halved = [s for s in info.stages if "halved" in s.status]
     assert halved and all(s.dt < 0.1 for s in halved), info.stages
     assert dice(mask, ref) >= 0.9 and np.all(np.isfinite(np.asarray(mesh.x)))

@@ -102,7 +102,7 @@ class DynamicConfig(FitConfig):
     def __post_init__(self):
         super().__post_init__()
         self.alias("tol", "speed_tol")
-        self.check_positive("dt", "kv", "speed_tol")
+        self.check_positive("dt", "kv", "speed_tol", zero_ok=("kv",))
         if self.relax_ks is not None and not 0 < self.relax_ks <= 1:
             raise ValueError(f"relax_ks={self.relax_ks!r} must be in (0, 1] or None")
 
