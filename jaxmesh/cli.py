@@ -511,6 +511,10 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--ramp", type=float, default=20.0, help="rest-length ramp duration, time units (default 20)")
     f.add_argument("--out", required=True, help="output folder for mesh.json and deform.png")
     f.set_defaults(func=_cmd_deform)
+
+    from jaxmesh.measure.command import add_parsers  # jaxmesh measure, jaxmesh report
+
+    add_parsers(sub)
     return p
 
 

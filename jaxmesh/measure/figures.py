@@ -119,10 +119,10 @@ def _profile(ax, m):
     ax.axhline(m.thickness_mean_mm, color="0.5", lw=0.8, ls="--", label=f"mean {m.thickness_mean_mm:.2f} mm")
     ax.plot(100 * m.thickness_min_pos, m.thickness_min_mm, "v", color="tab:blue",
             label=f"min {m.thickness_min_mm:.2f} mm (10-90 %)")
-    ax.plot(100 * m.thickness_max_pos, m.thickness_max_mm, "^", color="tab:red", 
+    ax.plot(100 * m.thickness_max_pos, m.thickness_max_mm, "^", color="tab:red",
             label=f"max {m.thickness_max_mm:.2f} mm")
     ax.set_xlim(0, 100)
-    ax.set_ylim(0, None)
+    ax.set_ylim(0, 1.3 * float(np.max(m.thickness_mm)))
     ax.set_xlabel("position along the medial axis, % of its length from the anterior tip")
     ax.set_ylabel("thickness, mm")
     ax.grid(alpha=0.3)

@@ -159,6 +159,9 @@ class Measures:
         ``"medial"`` or ``"laplace"``.
     holes_filled_px : int
         Pixels added by filling holes of a mask (0 for a mesh).
+    chords_repaired : int
+        Medial chord halves measured to the nearest point of their side because the normal slipped past the inner
+        corner of a tight bend (:func:`jaxmesh.measure.thickness.medial_thickness`).
     geometry : MeasureGeometry
     mesh : Mesh
         The mesh measured (the input, or the mesh made from the mask).
@@ -181,6 +184,7 @@ class Measures:
     anterior: str
     thickness_method: str
     holes_filled_px: int
+    chords_repaired: int
     geometry: MeasureGeometry = dataclasses.field(repr=False)
     mesh: object = dataclasses.field(repr=False)
 
@@ -410,7 +414,7 @@ def measure(mesh_or_mask, *, pixel_mm, anterior="right", thickness="medial", n_m
     perimeter = polygon_perimeter(outline)
     length = float(arclength(axis)[-1])
     pts, _, nrm = stations(axis, pixel=pix)
-    prof, chords = medial_thickness(pts, nrm, outline)
+    prof, chords, repaired = medial_thickness(pts, nrm, outline, tip)
     lines = None
     if thickness == "laplace":
         prof, lines = laplace_thickness(pts, outline, tip, step=laplace_step * pix)
@@ -440,5 +444,6 @@ def measure(mesh_or_mask, *, pixel_mm, anterior="right", thickness="medial", n_m
     return Measures(
         **values, thickness_mm=np.asarray(prof, np.float64), subdivisions={s: subs[s].areas for s in SCHEMES},
         pixel_mm=sizes, anterior=anterior, thickness_method=thickness, holes_filled_px=int(holes),
+        chords_repaired=int(repaired),
         geometry=geometry, mesh=mesh,
     )

@@ -5,12 +5,14 @@ Both methods measure at the same stations: the points of the medial axis at arc 
 so that their profiles compare point for point. Points are in the canonical frame of
 :mod:`jaxmesh.measure.morphometry` (``(x, y)`` mm, ``x`` anterior, ``y`` superior).
 
-``"medial"`` (the default of :func:`jaxmesh.measure`)
+``"medial"`` (the default of :func:`jaxmesh.measure.measure`)
     The medial model's thickness: the length of the chord through the station along the
     axis normal, from where it first leaves the outline on one side to where it first
-    leaves it on the other. A mesh's thickness springs join each medial node to its left
-    and right boundary nodes along this normal (paper sec. 4); the chord is the same
-    measurement at any point of the axis, against the outline itself.
+    leaves it on the other, each on its own side of the axis (see
+    :func:`medial_thickness` for the rare half that slips past the inner corner of a
+    tight bend). A mesh's thickness springs join each medial node to its left and right
+    boundary nodes along this normal (paper sec. 4); the chord is the same measurement at
+    any point of the axis, against the outline itself.
 ``"laplace"``
     The thickness of Jones et al. (Human Brain Mapping 11, 2000), used for the corpus
     callosum by CCSegThickness (Adamson et al. 2011): Laplace's equation is solved inside
@@ -18,7 +20,7 @@ so that their profiles compare point for point. Points are in the canonical fram
     ``u = 1`` on the other; the thickness at a station is the length of the streamline of
     ``grad u`` through it, from one side to the other. The equation is discretised by the
     5-point stencil on a square grid of spacing :data:`LAPLACE_STEP` pixels (Dirichlet
-    values on the grid nodes just outside the outline, by their nearer side), solved
+    values on the two rings of grid nodes just outside the outline, by their nearer side), solved
     directly (SciPy's sparse LU); the streamlines are traced both ways from the station
     with midpoint (RK2) steps of half a grid spacing along the bilinearly interpolated
     unit gradient, and the last step is cut at its exact crossing with the outline.
@@ -30,8 +32,9 @@ import numpy as np
 from scipy import ndimage as ndi
 from scipy import sparse
 from scipy.sparse.linalg import spsolve
+from scipy.spatial import cKDTree
 
-from .geometry import distance_to_polyline, line_crossings, points_in_polygon, polygon_perimeter
+from .geometry import line_crossings, points_in_polygon, polygon_perimeter
 
 __all__ = ["LAPLACE_STEP", "MAX_LAPLACE_NODES", "THICKNESS_METHODS", "laplace_thickness", "medial_thickness"]
 
@@ -43,21 +46,29 @@ LAPLACE_STEP = 0.25
 MAX_LAPLACE_NODES = 2_000_000
 
 
-def medial_thickness(points, normals, outline):
+def medial_thickness(points, normals, outline, tip):
     """Chord lengths through ``points`` along ``normals``, between the outline crossings either side.
+
+    Each half of a chord ends where it first crosses the outline, which must be on its own side: the outline from
+    ``outline[0]`` to ``outline[tip]`` on one side of the axis, the rest on the other (the side of each half is the
+    one most halves reach). Where a half first crosses the other side instead (its normal has slipped past the
+    inner corner of a bend tighter than the half-thickness), it is measured to the nearest point of its own side.
 
     Parameters
     ----------
     points, normals : (K, 2) float, mm
         Stations on the medial axis and the unit normals there.
     outline : (P, 2) float, mm
-        The closed outline.
+        The closed outline, with the axis ends at ``outline[0]`` and ``outline[tip]``.
+    tip : int
 
     Returns
     -------
     thickness : (K,) float, mm
     ends : (K, 2, 2) float, mm
-        The chord's two ends (the crossing on the ``-normal`` side first).
+        The chord's two ends (the ``-normal`` side first).
+    repaired : int
+        How many halves were measured to the nearest point of their side.
 
     Raises
     ------
@@ -72,10 +83,43 @@ def medial_thickness(points, normals, outline):
         raise ValueError(f"thickness station {k + 1} (at {(k + 0.5) / len(points):.1%} of the axis) lies outside "
                          "the outline, so the mesh folds there; refit, or measure the mask instead "
                          "(jm.rasterize(mesh, shape))")
-    hi = np.nanmin(np.where(lam > 0.0, lam, np.nan), axis=1)
-    lo = np.nanmax(np.where(lam <= 0.0, lam, np.nan), axis=1)
+    side = (np.arange(len(outline)) >= tip).astype(np.int64)  # the side of each edge
+    sides = (outline[: tip + 1], np.concatenate([outline[tip:], outline[:1]]))
+    pos = np.where(lam > 0.0, lam, np.inf)
+    neg = np.where(lam <= 0.0, -lam, np.inf)
+    i_hi, i_lo = np.argmin(pos, axis=1), np.argmin(neg, axis=1)
+    rows = np.arange(len(points))
+    hi, lo = pos[rows, i_hi], -neg[rows, i_lo]
     ends = np.stack([points + lo[:, None] * normals, points + hi[:, None] * normals], axis=1)
-    return hi - lo, ends
+    s_hi, s_lo = side[i_hi], side[i_lo]
+    own_hi = int(np.round(np.mean(s_hi)))  # the side most +normal halves reach
+    repaired = 0
+    for half, s_half, own in ((1, s_hi, own_hi), (0, s_lo, 1 - own_hi)):
+        bad = np.nonzero(s_half != own)[0]
+        for k in bad:
+            foot = _nearest(sides[own], points[k])
+            ends[k, half] = foot
+            repaired += 1
+    length = np.linalg.norm(ends[:, 1] - points, axis=1) + np.linalg.norm(points - ends[:, 0], axis=1)
+    return length, ends, repaired
+
+
+def _nearest(line, p):
+    """The nearest point to ``p`` on the polyline ``line`` (Q, 2)."""
+    a, b = line[:-1], line[1:]
+    e = b - a
+    t = np.clip(np.sum((p - a) * e, axis=1) / np.maximum(np.sum(e * e, axis=1), 1e-300), 0.0, 1.0)
+    q = a + t[:, None] * e
+    return q[int(np.argmin(np.sum((q - p) ** 2, axis=1)))]
+
+
+def _densify(line, spacing):
+    """The polyline (Q, 2) resampled at most ``spacing`` apart (its vertices kept)."""
+    out = [line[:1]]
+    for a, b in zip(line[:-1], line[1:]):
+        k = max(int(np.ceil(np.linalg.norm(b - a) / spacing)), 1)
+        out.append(a + (b - a) * (np.arange(1, k + 1) / k)[:, None])
+    return np.concatenate(out)
 
 
 def _grid(outline, step):
@@ -101,10 +145,12 @@ def _solve(outline, tip, step):
     if n_in < 4:
         raise ValueError("the outline is too small for the Laplace grid; pass a smaller laplace_step")
     ring = ndi.binary_dilation(inside, np.ones((3, 3), bool), iterations=2) & ~inside
-    side_a = outline[: tip + 1]
-    side_b = np.concatenate([outline[tip:], outline[:1]])
-    rp = nodes[ring.ravel()]
-    value = (distance_to_polyline(rp, side_b) < distance_to_polyline(rp, side_a)).astype(np.float64)
+    # each ring node takes the value of its nearer side, found among the sides' points every half grid step
+    side_a = _densify(outline[: tip + 1], 0.5 * step)
+    side_b = _densify(np.concatenate([outline[tip:], outline[:1]]), 0.5 * step)
+    tree = cKDTree(np.concatenate([side_a, side_b]))
+    _, nearest = tree.query(nodes[ring.ravel()])
+    value = (nearest >= len(side_a)).astype(np.float64)
     u = np.full((ny, nx), np.nan)
     u[ring] = value
     index = -np.ones((ny, nx), np.int64)

@@ -1,0 +1,388 @@
+"""Corpus callosum morphometry (jaxmesh.measure): shapes whose answers are exact, invariances, files, commands.
+
+The exact shapes are drawn at 4 px/mm (pixel_mm = 0.25), so that a binary mask's staircase stays well inside the
+tolerances, and compared in mm.
+"""
+
+import csv
+import json
+import warnings
+
+import numpy as np
+import pytest
+
+import jaxmesh as jm
+from jaxmesh.cli import main
+from jaxmesh.measure import SCALAR_COLUMNS, SCHEMES, THICKNESS_COLUMNS, measure
+
+PX = 0.25  # mm per pixel: 4 px/mm
+R1, R2, SPAN = 14.0, 20.0, 150.0  # annular sector: radii (mm) and angle (degrees), radial end cuts
+
+
+def sector(r1=R1, r2=R2, span=SPAN, pad=8):
+    """Annular sector mask (pixel centres with r1 <= rho <= r2, |angle - 90 deg| <= span/2), arch superior;
+    returns the mask and the (row, col) pixel position of its centre of curvature."""
+    a, b = r1 / PX, r2 / PX
+    h = int(b + 2 * pad + b * max(0.0, -np.cos(np.deg2rad(90 + span / 2))))
+    w = int(2 * b + 2 * pad)
+    c0 = (b + pad, w / 2 - 0.5)
+    rr, cc = np.mgrid[:h, :w].astype(float)
+    y, x = c0[0] - rr, cc - c0[1]
+    rho, th = np.hypot(x, y), np.degrees(np.arctan2(y, x))
+    return (rho >= a) & (rho <= b) & (np.abs(th - 90) <= span / 2), np.array(c0)
+
+
+def bar(length_px=160, width_px=24, shape=(100, 220)):
+    rr, cc = np.mgrid[: shape[0], : shape[1]]
+    r0, c0 = (shape[0] - width_px) // 2, (shape[1] - length_px) // 2
+    return (rr >= r0) & (rr < r0 + width_px) & (cc >= c0) & (cc < c0 + length_px)
+
+
+def taper(w_ant=32.0, w_post=16.0, c0=30, c1=190, shape=(100, 220)):
+    """A bar whose width (px) runs linearly from w_post at col c0 (posterior) to w_ant at col c1 (anterior)."""
+    rr, cc = np.mgrid[: shape[0], : shape[1]]
+    w = w_post + (w_ant - w_post) * (cc - c0) / (c1 - c0)
+    return (cc >= c0) & (cc <= c1) & (np.abs(rr - (shape[0] - 1) / 2) <= w / 2)
+
+
+@pytest.fixture(scope="module")
+def sector_mask():
+    return sector()
+
+
+@pytest.fixture(scope="module")
+def mni():
+    from jaxmesh.data import load_mni_slice
+
+    return load_mni_slice(0)
+
+
+# ---------------------------------------------------------------------------------------------
+# exact shapes
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("method", ["medial", "laplace"])
+def test_annular_sector(sector_mask, method):
+    mask, centre = sector_mask
+    m = measure(mask, pixel_mm=PX, thickness=method)
+    pos = (np.arange(100) + 0.5) / 100
+    mid = (pos >= 0.1) & (pos <= 0.9)
+    assert np.all(np.abs(m.thickness_mm[mid] - (R2 - R1)) <= 0.5), m.thickness_mm[mid]
+    length = 0.5 * (R1 + R2) * np.deg2rad(SPAN)
+    assert abs(m.length_mm - length) <= 0.04 * length
+    area = 0.5 * np.deg2rad(SPAN) * (R2**2 - R1**2)
+    assert abs(m.area_mm2 - area) <= 0.015 * area
+    # the axis ends at the midpoints of the radial end cuts (1 mm = 4 px)
+    for tip, ang in ((m.geometry.axis[0], 90 - SPAN / 2), (m.geometry.axis[-1], 90 + SPAN / 2)):
+        rho = 0.5 * (R1 + R2) / PX
+        want = centre + rho * np.array([-np.sin(np.deg2rad(ang)), np.cos(np.deg2rad(ang))])
+        assert np.linalg.norm(tip - want) * PX <= 0.5
+    # curvature = span / length (an arc), bending = angle between the first and last 10 % chords = 0.9 span
+    assert m.curvature_deg_per_mm == pytest.approx(SPAN / length, rel=0.05)
+    assert m.bending_angle_deg == pytest.approx(0.9 * SPAN, rel=0.05)
+    perimeter = 2 * (R2 - R1) + (R1 + R2) * np.deg2rad(SPAN)
+    assert m.perimeter_mm == pytest.approx(perimeter, rel=0.02)  # the staircase is smoothed away
+    assert m.circularity == pytest.approx(4 * np.pi * m.area_mm2 / m.perimeter_mm**2)
+
+
+def test_straight_bar_subdivisions():
+    m = measure(bar(), pixel_mm=PX)
+    want = {"witelson": [1 / 3, 1 / 6, 1 / 6, 2 / 15, 1 / 5], "hofer_frahm": [1 / 6, 1 / 3, 1 / 6, 1 / 12, 1 / 4],
+            "equal_axis": [0.2] * 5}
+    for scheme, fractions in want.items():
+        got = m.subdivisions[scheme] / m.area_mm2
+        assert np.all(np.abs(got - fractions) <= 0.01), (scheme, got)
+    for scheme in SCHEMES:
+        assert m.subdivisions[scheme].sum() == pytest.approx(m.area_mm2, rel=1e-9)
+    assert m.length_mm == pytest.approx(160 * PX, abs=PX)
+    assert m.thickness_mean_mm == pytest.approx(24 * PX, abs=PX)
+    assert m.curvature_deg_per_mm == pytest.approx(0.0, abs=0.2)
+    assert m.bending_angle_deg == pytest.approx(0.0, abs=2.0)
+
+
+@pytest.mark.parametrize("method", ["medial", "laplace"])
+def test_linear_taper_profile(method):
+    m = measure(taper(), pixel_mm=PX, thickness=method)
+    pos = (np.arange(100) + 0.5) / 100
+    mid = (pos >= 0.1) & (pos <= 0.9)
+    s = pos[mid] * m.length_mm
+    slope = np.polyfit(s, m.thickness_mm[mid], 1)[0]
+    want = -(32 - 16) * PX / ((190 - 30) * PX)  # anterior 8 mm -> posterior 4 mm over 40 mm
+    assert slope == pytest.approx(want, rel=0.05)
+    assert m.thickness_max_pos < 0.2 and m.thickness_min_pos > 0.8  # thickest anterior
+
+
+def test_flip_and_anterior_leave_every_number_unchanged(mni):
+    ref = mni[1]
+    a = measure(ref, pixel_mm=1.0)
+    b = measure(np.fliplr(ref), pixel_mm=1.0, anterior="left")
+    da, db = a.to_dict(), b.to_dict()
+    assert db.pop("anterior") == "left" and da.pop("anterior") == "right"
+    assert da == db
+    # the geometry maps back to the mirrored image
+    w = ref.shape[1]
+    assert np.allclose(b.geometry.axis[:, 1], w - 1 - a.geometry.axis[:, 1])
+    assert np.array_equal(b.geometry.labels["witelson"], np.fliplr(a.geometry.labels["witelson"]))
+    # a mirrored mesh with the mirrored anterior: the same numbers (to rounding)
+    mesh = jm.mesh_from_mask(ref, n_medial=30)
+    x = np.asarray(mesh.x)
+    mirrored = jm.from_medial(*(np.stack([x[i][:, 0], w - 1 - x[i][:, 1]], 1) for i in
+                                (np.asarray(mesh.medial), np.asarray(mesh.right), np.asarray(mesh.left))))
+    ma, mb = measure(mesh, pixel_mm=1.0).to_dict(), measure(mirrored, pixel_mm=1.0, anterior="left").to_dict()
+    for k, v in ma.items():
+        if k == "anterior":
+            continue
+        if k == "subdivisions":
+            for s in SCHEMES:
+                assert np.allclose(v[s], mb[k][s], rtol=1e-9, atol=1e-9)
+        else:
+            assert np.allclose(v, mb[k], rtol=1e-9, atol=1e-9), k
+
+
+def test_anterior_left_reverses_the_profile(mni):
+    ref = mni[1]
+    a = measure(ref, pixel_mm=1.0)
+    b = measure(np.fliplr(ref), pixel_mm=1.0)  # mirrored image, anterior wrongly taken as right
+    assert b.geometry.axis[0, 1] > b.geometry.axis[-1, 1]  # the anterior tip is the right-hand one
+    # the splenium (thick) is now first: the profile is roughly reversed
+    assert np.corrcoef(a.thickness_mm, b.thickness_mm[::-1])[0, 1] > np.corrcoef(a.thickness_mm, b.thickness_mm)[0, 1]
+
+
+def test_pixel_size_scaling(sector_mask):
+    mask, _ = sector_mask
+    a = measure(mask, pixel_mm=PX)
+    b = measure(mask, pixel_mm=PX / 2)
+    assert b.area_mm2 == pytest.approx(a.area_mm2 / 4, rel=1e-9)
+    for k in ("perimeter_mm", "length_mm", "thickness_mean_mm", "thickness_min_mm", "thickness_max_mm"):
+        assert getattr(b, k) == pytest.approx(getattr(a, k) / 2, rel=1e-9), k
+    assert np.allclose(b.thickness_mm, a.thickness_mm / 2, rtol=1e-9)
+    for s in SCHEMES:
+        assert np.allclose(b.subdivisions[s], a.subdivisions[s] / 4, rtol=1e-9)
+    for k in ("circularity", "bending_angle_deg", "thickness_min_pos", "thickness_max_pos"):
+        assert getattr(b, k) == pytest.approx(getattr(a, k), rel=1e-9), k
+    assert b.curvature_deg_per_mm == pytest.approx(2 * a.curvature_deg_per_mm, rel=1e-9)
+
+
+def test_anisotropic_pixels():
+    # 160 x 12 pixels of 0.5 mm (rows) x 0.25 mm (cols): a 40 x 6 mm bar
+    m = measure(bar(160, 12, shape=(60, 220)), pixel_mm=(0.5, 0.25))
+    assert m.length_mm == pytest.approx(40.0, abs=0.25)
+    assert m.area_mm2 == pytest.approx(240.0, rel=0.015)
+    assert m.thickness_mean_mm == pytest.approx(6.0, abs=0.25)
+    assert m.to_dict()["pixel_mm"] == [0.5, 0.25]
+
+
+def two_bars():
+    return np.roll(bar(60, 20), -50, axis=1) | np.roll(bar(60, 20), 50, axis=1)
+
+
+def test_two_components_is_an_error():
+    two = two_bars()
+    with pytest.raises(ValueError, match=r"2 connected components \(1200, 1200 px\); measure one object"):
+        measure(two, pixel_mm=PX)
+
+
+def test_holes_are_filled_with_a_warning():
+    solid = bar()
+    holed = solid.copy()
+    holed[48:52, 100:104] = False
+    with pytest.warns(UserWarning, match=r"1 hole\(s\) \(16 px\); they are filled"):
+        m = measure(holed, pixel_mm=PX)
+    assert m.holes_filled_px == 16
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ref = measure(solid, pixel_mm=PX)
+    assert ref.holes_filled_px == 0
+    assert m.to_dict() == ref.to_dict()
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(pixel_mm=0.0), r"pixel_mm=0.0 must be a positive number of mm"),
+        (dict(pixel_mm=(1.0, -1.0)), r"pixel_mm=\(1.0, -1.0\) must be a positive"),
+        (dict(pixel_mm="a"), r"pixel_mm='a' must be a positive"),
+        (dict(pixel_mm=1.0, anterior="up"), r"anterior='up' must be 'right' \(toward \+col\) or 'left'"),
+        (dict(pixel_mm=1.0, thickness="mean"), r"thickness='mean' is unknown; choose one of"),
+        (dict(pixel_mm=1.0, laplace_step=0), r"laplace_step=0 must be a positive number of pixels"),
+    ],
+)
+def test_bad_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        measure(bar(), **kwargs)
+
+
+@pytest.mark.parametrize(
+    "mask, match",
+    [
+        (np.zeros((20, 20), bool), r"the mask is empty"),
+        (np.ones((2, 20, 20), bool), r"the mask has shape \(2, 20, 20\); pass one 2D"),
+        (np.full((20, 20), np.nan), r"the mask contains NaN or inf"),
+        (np.array([["a"]]), r"the mask has dtype <U1"),
+    ],
+)
+def test_bad_masks(mask, match):
+    with pytest.raises(ValueError, match=match):
+        measure(mask, pixel_mm=1.0)
+
+
+def test_folded_mesh_is_an_error():
+    mesh = jm.ribbon(n_medial=11, length=100.0, width=20.0, center=(50.0, 80.0))
+    x = np.asarray(mesh.x).copy()
+    left, right = np.asarray(mesh.left), np.asarray(mesh.right)
+    x[left[5]], x[right[5]] = x[right[5]].copy(), x[left[5]].copy()  # the outline crosses itself
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    with pytest.raises(ValueError, match=r"the mesh's outline crosses itself"):
+        measure(dataclasses.replace(mesh, x=jnp.asarray(x, mesh.x.dtype)), pixel_mm=1.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# meshes, the result, the file format
+# ---------------------------------------------------------------------------------------------
+def test_ribbon_mesh_is_measured_exactly():
+    mesh = jm.ribbon(n_medial=21, length=200.0, width=40.0, center=(128.0, 128.0), angle=0.0)
+    m = measure(mesh, pixel_mm=0.5)
+    assert m.length_mm == pytest.approx(100.0, rel=1e-9)
+    assert m.area_mm2 == pytest.approx(2000.0, rel=1e-9)
+    assert np.allclose(m.thickness_mm, 20.0, rtol=1e-9)
+    assert m.perimeter_mm == pytest.approx(240.0, rel=1e-9)
+    # medial[0] is at the lower column: the anterior end is medial[-1] for anterior="right"
+    assert m.geometry.axis[0, 1] == pytest.approx(228.0)
+    assert m.geometry.mask.shape == (151, 231) and m.geometry.mask.sum() > 0  # rows 108-148, cols 28-228
+
+
+def test_mesh_and_mask_of_the_same_shape_agree(mni):
+    ref = mni[1]
+    a = measure(ref, pixel_mm=1.0)
+    b = measure(jm.mesh_from_mask(ref, n_medial=60), pixel_mm=1.0)
+    assert b.area_mm2 == pytest.approx(a.area_mm2, rel=0.03)
+    assert b.length_mm == pytest.approx(a.length_mm, rel=0.03)
+    assert b.thickness_mean_mm == pytest.approx(a.thickness_mean_mm, abs=0.2)
+
+
+def test_measures_json_keys_and_csv_columns(mni):
+    m = measure(mni[1], pixel_mm=1.0)
+    d = m.to_dict()
+    assert list(d) == ["area_mm2", "perimeter_mm", "circularity", "length_mm", "thickness_mm", "thickness_mean_mm",
+                       "thickness_min_mm", "thickness_max_mm", "thickness_min_pos", "thickness_max_pos",
+                       "curvature_deg_per_mm", "bending_angle_deg", "subdivisions", "pixel_mm", "anterior"]
+    assert len(d["thickness_mm"]) == 100 and d["thickness_mean_mm"] == pytest.approx(np.mean(d["thickness_mm"]))
+    assert list(d["subdivisions"]) == list(SCHEMES) and all(len(v) == 5 for v in d["subdivisions"].values())
+    assert d["pixel_mm"] == 1.0 and d["anterior"] == "right"
+    json.dumps(d, allow_nan=False)
+    pos = (np.arange(100) + 0.5) / 100
+    assert d["thickness_min_mm"] == pytest.approx(min(t for t, p in zip(d["thickness_mm"], pos) if 0.1 <= p <= 0.9))
+    assert d["thickness_max_mm"] == pytest.approx(max(d["thickness_mm"]))
+    assert 0.1 <= d["thickness_min_pos"] <= 0.9
+    assert list(m.csv_row()) == list(SCALAR_COLUMNS)
+    assert list(m.thickness_row()) == list(THICKNESS_COLUMNS) == [f"thickness_{k:03d}" for k in range(1, 101)]
+    assert m.to_dict({"msp_brain_area_mm2": 1.5e4})["msp_brain_area_mm2"] == 1.5e4
+    with pytest.raises(ValueError, match="extra key 'area_mm2' would overwrite a measure"):
+        m.to_dict({"area_mm2": 1.0})
+    # labels 1-5 cover the mask, anterior = 1 on the anterior side
+    for s in SCHEMES:
+        lab = m.geometry.labels[s]
+        assert set(np.unique(lab[m.geometry.mask])) == {1, 2, 3, 4, 5} and not lab[~m.geometry.mask].any()
+        cols = [np.nonzero(lab == k)[1].mean() for k in (1, 5)]
+        assert cols[0] > cols[1]
+
+
+def test_laplace_and_medial_agree_away_from_the_tips(mni):
+    a = measure(mni[1], pixel_mm=1.0)
+    b = measure(mni[1], pixel_mm=1.0, thickness="laplace")
+    pos = (np.arange(100) + 0.5) / 100
+    mid = (pos >= 0.2) & (pos <= 0.8)
+    assert np.abs(a.thickness_mm[mid] - b.thickness_mm[mid]).max() < 0.5
+    assert b.geometry.streamlines is not None and len(b.geometry.streamlines) == 100
+    for line, t in zip(b.geometry.streamlines, b.thickness_mm):  # 1 mm pixels: a streamline's length is the value
+        assert np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1)) == pytest.approx(t, rel=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# the commands
+# ---------------------------------------------------------------------------------------------
+def test_cli_measure_mask(tmp_path, mni, capsys):
+    import cv2
+
+    image, ref, _ = mni
+    np.save(tmp_path / "ref.npy", ref)
+    np.save(tmp_path / "img.npy", image)
+    out = tmp_path / "out"
+    rc = main(["measure", "--mask", str(tmp_path / "ref.npy"), "--pixel-mm", "1", "--image", str(tmp_path / "img.npy"),
+               "--out", str(out)])
+    assert rc == 0
+    assert "jaxmesh measure: ref.npy: area" in capsys.readouterr().out
+    d = json.loads((out / "measures.json").read_text())
+    assert d == json.loads(json.dumps(measure(ref, pixel_mm=1.0).to_dict()))
+    for s in SCHEMES:
+        lab = cv2.imread(str(out / f"subdivisions_{s}.png"), cv2.IMREAD_UNCHANGED)
+        assert lab.dtype == np.uint8 and lab.shape == ref.shape
+        assert set(np.unique(lab)) == {0, 1, 2, 3, 4, 5} and np.array_equal(lab > 0, ref)
+    for name in ("qc.png", "thickness_profile.png"):
+        assert (out / name).stat().st_size > 10_000
+    assert not list(out.glob(".*tmp"))
+
+
+def test_cli_measure_nifti_uses_its_pixel_size(tmp_path):
+    nib = pytest.importorskip("nibabel")
+    m2 = bar(80, 12, shape=(50, 110))  # 80 cols x 12 rows, as a one-slice RAS volume (x, y, z)
+    vol = np.rot90(m2, k=-1)[None].astype(np.uint8)  # read_image takes volume[0] and turns it by rot90(k=1)
+    affine = np.diag([1.0, 2.0, 1.0, 1.0])  # y (the slice's columns) 2 mm, z (its rows) 1 mm
+    nib.save(nib.Nifti1Image(vol, affine), str(tmp_path / "cc.nii.gz"))
+    rc = main(["measure", "--mask", str(tmp_path / "cc.nii.gz"), "--out", str(tmp_path / "o")])
+    assert rc == 0
+    d = json.loads((tmp_path / "o" / "measures.json").read_text())
+    assert d["pixel_mm"] == [1.0, 2.0]
+    assert d["length_mm"] == pytest.approx(160.0, abs=2.0) and d["thickness_mean_mm"] == pytest.approx(12, abs=1.0)
+    rc = main(["measure", "--mask", str(tmp_path / "cc.nii.gz"), "--pixel-mm", "1", "--out", str(tmp_path / "o1")])
+    assert rc == 0 and json.loads((tmp_path / "o1" / "measures.json").read_text())["pixel_mm"] == 1.0
+
+
+def test_cli_measure_mesh_and_errors(tmp_path, capsys):
+    mesh = jm.ribbon(n_medial=21, length=200.0, width=40.0, center=(128.0, 128.0))
+    jm.save_mesh(tmp_path / "mesh.json", mesh)
+    rc = main(["measure", "--mesh", str(tmp_path / "mesh.json"), "--pixel-mm", "0.5", "--anterior", "left",
+               "--thickness", "laplace", "--shape", "256,256", "--out", str(tmp_path / "m")])
+    assert rc == 0
+    d = json.loads((tmp_path / "m" / "measures.json").read_text())
+    assert d["length_mm"] == pytest.approx(100.0) and d["anterior"] == "left"
+    assert np.allclose(d["thickness_mm"][10:90], 20.0, atol=0.2)
+    capsys.readouterr()
+    assert main(["measure", "--mesh", str(tmp_path / "mesh.json"), "--out", str(tmp_path / "x")]) == 2
+    assert "--pixel-mm is required with --mesh" in capsys.readouterr().err
+    np.save(tmp_path / "two.npy", two_bars())
+    assert main(["measure", "--mask", str(tmp_path / "two.npy"), "--pixel-mm", "1", "--out", str(tmp_path / "y")]) == 2
+    assert "2 connected components" in capsys.readouterr().err
+    assert not (tmp_path / "y").exists()
+    with pytest.raises(SystemExit):
+        main(["measure", "--mask", str(tmp_path / "two.npy"), "--pixel-mm", "0", "--out", str(tmp_path / "z")])
+
+
+def test_cli_report(tmp_path, capsys):
+    from jaxmesh.data import load_mni_slice
+
+    rows, thick = [], []
+    for x in range(3):
+        m = measure(load_mni_slice(x)[1], pixel_mm=1.0)
+        rows.append({"subject": f"s{x}", "status": "ok", **m.csv_row()})
+        thick.append({"subject": f"s{x}", **m.thickness_row()})
+    rows.append({"subject": "bad", "status": "error", **{c: "" for c in SCALAR_COLUMNS}})
+    for name, table in (("measures.csv", rows), ("thickness.csv", thick)):
+        with open(tmp_path / name, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(table[0]))
+            w.writeheader()
+            w.writerows(table)
+    assert main(["report", str(tmp_path)]) == 0
+    assert "3 subject(s), 1 left out" in capsys.readouterr().out
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert rep["n_subjects"] == 3 and rep["skipped"] == [{"subject": "bad", "reason": "status error"}]
+    assert rep["scalars"]["area_mm2"]["n"] == 3
+    assert rep["scalars"]["area_mm2"]["mean"] == pytest.approx(np.mean([r["area_mm2"] for r in rows[:3]]))
+    assert len(rep["thickness_sd_mm"]) == 100
+    assert (tmp_path / "thickness_profiles.png").stat().st_size > 10_000
+    assert "| area_mm2 | 3 |" in (tmp_path / "report.md").read_text()
+    (tmp_path / "thickness.csv").unlink()
+    assert main(["report", str(tmp_path)]) == 2
+    assert "thickness.csv" in capsys.readouterr().err
