@@ -386,3 +386,24 @@ def test_cli_report(tmp_path, capsys):
     (tmp_path / "thickness.csv").unlink()
     assert main(["report", str(tmp_path)]) == 2
     assert "thickness.csv" in capsys.readouterr().err
+
+
+def test_accuracy_script_quick(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "measure_accuracy.py"
+    spec = importlib.util.spec_from_file_location("measure_accuracy", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.main(["--quick", "--out", str(tmp_path)]) == 0
+    obj = json.loads((tmp_path / "accuracy.json").read_text())
+    (fit,) = obj["fits"]
+    assert fit["case"] == "MNI x=0" and fit["dice"] > 0.9
+    assert fit["area_err"] == pytest.approx(fit["area_mesh"] / fit["area_ref"] - 1)
+    assert {r["case"] for r in obj["medial_vs_laplace"]} == {"MNI x=0", "phantom 100"}
+    text = (tmp_path / "accuracy.md").read_text()
+    assert "| MNI x=0 | near |" in text and "known geometry" in text
+    for name in ("qc_mni_x0.png", "qc_mni_x0_laplace.png", "qc_mni_x0_fit.png", "profiles_mni.png",
+                 "medial_vs_laplace.png", "qc_phantom.png", "cohort/thickness_profiles.png", "cohort/report.md"):
+        assert (tmp_path / name).stat().st_size > 1000, name

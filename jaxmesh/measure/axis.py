@@ -31,7 +31,8 @@ on a square-ended annular sector). So at each end:
    the centred axis (its chord over the ``w`` before ``c``) and meets the outline
    square to it (its normal at the tip, from its chord over +-``max(r_cut / 4, 1 px)``),
    with end slopes equal to the distance between them; where that curve would leave the
-   outline, by the straight segment.
+   outline, by the straight segment; where that would too (a fitted mesh whose thin end
+   has collapsed), the axis keeps its own end.
 
 **Turning.** The net turning is taken on the polyline through the two tips and the 100
 thickness stations (1 % of the length apart), so that pixel-scale wiggles of the end
@@ -149,21 +150,25 @@ def _centre_end(line, outline, window, pixel):
     return out
 
 
-def _join(c, t, tip, out_dir, outline, pixel):
-    """Points (K, 2) from just after ``c`` to ``tip``: the Hermite curve of the module text, or the segment."""
+def _join(c, t, tip, out_dir, outline, pixel, rest):
+    """Points (K, 2) from just after ``c`` to the tip: the Hermite curve of the module text, else the segment, else
+    (when both leave the outline, as on a fitted mesh whose end has collapsed) the axis's own end ``rest``."""
     d = float(np.linalg.norm(tip - c))
     if d <= 1e-9:
         return tip[None]
     tau = np.linspace(0.0, 1.0, max(int(np.ceil(d / (0.25 * pixel))), 4) + 1)[1:, None]
-    curve = ((2 * tau**3 - 3 * tau**2 + 1) * c + (tau**3 - 2 * tau**2 + tau) * d * t
-             + (-2 * tau**3 + 3 * tau**2) * tip + (tau**3 - tau**2) * d * out_dir)
-    if not np.all(points_in_polygon(curve[:-1], outline)):
-        curve = c + tau * (tip - c)
-    curve[-1] = tip
-    return curve
+    hermite = ((2 * tau**3 - 3 * tau**2 + 1) * c + (tau**3 - 2 * tau**2 + tau) * d * t
+               + (-2 * tau**3 + 3 * tau**2) * tip + (tau**3 - tau**2) * d * out_dir)
+    for curve in (hermite, c + tau * (tip - c), rest):
+        if len(curve) and np.all(points_in_polygon(curve[:-1], outline)):
+            if curve is not rest:
+                curve[-1] = tip
+            return curve
+    raise ValueError("the medial axis cannot be joined to the outline inside it near an end (the mesh folds there); "
+                     "refit, or measure the mask instead (jm.rasterize(mesh, shape))")
 
 
-def _end(line, outline, pixel, r_cut, near):
+def _end(line, outline, pixel, r_cut, near, rest):
     """The axis beyond the end of ``line`` (which ends at the cut) to its tip, and ``line`` with its end centred."""
     window = max(r_cut, 2.0 * pixel)
     line = _centre_end(line, outline, window, pixel)
@@ -189,7 +194,7 @@ def _end(line, outline, pixel, r_cut, near):
                 out_dir = nrm if np.dot(nrm, tip - c) >= 0.0 else -nrm
             break
         depth *= 0.5
-    return _join(c, t, tip, out_dir, outline, pixel), line
+    return _join(c, t, tip, out_dir, outline, pixel, rest), line
 
 
 def end_on_outline(path, outline, *, pixel):
@@ -225,8 +230,10 @@ def end_on_outline(path, outline, *, pixel):
         raise ValueError("the medial axis leaves the outline near an end (the mesh folds there); refit, or measure "
                          "the mask instead (jm.rasterize(mesh, shape))")
     core = np.concatenate([ends[:1], p[(s > cut0) & (s < cut1)], ends[1:]])
-    head, core = _end(core[::-1], outline, pixel, r0, p[0])
-    tail, core = _end(core[::-1], outline, pixel, r1, p[-1])
+    rest0 = p[s < cut0][::-1]  # the axis's own ends beyond the cuts, outward
+    rest1 = p[s > cut1]
+    head, core = _end(core[::-1], outline, pixel, r0, p[0], rest0)
+    tail, core = _end(core[::-1], outline, pixel, r1, p[-1], rest1)
     return np.concatenate([head[::-1], core, tail])
 
 

@@ -53,7 +53,7 @@ def add_parsers(subparsers) -> None:
                     "four subdivision schemes) from a mask (meshed first) or a mesh.json. " + _MEASURE_HELP,
     )
     src = m.add_mutually_exclusive_group(required=True)
-    src.add_argument("--mask", help="mask: PNG/TIFF/JPEG, .npy or NIfTI (nonzero = object)")
+    src.add_argument("--mask", help="mask: PNG/TIFF/JPEG, .npy or NIfTI (pixels above half the maximum are the object)")
     src.add_argument("--mesh", help="mesh.json written by jaxmesh")
     m.add_argument("--pixel-mm", type=_pixel_arg, default=None,
                    help="pixel size in mm, S or ROW_MM,COL_MM (required unless --mask is NIfTI, whose own pixel "

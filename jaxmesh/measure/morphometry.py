@@ -263,7 +263,7 @@ def _binary(mask):
     if holes:
         n_holes = ndi.label(filled & ~m)[1]
         warnings.warn(f"the mask has {n_holes} hole(s) ({holes} px); they are filled: the measures describe its "
-                      "outer outline", stacklevel=3)
+                      "outer outline", stacklevel=4)
     return filled, holes
 
 
