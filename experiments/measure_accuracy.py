@@ -47,10 +47,10 @@ from scipy import ndimage as ndi
 import jaxmesh as jm
 from jaxmesh import data
 from jaxmesh.io import atomic_write, read_image, read_mask
-from jaxmesh.measure import SCALAR_COLUMNS, measure
-from jaxmesh.measure.figures import qc_figure
-from jaxmesh.measure.files import write_report
 from jaxmesh.metrics import dice
+from jaxmesh.morphometry import SCALAR_COLUMNS, measure
+from jaxmesh.morphometry.figures import qc_figure
+from jaxmesh.morphometry.files import write_report
 from jaxmesh.viz import save_figure
 
 STARTS = {

@@ -512,7 +512,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--out", required=True, help="output folder for mesh.json and deform.png")
     f.set_defaults(func=_cmd_deform)
 
-    from jaxmesh.measure.command import add_parsers  # jaxmesh measure, jaxmesh report
+    from jaxmesh.morphometry.command import add_parsers  # jaxmesh measure, jaxmesh report
 
     add_parsers(sub)
     return p

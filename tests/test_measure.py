@@ -1,4 +1,4 @@
-"""Corpus callosum morphometry (jaxmesh.measure): shapes whose answers are exact, invariances, files, commands.
+"""Corpus callosum morphometry (jm.measure, jaxmesh.morphometry): exact shapes, invariances, files, commands.
 
 The exact shapes are drawn at 4 px/mm (pixel_mm = 0.25), so that a binary mask's staircase stays well inside the
 tolerances, and compared in mm.
@@ -13,7 +13,7 @@ import pytest
 
 import jaxmesh as jm
 from jaxmesh.cli import main
-from jaxmesh.measure import SCALAR_COLUMNS, SCHEMES, THICKNESS_COLUMNS, measure
+from jaxmesh.morphometry import SCALAR_COLUMNS, SCHEMES, THICKNESS_COLUMNS, measure
 
 PX = 0.25  # mm per pixel: 4 px/mm
 R1, R2, SPAN = 14.0, 20.0, 150.0  # annular sector: radii (mm) and angle (degrees), radial end cuts

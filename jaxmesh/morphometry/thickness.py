@@ -1,11 +1,11 @@
 """Thickness profiles two ways: along the medial normals, and along Laplace streamlines.
 
 Both methods measure at the same stations: the points of the medial axis at arc length
-``(k + 1/2) / 100`` of its length from the anterior end (:func:`jaxmesh.measure.axis.stations`),
+``(k + 1/2) / 100`` of its length from the anterior end (:func:`jaxmesh.morphometry.axis.stations`),
 so that their profiles compare point for point. Points are in the canonical frame of
-:mod:`jaxmesh.measure.morphometry` (``(x, y)`` mm, ``x`` anterior, ``y`` superior).
+:mod:`jaxmesh.morphometry.measures` (``(x, y)`` mm, ``x`` anterior, ``y`` superior).
 
-``"medial"`` (the default of :func:`jaxmesh.measure.measure`)
+``"medial"`` (the default of :func:`jaxmesh.morphometry.measure`)
     The medial model's thickness: the length of the chord through the station along the
     axis normal, from where it first leaves the outline on one side to where it first
     leaves it on the other, each on its own side of the axis (see

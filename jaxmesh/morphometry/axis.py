@@ -1,6 +1,6 @@
 """The medial axis as a measuring line: ended on the outline, stations, turning and bending.
 
-All points are in the canonical frame of :mod:`jaxmesh.measure.morphometry`: ``(x, y)`` mm,
+All points are in the canonical frame of :mod:`jaxmesh.morphometry.measures`: ``(x, y)`` mm,
 ``x`` toward anterior, ``y`` toward superior. Runs in numpy, outside jit.
 
 **Ending the axis on the outline.** A skeleton (or a mesh's medial chain) is reliable

@@ -13,7 +13,7 @@ The measures are taken on two curves: the **outline** (a closed polygon) and the
   ``medial[-1]``, right nodes reversed) and the axis is its chain of medial nodes.
 
 The axis is then ended on the outline at both ends by one rule
-(:mod:`jaxmesh.measure.axis`: cut where the arc distance from the end reaches two
+(:mod:`jaxmesh.morphometry.axis`: cut where the arc distance from the end reaches two
 inscribed radii, extended straight along its tangent to the outline), so that flat and
 rounded ends are both measured to their true tip. Everything is computed in a
 *canonical frame*: ``(x, y)`` in mm, ``x`` toward anterior (``+col`` when
@@ -26,7 +26,7 @@ measured with the mirrored ``anterior`` gives the same numbers exactly.
   ``4 pi area / perimeter^2`` (1 for a disc).
 - ``length_mm``: the arc length of the axis from tip to tip.
 - ``thickness_mm``: 100 values, the k-th at arc length ``(k + 1/2) / 100`` of the axis
-  from the anterior tip, by the method ``thickness`` (:mod:`jaxmesh.measure.thickness`;
+  from the anterior tip, by the method ``thickness`` (:mod:`jaxmesh.morphometry.thickness`;
   default ``"medial"``: the chord along the axis normal). ``thickness_mean_mm`` is
   their mean; ``thickness_max_mm`` is the largest value, and ``thickness_min_mm`` the
   smallest over the stations from 10 % to 90 % of the length (the profile falls to zero
@@ -36,7 +36,7 @@ measured with the mirrored ``anterior`` gives the same numbers exactly.
   the signed exterior angles of the polyline through its tips and its 100 stations),
   divided by its length. ``bending_angle_deg``: the angle
   between the chords of its first and last 10 %.
-- ``subdivisions``: five areas per scheme (:mod:`jaxmesh.measure.subdivisions`).
+- ``subdivisions``: five areas per scheme (:mod:`jaxmesh.morphometry.subdivisions`).
 
 Masks: nonzero pixels are the object. A mask of more than one 4-connected component is
 an error (which one is the corpus callosum is not ours to guess). Holes are filled, with
@@ -161,7 +161,7 @@ class Measures:
         Pixels added by filling holes of a mask (0 for a mesh).
     chords_repaired : int
         Medial chord halves measured to the nearest point of their side because the normal slipped past the inner
-        corner of a tight bend (:func:`jaxmesh.measure.thickness.medial_thickness`).
+        corner of a tight bend (:func:`jaxmesh.morphometry.thickness.medial_thickness`).
     geometry : MeasureGeometry
     mesh : Mesh
         The mesh measured (the input, or the mesh made from the mask).
@@ -352,7 +352,7 @@ def measure(mesh_or_mask, *, pixel_mm, anterior="right", thickness="medial", n_m
         The image direction of the anterior end: ``"right"`` is ``+col`` (jaxmesh's slices), ``"left"`` is ``-col``.
         Superior is always up (``-row``).
     thickness : {"medial", "laplace"}
-        The thickness method (:mod:`jaxmesh.measure.thickness`).
+        The thickness method (:mod:`jaxmesh.morphometry.thickness`).
     n_medial : int
         Medial nodes of the mesh made from a mask (``Measures.mesh``; the measures themselves use the meshing's
         full-resolution outline and axis).
@@ -381,7 +381,7 @@ def measure(mesh_or_mask, *, pixel_mm, anterior="right", thickness="medial", n_m
     Examples
     --------
     >>> import numpy as np, jaxmesh as jm
-    >>> from jaxmesh.measure import measure
+    >>> from jaxmesh.morphometry import measure
     >>> rr, cc = np.mgrid[:100, :200]
     >>> bar = (np.abs(rr - 50) <= 11) & (np.abs(cc - 100) <= 79)          # 160 x 24 px
     >>> m = measure(bar, pixel_mm=0.25)                                    # 40 x 6 mm

@@ -2,7 +2,7 @@
 
 Every function here works in one Cartesian frame: points are ``(x, y)`` with ``x`` toward
 anterior and ``y`` toward superior, in mm (the *canonical frame* of
-:mod:`jaxmesh.measure.morphometry`). Polygons are closed implicitly: ``poly[-1]`` joins
+:mod:`jaxmesh.morphometry.measures`). Polygons are closed implicitly: ``poly[-1]`` joins
 ``poly[0]``, and no point is repeated.
 """
 

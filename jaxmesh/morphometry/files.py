@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .morphometry import SCALAR_COLUMNS, THICKNESS_COLUMNS
+from .measures import SCALAR_COLUMNS, THICKNESS_COLUMNS
 from .subdivisions import SCHEMES
 
 __all__ = ["COHORT_FIGURE", "read_cohort", "subdivision_files", "write_measures", "write_report"]
@@ -51,7 +51,7 @@ def write_measures(out, measures, *, image=None, extra=None, title=None) -> list
     """Write a subject's measure files into the folder ``out``; return their paths.
 
     Files: ``subdivisions_<scheme>.png`` (uint8 labels 1-5, anterior = 1, 0 outside, the measured mask's shape),
-    ``qc.png`` (:func:`jaxmesh.measure.figures.qc_figure`), ``thickness_profile.png`` and, last,
+    ``qc.png`` (:func:`jaxmesh.morphometry.figures.qc_figure`), ``thickness_profile.png`` and, last,
     ``measures.json`` (:meth:`Measures.to_dict` with ``extra``).
 
     Parameters

@@ -1,6 +1,6 @@
 """The standard corpus callosum subdivisions, five regions each, anterior first.
 
-Points are in the canonical frame of :mod:`jaxmesh.measure.morphometry`: ``(x, y)`` mm with
+Points are in the canonical frame of :mod:`jaxmesh.morphometry.measures`: ``(x, y)`` mm with
 ``x`` toward anterior and ``y`` toward superior. ``A`` and ``P`` are the most anterior and
 the most posterior points of the outline (largest and smallest ``x``; where several points
 tie within 1e-9 of the outline's size, their mean), ``D = |A - P|`` and ``u = (A - P) / D``.

@@ -18,7 +18,7 @@ _MEASURE_HELP = """Writes DIR/measures.json (area_mm2, perimeter_mm, circularity
 anterior -> posterior, thickness_mean_mm, thickness_min_mm/_pos, thickness_max_mm/_pos, curvature_deg_per_mm,
 bending_angle_deg, subdivisions {witelson, hofer_frahm, angular, equal_axis}: 5 areas each, anterior first,
 pixel_mm, anterior), DIR/subdivisions_<scheme>.png (uint8 labels 1-5, anterior = 1), DIR/qc.png and
-DIR/thickness_profile.png. How each number is measured: `python -c "import jaxmesh.measure.morphometry as m;
+DIR/thickness_profile.png. How each number is measured: `python -c "import jaxmesh.morphometry.measures as m;
 help(m)"`."""
 
 
@@ -44,7 +44,7 @@ def _shape_arg(text):
 
 def add_parsers(subparsers) -> None:
     """Register ``measure`` and ``report`` on the ``jaxmesh`` command's ``subparsers``."""
-    from .morphometry import ANTERIOR, DEFAULT_N_MEDIAL
+    from .measures import ANTERIOR, DEFAULT_N_MEDIAL
     from .thickness import THICKNESS_METHODS
 
     m = subparsers.add_parser(
@@ -120,7 +120,7 @@ def run_measure(args) -> int:
     from jaxmesh.io import read_image, read_mask
 
     from .files import subdivision_files, write_measures
-    from .morphometry import measure
+    from .measures import measure
 
     out = Path(args.out)
     source = Path(args.mask or args.mesh)
