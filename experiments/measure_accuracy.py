@@ -154,7 +154,8 @@ def run(quick: bool, out: Path, extra=()):
             fit_mask = measure(mask, pixel_mm=px, anterior=ant)
             row = dict(case=case.name, dataset=case.dataset, real=case.real, start=start, seconds=seconds,
                        init_dice=dice(init, case.reference), dice=dice(mask, case.reference),
-                       offset_px=boundary_offset(fit_mesh.geometry.outline, case.reference))
+                       offset_px=boundary_offset(fit_mesh.geometry.outline, case.reference),
+                       measured_on=fit_mesh.measured_on)
             for tag, m in (("ref", ref_m), ("mesh", fit_mesh), ("mask", fit_mask)):
                 row.update({f"{k}_{tag}": v for k, v in _three(m).items()})
             if case.truth:
@@ -262,13 +263,14 @@ def write_tables(rows, refs, own_mesh, n_cohort, out: Path, quick: bool, seconds
              "never read the reference (see the script). Measures: `jm.measure(...)` with its defaults (medial "
              f"thickness). Target on real references: area within {100 * TARGET_AREA:.0f} % and mean thickness within "
              f"{TARGET_THICKNESS} mm. Offset: mean signed distance of the fitted outline from the reference "
-             "boundary, px (> 0 outside).", "",
+             "boundary, px (> 0 outside). A fitted mesh that folds is measured by its rasterized mask (marked).", "",
              "| case | start | Dice | area ref mm² | area fit | err % | length ref mm | length fit | err % | "
              "thickness ref mm | thickness fit | diff mm | offset px | fit mask area err % | target |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for r in rows:
         lines.append(
-            f"| {r['case']} | {r['start']} | {r['dice']:.3f} | {r['area_ref']:.1f} | {r['area_mesh']:.1f} | "
+            f"| {r['case']} | {r['start']}{'' if r['measured_on'] == 'mesh' else ' (mesh folds: its mask)'} | "
+            f"{r['dice']:.3f} | {r['area_ref']:.1f} | {r['area_mesh']:.1f} | "
             f"{100 * r['area_err']:+.1f} | {r['length_ref']:.1f} | {r['length_mesh']:.1f} | "
             f"{100 * r['length_err']:+.1f} | {r['thickness_ref']:.2f} | {r['thickness_mesh']:.2f} | "
             f"{r['thickness_diff']:+.2f} | {r['offset_px']:+.2f} | {100 * (r['area_mask'] / r['area_ref'] - 1):+.1f} | "

@@ -225,7 +225,7 @@ def test_bad_masks(mask, match):
         measure(mask, pixel_mm=1.0)
 
 
-def test_folded_mesh_is_an_error():
+def test_folded_mesh_is_measured_by_its_mask():
     mesh = jm.ribbon(n_medial=11, length=100.0, width=20.0, center=(50.0, 80.0))
     x = np.asarray(mesh.x).copy()
     left, right = np.asarray(mesh.left), np.asarray(mesh.right)
@@ -234,8 +234,13 @@ def test_folded_mesh_is_an_error():
 
     import jax.numpy as jnp
 
-    with pytest.raises(ValueError, match=r"the mesh's outline crosses itself"):
-        measure(dataclasses.replace(mesh, x=jnp.asarray(x, mesh.x.dtype)), pixel_mm=1.0)
+    folded = dataclasses.replace(mesh, x=jnp.asarray(x, mesh.x.dtype))
+    with pytest.warns(UserWarning, match=r"the mesh's outline crosses itself \(boundary edges .*\); it folds.*"
+                      r"measuring its rasterized mask instead"):
+        m = measure(folded, pixel_mm=1.0, shape=(100, 160))
+    assert m.measured_on == "mask of the folded mesh" and m.mesh is folded
+    assert np.array_equal(m.geometry.mask, jm.rasterize(folded, (100, 160)))
+    assert measure(mesh, pixel_mm=1.0).measured_on == "mesh"
 
 
 # ---------------------------------------------------------------------------------------------

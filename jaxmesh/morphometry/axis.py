@@ -44,6 +44,7 @@ from __future__ import annotations
 import numpy as np
 
 from .geometry import (
+    FoldError,
     arclength,
     distance_to_polyline,
     insert_point,
@@ -164,7 +165,7 @@ def _join(c, t, tip, out_dir, outline, pixel, rest):
             if curve is not rest:
                 curve[-1] = tip
             return curve
-    raise ValueError("the medial axis cannot be joined to the outline inside it near an end (the mesh folds there); "
+    raise FoldError("the medial axis cannot be joined to the outline inside it near an end (the mesh folds there); "
                      "refit, or measure the mask instead (jm.rasterize(mesh, shape))")
 
 
@@ -177,7 +178,7 @@ def _end(line, outline, pixel, r_cut, near, rest):
     t = _direction(line, window)
     chord = _chord(outline, c, tangent_at(line, s, [s[-1]], pixel)[0])
     if chord is None:
-        raise ValueError("the medial axis leaves the outline near an end (the mesh folds there); refit, or measure "
+        raise FoldError("the medial axis leaves the outline near an end (the mesh folds there); refit, or measure "
                          "the mask instead (jm.rasterize(mesh, shape))")
     tip = _arc_midpoint(outline, chord[0], chord[1], near)
     half = max(0.25 * r_cut, pixel)
@@ -227,7 +228,7 @@ def end_on_outline(path, outline, *, pixel):
         cut0, cut1 = mid - pixel, mid + pixel
     ends = point_at(p, s, [cut0, cut1])
     if not np.all(points_in_polygon(ends, outline)):
-        raise ValueError("the medial axis leaves the outline near an end (the mesh folds there); refit, or measure "
+        raise FoldError("the medial axis leaves the outline near an end (the mesh folds there); refit, or measure "
                          "the mask instead (jm.rasterize(mesh, shape))")
     core = np.concatenate([ends[:1], p[(s > cut0) & (s < cut1)], ends[1:]])
     rest0 = p[s < cut0][::-1]  # the axis's own ends beyond the cuts, outward

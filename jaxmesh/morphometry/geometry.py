@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
+    "FoldError",
     "arclength",
     "clip_halfplane",
     "distance_to_polyline",
@@ -24,6 +25,11 @@ __all__ = [
     "smooth_closed",
     "tangent_at",
 ]
+
+
+class FoldError(ValueError):
+    """A mesh's outline or medial axis folds (crosses itself, or leaves the outline): it has no well-defined
+    inside there. :func:`jaxmesh.measure` then measures the mesh's rasterized mask instead."""
 
 
 def polygon_area(poly) -> float:

@@ -38,6 +38,11 @@ measured with the mirrored ``anterior`` gives the same numbers exactly.
   between the chords of its first and last 10 %.
 - ``subdivisions``: five areas per scheme (:mod:`jaxmesh.morphometry.subdivisions`).
 
+A mesh that folds (its outline crosses itself, or its medial axis leaves the outline where
+it is measured) has no well-defined inside there; it is then measured by its rasterized
+mask (:func:`jaxmesh.rasterize`, the even-odd rule: the mask ``segment`` writes; its
+largest piece), with a warning, and ``Measures.measured_on`` says so.
+
 Masks: nonzero pixels are the object. A mask of more than one 4-connected component is
 an error (which one is the corpus callosum is not ours to guess). Holes are filled, with
 a warning: the measures describe the outer outline of a simply connected object (as
@@ -54,7 +59,7 @@ import numpy as np
 from scipy import ndimage as ndi
 
 from .axis import N_STATIONS, bending_angle, end_on_outline, stations, turning_angle
-from .geometry import arclength, insert_point, polygon_area, polygon_perimeter, smooth_closed
+from .geometry import FoldError, arclength, insert_point, polygon_area, polygon_perimeter, smooth_closed
 from .subdivisions import SCHEMES, subdivide
 from .thickness import LAPLACE_STEP, THICKNESS_METHODS, laplace_thickness, medial_thickness
 
@@ -159,6 +164,8 @@ class Measures:
         ``"medial"`` or ``"laplace"``.
     holes_filled_px : int
         Pixels added by filling holes of a mask (0 for a mesh).
+    measured_on : str
+        ``"mask"``, ``"mesh"``, or ``"mask of the folded mesh"`` (see the module docstring).
     chords_repaired : int
         Medial chord halves measured to the nearest point of their side because the normal slipped past the inner
         corner of a tight bend (:func:`jaxmesh.morphometry.thickness.medial_thickness`).
@@ -185,6 +192,7 @@ class Measures:
     thickness_method: str
     holes_filled_px: int
     chords_repaired: int
+    measured_on: str
     geometry: MeasureGeometry = dataclasses.field(repr=False)
     mesh: object = dataclasses.field(repr=False)
 
@@ -279,7 +287,7 @@ def _simple_polygon_check(poly):
     adjacent = (np.abs(i - j) <= 1) | (np.abs(i - j) == n - 1)
     if np.any(~adjacent):
         k = int(np.nonzero(~adjacent)[0][0])
-        raise ValueError(f"the mesh's outline crosses itself (boundary edges {int(i[k])} and {int(j[k])}); it folds: "
+        raise FoldError(f"the mesh's outline crosses itself (boundary edges {int(i[k])} and {int(j[k])}); it folds: "
                          "refit, or measure its mask (jm.rasterize(mesh, shape))")
 
 
@@ -370,13 +378,12 @@ def measure(mesh_or_mask, *, pixel_mm, anterior="right", thickness="medial", n_m
     ------
     ValueError
         For a bad ``pixel_mm``, ``anterior``, ``thickness`` or ``laplace_step``; an empty, non-2D, NaN or
-        multi-component mask; a mesh whose outline crosses itself or whose axis leaves its outline; or a mask too
-        small for ``n_medial`` (see :func:`jaxmesh.mesh_from_mask`).
+        multi-component mask; or a mask too small for ``n_medial`` (see :func:`jaxmesh.mesh_from_mask`).
 
     Warns
     -----
     UserWarning
-        When a mask's holes are filled.
+        When a mask's holes are filled, and when a folded mesh is measured by its mask.
 
     Examples
     --------
@@ -397,12 +404,26 @@ def measure(mesh_or_mask, *, pixel_mm, anterior="right", thickness="medial", n_m
         raise ValueError(f"thickness={thickness!r} is unknown; choose one of {THICKNESS_METHODS}")
     if isinstance(laplace_step, bool) or not (np.isfinite(laplace_step) and laplace_step > 0):
         raise ValueError(f"laplace_step={laplace_step!r} must be a positive number of pixels (default {LAPLACE_STEP})")
-    pix = min(sizes)
-    if isinstance(mesh_or_mask, jm.Mesh):
-        outline, axis, frame, mask, holes, mesh = _from_mesh(mesh_or_mask, anterior, sizes, shape)
-    else:
-        outline, axis, frame, mask, holes, mesh = _from_mask(mesh_or_mask, anterior, sizes, n_medial)
+    opts = dict(anterior=anterior, sizes=sizes, thickness=thickness, step=laplace_step)
+    if not isinstance(mesh_or_mask, jm.Mesh):
+        return _measure(*_from_mask(mesh_or_mask, anterior, sizes, n_medial), measured_on="mask", **opts)
+    try:
+        return _measure(*_from_mesh(mesh_or_mask, anterior, sizes, shape), measured_on="mesh", **opts)
+    except FoldError as e:
+        warnings.warn(f"{e}; measuring its rasterized mask instead", stacklevel=2)
+    x = np.asarray(mesh_or_mask.x, np.float64)
+    if shape is None:
+        shape = (int(np.ceil(x[:, 0].max())) + 3, int(np.ceil(x[:, 1].max())) + 3)
+    mask = jm.rasterize(mesh_or_mask, shape)
+    lab, n = ndi.label(mask)
+    if n > 1:  # a fold can pinch off a sliver: keep the largest piece
+        mask = lab == int(np.argmax(np.bincount(lab.ravel())[1:])) + 1
+    outline, axis, frame, mask, holes, _ = _from_mask(mask, anterior, sizes, n_medial)
+    return _measure(outline, axis, frame, mask, holes, mesh_or_mask, measured_on="mask of the folded mesh", **opts)
 
+
+def _measure(outline, axis, frame, mask, holes, mesh, *, measured_on, anterior, sizes, thickness, step):
+    pix = min(sizes)
     axis = end_on_outline(axis, outline, pixel=pix)
     outline, ia = insert_point(outline, axis[0])
     outline = np.roll(outline, -ia, axis=0)
@@ -417,7 +438,7 @@ def measure(mesh_or_mask, *, pixel_mm, anterior="right", thickness="medial", n_m
     prof, chords, repaired = medial_thickness(pts, nrm, outline, tip)
     lines = None
     if thickness == "laplace":
-        prof, lines = laplace_thickness(pts, outline, tip, step=laplace_step * pix)
+        prof, lines = laplace_thickness(pts, outline, tip, step=step * pix)
     pos = (np.arange(N_STATIONS) + 0.5) / N_STATIONS
     window = np.nonzero((pos >= _MIN_WINDOW[0]) & (pos <= _MIN_WINDOW[1]))[0]
     kmin = int(window[np.argmin(prof[window])])
@@ -444,6 +465,5 @@ def measure(mesh_or_mask, *, pixel_mm, anterior="right", thickness="medial", n_m
     return Measures(
         **values, thickness_mm=np.asarray(prof, np.float64), subdivisions={s: subs[s].areas for s in SCHEMES},
         pixel_mm=sizes, anterior=anterior, thickness_method=thickness, holes_filled_px=int(holes),
-        chords_repaired=int(repaired),
-        geometry=geometry, mesh=mesh,
+        chords_repaired=int(repaired), measured_on=measured_on, geometry=geometry, mesh=mesh,
     )

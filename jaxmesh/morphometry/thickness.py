@@ -34,7 +34,7 @@ from scipy import sparse
 from scipy.sparse.linalg import spsolve
 from scipy.spatial import cKDTree
 
-from .geometry import line_crossings, points_in_polygon, polygon_perimeter
+from .geometry import FoldError, line_crossings, points_in_polygon, polygon_perimeter
 
 __all__ = ["LAPLACE_STEP", "MAX_LAPLACE_NODES", "THICKNESS_METHODS", "laplace_thickness", "medial_thickness"]
 
@@ -80,7 +80,7 @@ def medial_thickness(points, normals, outline, tip):
     outside = np.nonzero(n_pos % 2 == 0)[0]
     if outside.size:
         k = int(outside[0])
-        raise ValueError(f"thickness station {k + 1} (at {(k + 0.5) / len(points):.1%} of the axis) lies outside "
+        raise FoldError(f"thickness station {k + 1} (at {(k + 0.5) / len(points):.1%} of the axis) lies outside "
                          "the outline, so the mesh folds there; refit, or measure the mask instead "
                          "(jm.rasterize(mesh, shape))")
     side = (np.arange(len(outline)) >= tip).astype(np.int64)  # the side of each edge
