@@ -412,3 +412,16 @@ def test_accuracy_script_quick(tmp_path):
     for name in ("qc_mni_x0.png", "qc_mni_x0_laplace.png", "qc_mni_x0_fit.png", "profiles_mni.png",
                  "medial_vs_laplace.png", "qc_phantom.png", "cohort/thickness_profiles.png", "cohort/report.md"):
         assert (tmp_path / name).stat().st_size > 1000, name
+
+
+def test_fitted_mesh_that_folds_at_an_end():
+    """A real fit (phantom 106, the accuracy script's near start) that folded its genu: measured by its mask."""
+    from pathlib import Path
+
+    mesh = jm.load_mesh(Path(__file__).parent / "data" / "folded_fit_mesh.json")
+    with pytest.warns(UserWarning, match=r"it folds.*measuring its rasterized mask instead"):
+        m = measure(mesh, pixel_mm=1.0, shape=(96, 144))
+    assert m.measured_on == "mask of the folded mesh"
+    mask = jm.rasterize(mesh, (96, 144))
+    assert m.area_mm2 == pytest.approx(mask.sum(), rel=0.02)
+    assert np.all(np.isfinite(m.thickness_mm)) and m.thickness_mm.min() > 0

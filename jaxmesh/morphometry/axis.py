@@ -32,7 +32,7 @@ on a square-ended annular sector). So at each end:
    square to it (its normal at the tip, from its chord over +-``max(r_cut / 4, 1 px)``),
    with end slopes equal to the distance between them; where that curve would leave the
    outline, by the straight segment; where that would too (a fitted mesh whose thin end
-   has collapsed), the axis keeps its own end.
+   has collapsed), the axis keeps its own end, up to where it first crosses the outline.
 
 **Turning.** The net turning is taken on the polyline through the two tips and the 100
 thickness stations (1 % of the length apart), so that pixel-scale wiggles of the end
@@ -160,13 +160,23 @@ def _join(c, t, tip, out_dir, outline, pixel, rest):
     tau = np.linspace(0.0, 1.0, max(int(np.ceil(d / (0.25 * pixel))), 4) + 1)[1:, None]
     hermite = ((2 * tau**3 - 3 * tau**2 + 1) * c + (tau**3 - 2 * tau**2 + tau) * d * t
                + (-2 * tau**3 + 3 * tau**2) * tip + (tau**3 - tau**2) * d * out_dir)
-    for curve in (hermite, c + tau * (tip - c), rest):
-        if len(curve) and np.all(points_in_polygon(curve[:-1], outline)):
-            if curve is not rest:
-                curve[-1] = tip
+    for curve in (hermite, c + tau * (tip - c)):
+        if np.all(points_in_polygon(curve[:-1], outline)):
+            curve[-1] = tip
             return curve
-    raise FoldError("the medial axis cannot be joined to the outline inside it near an end (the mesh folds there); "
-                     "refit, or measure the mask instead (jm.rasterize(mesh, shape))")
+    # the axis's own end, up to where it first leaves the outline (it can, where the outline was smoothed)
+    line = np.concatenate([c[None], rest])
+    inside = points_in_polygon(line, outline)
+    out = np.nonzero(~inside[1:])[0]
+    if out.size == 0 or out[0] == len(rest) - 1:
+        return rest
+    k = int(out[0])  # segment line[k] -> line[k + 1] leaves the outline
+    lam = line_crossings(line[k][None], (line[k + 1] - line[k])[None], outline)[0]
+    lam = lam[np.isfinite(lam) & (lam > 0.0) & (lam <= 1.0)]
+    if not inside[k] or lam.size == 0:
+        raise FoldError("the medial axis cannot be joined to the outline inside it near an end (the mesh folds "
+                        "there); refit, or measure the mask instead (jm.rasterize(mesh, shape))")
+    return np.concatenate([rest[:k], (line[k] + lam.min() * (line[k + 1] - line[k]))[None]])
 
 
 def _end(line, outline, pixel, r_cut, near, rest):

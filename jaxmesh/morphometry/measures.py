@@ -390,10 +390,10 @@ def measure(mesh_or_mask, *, pixel_mm, anterior="right", thickness="medial", n_m
     >>> import numpy as np, jaxmesh as jm
     >>> from jaxmesh.morphometry import measure
     >>> rr, cc = np.mgrid[:100, :200]
-    >>> bar = (np.abs(rr - 50) <= 11) & (np.abs(cc - 100) <= 79)          # 160 x 24 px
+    >>> bar = (rr >= 38) & (rr < 62) & (cc >= 20) & (cc < 180)             # 160 x 24 px
     >>> m = measure(bar, pixel_mm=0.25)                                    # 40 x 6 mm
-    >>> round(m.length_mm, 1), round(m.thickness_mean_mm, 1)
-    (40.0, 6.0)
+    >>> round(m.length_mm, 1), round(m.thickness_mean_mm, 1), round(m.area_mm2)
+    (40.0, 6.0, 240)
     """
     import jaxmesh as jm
 
