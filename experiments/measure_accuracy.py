@@ -19,7 +19,7 @@ x0.95; far: -4/-8 px, 6 degrees, x0.9), as in experiments/cc_segmentation.py. Th
 ``jm.segment(image, init)`` with its defaults (the dynamic fit, n_medial = 30).
 
 For each case and start: area, length and mean thickness of the fitted mesh
-(``jm.measure(mesh)``) and of the fitted mask (``jm.measure(mask)``) against the reference
+(``jm.measure(mesh)``) and of the fitted mask (its largest piece) against the reference
 mask's (``jm.measure(reference)``); Dice; and the mean signed distance of the fitted outline
 from the reference boundary (positive outside), which explains an area bias. Also: the
 reference mask against its own mesh (n_medial = 30 and 60: what the mesh's polygon costs), the
@@ -124,6 +124,12 @@ def boundary_offset(outline_px, reference) -> float:
     return float(np.mean(ndi.map_coordinates(sd, [r, c], order=1)))
 
 
+def largest(mask):
+    """The largest 4-connected piece of a mask (a fit that folds can pinch off a few pixels)."""
+    lab, n = ndi.label(mask)
+    return mask if n <= 1 else lab == int(np.argmax(np.bincount(lab.ravel())[1:])) + 1
+
+
 def _three(m):
     return dict(area=m.area_mm2, length=m.length_mm, thickness=m.thickness_mean_mm)
 
@@ -151,7 +157,7 @@ def run(quick: bool, out: Path, extra=()):
             mask, mesh, info = jm.segment(case.image, init)
             seconds = time.perf_counter() - t0
             fit_mesh = measure(mesh, pixel_mm=px, anterior=ant, shape=case.image.shape)
-            fit_mask = measure(mask, pixel_mm=px, anterior=ant)
+            fit_mask = measure(largest(mask), pixel_mm=px, anterior=ant)
             row = dict(case=case.name, dataset=case.dataset, real=case.real, start=start, seconds=seconds,
                        init_dice=dice(init, case.reference), dice=dice(mask, case.reference),
                        offset_px=boundary_offset(fit_mesh.geometry.outline, case.reference),
