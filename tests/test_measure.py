@@ -393,13 +393,15 @@ def test_cli_report(tmp_path, capsys):
     assert "thickness.csv" in capsys.readouterr().err
 
 
-def test_accuracy_script_quick(tmp_path):
+def test_accuracy_script_quick(tmp_path, monkeypatch):
     import importlib.util
+    import sys
     from pathlib import Path
 
     path = Path(__file__).resolve().parents[1] / "experiments" / "measure_accuracy.py"
     spec = importlib.util.spec_from_file_location("measure_accuracy", path)
     module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, module)  # its dataclass looks itself up there
     spec.loader.exec_module(module)
     assert module.main(["--quick", "--out", str(tmp_path)]) == 0
     obj = json.loads((tmp_path / "accuracy.json").read_text())
