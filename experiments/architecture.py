@@ -35,7 +35,7 @@ LAYERS = (
     ("dynamics", ("integrators", "stability", "simulate", "actuation", "pose")),
     ("shape, meshing, equilibrium", ("shape", "meshing", "equilibrium")),
     ("fitting", ("fitting",)),
-    ("volume, measures", ("volume", "measure")),
+    ("volume, measures", ("volume", "morphometry")),
     ("commands", ("cli", "bench", "cohort", "studio", "__main__")),
 )
 

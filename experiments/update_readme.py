@@ -174,6 +174,18 @@ def build() -> str:
               "divergence was caught and reported (the tests assert it).", "", totals, "",
               _details("the whole stability table", body), ""]
 
+    # morphometry -------------------------------------------------------------------------------
+    ma = _read("results/measure/accuracy.md")
+    parts += ["### Morphometry accuracy", "",
+              "`python experiments/measure_accuracy.py` (results/measure/accuracy.md): area, length and mean "
+              "thickness of jaxmesh's fitted mesh (`jm.segment` from starts that never read the reference, then "
+              "`jm.measure`) against the same numbers measured on the reference mask.", "",
+              "\n".join(line for line in ma.splitlines() if line.startswith(("Target met", "Command"))), "",
+              _details("every case", _tables(ma)[0]), "",
+              "| QC: medial axis, 100 thickness chords, Witelson subdivisions | thickness profiles |", "|---|---|",
+              f"| {_img('results/measure/qc_mni_x0_fit.png', 'measure qc', 400)} | "
+              f"{_img('results/measure/profiles_mni.png', 'thickness profiles', 400)} |", ""]
+
     # cohorts on Dask ---------------------------------------------------------------------------
     c = _read("results/cohort/cohort_scale.md")
     ct = _tables(c)

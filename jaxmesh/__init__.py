@@ -8,6 +8,9 @@ pixels throughout.
 # mesh generation from masks, rasterization, bundled data (issue 4)
 from . import data as data
 
+# Morphometry (issue 15): area, length, thickness profile, curvature, subdivisions
+from . import morphometry as morphometry
+
 # Hierarchical regional PCA of rest lengths (paper sec. 3.4, eq. 11-20), statistical actuation, model fit
 from . import shape as shape
 
@@ -65,6 +68,8 @@ from .mesh import SpringKind as SpringKind
 from .mesh import make_mesh as make_mesh
 from .meshing import mesh_from_mask as mesh_from_mask
 from .meshing import rasterize as rasterize
+from .morphometry import Measures as Measures
+from .morphometry import measure as measure
 from .operators import bend as bend
 from .operators import bulge as bulge
 from .operators import local_scale as local_scale

@@ -7,6 +7,7 @@ Errors in user input are reported as one line on stderr with exit status 2.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -24,8 +25,10 @@ class CLIError(Exception):
 DEFAULT_N_MEDIAL = 30
 
 
-def _write_outputs(out: Path, image, mask, mesh, *, init=None, reference=None, title=None, meta=None):
-    from jaxmesh.io import save_mesh, write_mask
+def _write_outputs(out: Path, image, mask, mesh, *, init=None, reference=None, title=None, meta=None, pixel_mm=1.0,
+                   anterior="right"):
+    from jaxmesh.io import atomic_write, save_mesh, write_mask
+    from jaxmesh.morphometry import measure
     from jaxmesh.viz import overlay_figure, save_figure
 
     # every check before the first file, so that the outputs are written whole or not at all
@@ -35,10 +38,14 @@ def _write_outputs(out: Path, image, mask, mesh, *, init=None, reference=None, t
     if not np.asarray(mask).any():
         raise CLIError("the fitted mesh covers no pixel of the image (it left the image or collapsed); nothing was "
                        "written; try a smaller --k-ext or a closer --init-mask")
+    measures = measure(mesh, pixel_mm=pixel_mm, anterior=anterior, shape=np.asarray(mask).shape).to_dict()
     out.mkdir(parents=True, exist_ok=True)
     write_mask(out / "mask.png", mask)
     save_mesh(out / "mesh.json", mesh, meta=meta)
     save_figure(overlay_figure(image, mesh, init=init, reference=reference, title=title), out / "overlay.png")
+    with atomic_write(out / "measures.json", "w") as f:
+        f.write(json.dumps(measures, indent=1))
+    return measures
 
 
 def _cmd_segment(args) -> int:
@@ -71,11 +78,14 @@ def _cmd_segment(args) -> int:
         line += f", Dice {s['dice']:.3f}, HD95 {s['hd95_px']:.2f} px ({s['hd95_mm']:.2f} mm)"
         title += f": Dice {s['dice']:.3f}"
     out = Path(args.out)
-    _write_outputs(out, image, mask, mesh, init=init, reference=reference, title=title,
-                   meta=dict(command="segment", method=args.method, image=Path(args.image).name,
-                             model=(Path(args.model).name if args.model else
-                                    f"trained from {args.training_masks}" if args.training_masks else None)))
-    print(line + f"; wrote {out / 'mask.png'}, {out / 'mesh.json'}, {out / 'overlay.png'}")
+    m = _write_outputs(out, image, mask, mesh, init=init, reference=reference, title=title,
+                       pixel_mm=args.pixel_mm, anterior=getattr(args, "anterior", None) or "right",
+                       meta=dict(command="segment", method=args.method, image=str(Path(args.image).resolve()),
+                                 model=(Path(args.model).name if args.model else
+                                        f"trained from {args.training_masks}" if args.training_masks else None)))
+    line += (f"; CC area {m['area_mm2']:.1f} mm2, length {m['length_mm']:.1f} mm, mean thickness "
+             f"{m['thickness_mean_mm']:.2f} mm")
+    print(line + f"; wrote {out / 'mask.png'}, {out / 'mesh.json'}, {out / 'measures.json'}, {out / 'overlay.png'}")
     return 0
 
 
@@ -416,7 +426,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="gradient fit schedule: default, fast (jm.GradientConfig.fast()), or operators "
                          "(adds a stage fitting the operator amplitudes)")
     sg.add_argument("--k-ext", type=float, default=None, help="image force strength (default: jm.DynamicConfig)")
-    sg.add_argument("--pixel-mm", type=float, default=1.0, help="pixel size in mm, for HD95 in mm (default 1)")
+    sg.add_argument("--pixel-mm", type=float, default=1.0,
+                    help="pixel size in mm, for the measures (measures.json) and HD95 in mm (default 1)")
     sg.add_argument("--slice", type=int, default=None, help="for volumes: slice index along --axis (default: middle)")
     sg.add_argument("--axis", type=int, default=0, help="for volumes: slicing axis (default 0, sagittal in RAS)")
     sg.add_argument("--rot90", type=int, default=1, help="for volumes: quarter turns applied to the slice (default 1)")

@@ -116,9 +116,7 @@ def _is_nifti(path):
 
 def run_measure(args) -> int:
     """``jaxmesh measure``: measure one mask or mesh and write the measure files (see ``--help``)."""
-    import jaxmesh as jm
-    from jaxmesh.io import read_image, read_mask
-
+    from ..io import load_mesh, read_image, read_mask
     from .files import subdivision_files, write_measures
     from .measures import measure
 
@@ -142,7 +140,7 @@ def run_measure(args) -> int:
         if pixel is None:
             raise ValueError("--pixel-mm is required with --mesh (a mesh.json holds pixels, not mm); pass e.g. "
                              "--pixel-mm 1.0")
-        target = jm.load_mesh(args.mesh)
+        target = load_mesh(args.mesh)
         shape = args.shape
     image = read_image(args.image, **kw) if args.image else None
     if image is not None and shape is not None and image.shape != tuple(shape):

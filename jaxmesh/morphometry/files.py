@@ -66,8 +66,7 @@ def write_measures(out, measures, *, image=None, extra=None, title=None) -> list
     title : str or None
         Title of the QC figure.
     """
-    from jaxmesh.io import atomic_write
-
+    from ..io import atomic_write
     from .figures import qc_figure, thickness_profile_figure
 
     out = Path(out)
@@ -166,8 +165,7 @@ def write_report(folder, out=None) -> list[Path]:
     ``report.md`` (n, mean, SD, min, max of every scalar measure and of the thickness at each of the 100 stations;
     the subjects left out and why). Raises ValueError when no subject is usable.
     """
-    from jaxmesh.io import atomic_write
-
+    from ..io import atomic_write
     from .figures import cohort_profile_figure
 
     folder = Path(folder)

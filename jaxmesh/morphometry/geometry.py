@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry import arclength, interp_path, signed_area
+
 __all__ = [
     "FoldError",
     "arclength",
@@ -37,8 +39,7 @@ def polygon_area(poly) -> float:
     p = np.asarray(poly, np.float64)
     if len(p) < 3:
         return 0.0
-    q = np.roll(p, -1, axis=0)
-    return 0.5 * float(np.sum(p[:, 0] * q[:, 1] - q[:, 0] * p[:, 1]))
+    return signed_area(np.concatenate([p, p[:1]]))
 
 
 def polygon_perimeter(poly) -> float:
@@ -92,16 +93,9 @@ def clip_halfplane(poly, normal, offset):
     return np.asarray(out, np.float64).reshape(-1, 2)
 
 
-def arclength(path) -> np.ndarray:
-    """Cumulative arc length (Q,) of a polyline (Q, 2), starting at 0."""
-    p = np.asarray(path, np.float64)
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
-
-
 def point_at(path, s_path, s) -> np.ndarray:
-    """Points (K, 2) at arc lengths ``s`` (K,) along a polyline with cumulative arc ``s_path``."""
-    s = np.clip(np.asarray(s, np.float64), 0.0, s_path[-1])
-    return np.stack([np.interp(s, s_path, path[:, 0]), np.interp(s, s_path, path[:, 1])], axis=1)
+    """Points (K, 2) at arc lengths ``s`` (K,) along a polyline with cumulative arc ``s_path`` (clamped to its ends)."""
+    return interp_path(np.asarray(path, np.float64), s_path, np.asarray(s, np.float64))
 
 
 def tangent_at(path, s_path, s, half_width) -> np.ndarray:

@@ -58,6 +58,8 @@ import warnings
 import numpy as np
 from scipy import ndimage as ndi
 
+from ..mesh import Mesh
+from ..meshing import mesh_from_mask, rasterize
 from .axis import N_STATIONS, bending_angle, end_on_outline, stations, turning_angle
 from .geometry import FoldError, arclength, insert_point, polygon_area, polygon_perimeter, smooth_closed
 from .subdivisions import SCHEMES, subdivide
@@ -288,16 +290,14 @@ def _simple_polygon_check(poly):
     if np.any(~adjacent):
         k = int(np.nonzero(~adjacent)[0][0])
         raise FoldError(f"the mesh's outline crosses itself (boundary edges {int(i[k])} and {int(j[k])}); it folds: "
-                         "refit, or measure its mask (jm.rasterize(mesh, shape))")
+                         "refit, or measure its mask (rasterize(mesh, shape))")
 
 
 def _from_mask(mask, anterior, sizes, n_medial):
-    import jaxmesh as jm
-
     filled, holes = _binary(mask)
     flip = anterior == "left"
     canon = np.fliplr(filled) if flip else filled
-    mesh, info = jm.mesh_from_mask(canon, n_medial=n_medial, start="max_col", return_info=True)
+    mesh, info = mesh_from_mask(canon, n_medial=n_medial, start="max_col", return_info=True)
     geom = info.geometry
     frame = _Frame(sizes[0], sizes[1], -1.0 if flip else 1.0, float(filled.shape[1] - 1) if flip else 0.0)
     plain = _Frame(sizes[0], sizes[1], 1.0, 0.0)  # the mirrored mask's pixels are already canonical
@@ -305,13 +305,11 @@ def _from_mask(mask, anterior, sizes, n_medial):
     outline = plain.to_mm(smooth_closed(contour, spacing=CONTOUR_SPACING, sigma=CONTOUR_SIGMA))
     axis = plain.to_mm(geom.medial_path)
     if flip:  # the mesh in the input's own pixels (a mirrored mesh would break the left-normal convention)
-        mesh = jm.mesh_from_mask(filled, n_medial=n_medial, start="min_col")
+        mesh = mesh_from_mask(filled, n_medial=n_medial, start="min_col")
     return outline, axis, frame, filled, holes, mesh
 
 
 def _from_mesh(mesh, anterior, sizes, shape):
-    import jaxmesh as jm
-
     x = np.asarray(mesh.x, np.float64)
     if x.ndim != 2:
         raise ValueError(f"measure takes one mesh; got positions of shape {x.shape} (index the batch first)")
@@ -329,7 +327,7 @@ def _from_mesh(mesh, anterior, sizes, shape):
         axis = axis[::-1].copy()
     if shape is None:
         shape = (int(np.ceil(poly[:, 0].max())) + 3, int(np.ceil(poly[:, 1].max())) + 3)
-    mask = jm.rasterize(mesh, shape)
+    mask = rasterize(mesh, shape)
     return outline, axis, frame, mask, 0, mesh
 
 
@@ -395,8 +393,6 @@ def measure(mesh_or_mask, *, pixel_mm, anterior="right", thickness="medial", n_m
     >>> round(m.length_mm, 1), round(m.thickness_mean_mm, 1), round(m.area_mm2)
     (40.0, 6.0, 240)
     """
-    import jaxmesh as jm
-
     sizes = _pixel_size(pixel_mm)
     if anterior not in ANTERIOR:
         raise ValueError(f"anterior={anterior!r} must be 'right' (toward +col) or 'left' (toward -col)")
@@ -405,7 +401,7 @@ def measure(mesh_or_mask, *, pixel_mm, anterior="right", thickness="medial", n_m
     if isinstance(laplace_step, bool) or not (np.isfinite(laplace_step) and laplace_step > 0):
         raise ValueError(f"laplace_step={laplace_step!r} must be a positive number of pixels (default {LAPLACE_STEP})")
     opts = dict(anterior=anterior, sizes=sizes, thickness=thickness, step=laplace_step)
-    if not isinstance(mesh_or_mask, jm.Mesh):
+    if not isinstance(mesh_or_mask, Mesh):
         return _measure(*_from_mask(mesh_or_mask, anterior, sizes, n_medial), measured_on="mask", **opts)
     try:
         return _measure(*_from_mesh(mesh_or_mask, anterior, sizes, shape), measured_on="mesh", **opts)
@@ -414,7 +410,7 @@ def measure(mesh_or_mask, *, pixel_mm, anterior="right", thickness="medial", n_m
     x = np.asarray(mesh_or_mask.x, np.float64)
     if shape is None:
         shape = (int(np.ceil(x[:, 0].max())) + 3, int(np.ceil(x[:, 1].max())) + 3)
-    mask = jm.rasterize(mesh_or_mask, shape)
+    mask = rasterize(mesh_or_mask, shape)
     lab, n = ndi.label(mask)
     if n > 1:  # a fold can pinch off a sliver: keep the largest piece
         mask = lab == int(np.argmax(np.bincount(lab.ravel())[1:])) + 1

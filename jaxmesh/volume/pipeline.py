@@ -27,8 +27,9 @@ from ..fitting import GradientConfig, segment
 from ..io import atomic_write, save_mesh
 from ..meshing import rasterize
 from ..metrics import dice
+from ..morphometry import measure
 from ..version import __version__
-from .autoinit import AutoInit, locate_cc
+from .autoinit import AutoInit, brain_area_mm2, locate_cc
 from .nifti import Volume, load_volume, save_nifti
 from .plane import Plane, detect_midsagittal_plane
 from .slicing import Slice, extract_slice, resample_mask
@@ -254,22 +255,22 @@ def segment_volume(volume, *, model=None, method: str = "dynamic", preset: str =
 
 
 def subject_measures(result: VolumeResult) -> dict:
-    """The scalar measures of one subject, for measures.json and the cohort's measures.csv.
+    """The measures of one subject, for measures.json and the cohort's CSVs (:func:`jaxmesh.measure`).
 
-    This is the one place where morphometry is merged into measures.json: the measures of
-    ``jaxmesh.measure`` (length, thickness profile, subdivisions, ...) are added to this dict.
-    Until then: the area, and the mesh's medial length and mean thickness (mean distance between
-    the left and right boundary nodes at each medial station), mm.
+    The morphometry of the fitted mesh (:meth:`jaxmesh.Measures.to_dict`: area, perimeter, length,
+    the 100-point thickness profile, curvature, subdivisions, ...; anterior toward +col, the slice's
+    orientation), plus ``msp_brain_area_mm2`` (:func:`jaxmesh.volume.autoinit.brain_area_mm2`) when the
+    CC was located automatically.
     """
-    x = np.asarray(result.mesh.x, np.float64) * result.slice.pixel_mm
-    med = x[np.asarray(result.mesh.medial)]
-    thick = np.linalg.norm(x[np.asarray(result.mesh.left)] - x[np.asarray(result.mesh.right)], axis=1)
-    return {"area_mm2": round(result.area_mm2, 2),
-            "length_mm": round(float(np.linalg.norm(np.diff(med, axis=0), axis=1).sum()), 2),
-            "thickness_mean_mm": round(float(thick.mean()), 3)}
+    m = measure(result.mesh, pixel_mm=result.slice.pixel_mm, anterior="right", shape=result.slice.shape)
+    extra = {}
+    if result.autoinit is not None:
+        extra["msp_brain_area_mm2"] = round(brain_area_mm2(result.autoinit, result.slice.image,
+                                                           result.slice.pixel_mm), 1)
+    return m.to_dict(extra=extra)
 
 
-def qc_figure(result: VolumeResult, *, title: str | None = None):
+def qc_figure(result: VolumeResult, *, title: str | None = None, measures: dict | None = None):
     """QC figure: the whole slice with the CC box, and a zoom with the fitted contour, medial axis and init.
 
     Returns the matplotlib Figure.
@@ -298,7 +299,7 @@ def qc_figure(result: VolumeResult, *, title: str | None = None):
     a1.set_ylim(r1, r0)
     a1.legend(loc="lower left", fontsize=7)
     n, p = result.plane.normal, result.plane.point
-    m = subject_measures(result)
+    m = measures if measures is not None else subject_measures(result)
     a1.set_title((title + "\n" if title else "") + f"area {m['area_mm2']:.0f} mm², length {m['length_mm']:.0f} mm, "
                  f"plane n=({n[0]:.3f}, {n[1]:.3f}, {n[2]:.3f}) through ({p[0]:.0f}, {p[1]:.0f}, {p[2]:.0f}) mm"
                  + ("\nQC: " + "; ".join(result.qc_flags) if result.qc_flags else ""), fontsize=8)
@@ -374,7 +375,7 @@ def write_subject(res: VolumeResult, subject_dir, *, input_path=None, started=No
         "init_score": None if res.autoinit is None else round(res.autoinit.score, 4),
         **measures,
     }
-    fig = qc_figure(res, title=f"jaxmesh cc: {Path(str(input_path)).name}")
+    fig = qc_figure(res, title=f"jaxmesh cc: {Path(str(input_path)).name}", measures=measures)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
     plt.close(fig)
