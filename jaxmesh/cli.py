@@ -73,6 +73,8 @@ def _cmd_segment(args) -> int:
     out = Path(args.out)
     _write_outputs(out, image, mask, mesh, init=init, reference=reference, title=title,
                    meta=dict(command="segment", method=args.method, image=Path(args.image).name,
+                             image_path=str(Path(args.image).resolve()), slice=args.slice, axis=args.axis,
+                             rot90=args.rot90,
                              model=(Path(args.model).name if args.model else
                                     f"trained from {args.training_masks}" if args.training_masks else None)))
     print(line + f"; wrote {out / 'mask.png'}, {out / 'mesh.json'}, {out / 'overlay.png'}")
@@ -511,6 +513,10 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--ramp", type=float, default=20.0, help="rest-length ramp duration, time units (default 20)")
     f.add_argument("--out", required=True, help="output folder for mesh.json and deform.png")
     f.set_defaults(func=_cmd_deform)
+
+    from jaxmesh.studio.command import add_parser as add_studio_parser
+
+    add_studio_parser(sub)
     return p
 
 
