@@ -367,6 +367,21 @@ def test_export_writes_valid_files_and_asks_before_replacing(browser, image_stud
     page.close()
 
 
+def test_without_a_source_it_opens_the_bundled_slice(tmp_path):
+    from jaxmesh.studio.command import build_studio
+
+    out = tmp_path / "studio"
+    studio = build_studio(build_parser().parse_args(["studio", "--out", str(out), "--no-browser"]),
+                          progress=lambda text: None)
+    doc = studio.session.doc
+    assert doc.image_path == out / "mni152_x0.png" and doc.dest == out and doc.reference is not None
+    np.testing.assert_allclose(read_image(doc.image_path) / 255.0, data.load_mni_slice(0)[0], atol=1e-6)
+    assert dice(jm.rasterize(doc.mesh, doc.image.shape), doc.reference) > 0.9
+    assert studio.allowed(out / "x.png") == out / "x.png"
+    with pytest.raises(ValueError, match="refused"):
+        studio.allowed(tmp_path)
+
+
 def test_refuses_paths_outside_its_folders_and_bad_requests(browser, image_studio):
     studio, running = image_studio
     assert running.sock.getsockname()[0] == "127.0.0.1"
