@@ -168,7 +168,9 @@ def test_page_opens_on_the_fit_at_1280x800(browser, image_studio, files, tmp_pat
     studio, running = image_studio
     page = _page(browser, running.url)
     assert page.locator("#nodes circle").count() == 90
-    assert page.locator("#springs line").count() == int(studio.session.mesh.n_springs)
+    drawn = page.evaluate("Array.from(document.querySelectorAll('#springs path:not(.hl)')).map(p => "
+                          "(p.getAttribute('d').match(/M/g) || []).length)")
+    assert sum(drawn) == int(studio.session.mesh.n_springs) and len(drawn) == 6  # every spring, by kind
     assert len(page.get_attribute("#contour", "d")) > 100
     assert page.locator("#reference path").count() >= 1
     assert page.inner_text("#doc-kind") == "new fit"
@@ -179,6 +181,8 @@ def test_page_opens_on_the_fit_at_1280x800(browser, image_studio, files, tmp_pat
         assert box and box["y"] + box["height"] <= VIEWPORT["height"] and box["x"] + box["width"] <= VIEWPORT["width"]
     view = page.locator("#view").bounding_box()
     assert view["width"] >= 850 and view["height"] >= 700
+    assert page.evaluate("document.documentElement.scrollHeight <= innerHeight && "
+                         "document.documentElement.scrollWidth <= innerWidth")  # no page scrollbars
     page.screenshot(path=tmp_path / "studio_image.png")
     _keep(tmp_path / "studio_image.png", "studio_image.png")
     assert not page.problems, page.problems
@@ -316,6 +320,7 @@ def test_fit_from_here(browser, image_studio):
     page.click("#fit")
     _wait_edit(page, n0 + 2, "fit (dynamic)", timeout=LONG)
     fit = page.evaluate("window.studio.lastFit")
+    assert page.evaluate("window.studio.progress.length") > 0  # progress while it ran
     assert [s["stage"] for s in fit["stages"]][:2] == ["pose grid", "pose dynamics"]
     assert "fit: dynamic" in page.inner_text("#fit-progress")
     x_fit = _x(studio)

@@ -17,9 +17,30 @@ known. Swapping in ``jm.measure`` changes the body of :func:`live_measures` only
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 __all__ = ["live_measures"]
+
+
+_ORDER: dict = {}
+
+
+def _outline_order(mesh, med, left, right) -> np.ndarray:
+    """Node indices of ``mesh.boundary_polygon()``, found once per topology by applying it to the node
+    indices themselves: the outline keeps its one definition, and a frame of a drag makes no JAX call."""
+    import jax.numpy as jnp
+
+    key = (med.tobytes(), left.tobytes(), right.tobytes())
+    if key not in _ORDER:
+        if len(_ORDER) > 16:
+            _ORDER.clear()
+        n = int(mesh.x.shape[0])
+        idx = jnp.arange(n).astype(mesh.x.dtype)
+        probe = dataclasses.replace(mesh, x=jnp.stack([idx, idx], axis=1))
+        _ORDER[key] = np.asarray(probe.boundary_polygon())[:, 0].round().astype(int)
+    return _ORDER[key]
 
 
 def live_measures(mesh, *, pixel_mm: float | None = None) -> dict:
@@ -60,7 +81,7 @@ def live_measures(mesh, *, pixel_mm: float | None = None) -> dict:
                          f"{med.size} medial, {left.size} left, {right.size} right nodes")
     if not np.all(np.isfinite(x)):
         raise ValueError("the mesh positions hold NaN or inf; undo the last edit")
-    poly = np.asarray(mesh.boundary_polygon(), np.float64)
+    poly = x[_outline_order(mesh, med, left, right)]
     r, c = poly[:, 0], poly[:, 1]
     area = 0.5 * abs(float(np.dot(r, np.roll(c, -1)) - np.dot(c, np.roll(r, -1))))
     length = float(np.sum(np.linalg.norm(np.diff(x[med], axis=0), axis=1)))

@@ -106,7 +106,8 @@ class Studio:
         elif path is not None:
             p = self.allowed(path)
             if p.is_dir():
-                doc = open_result(p, **self._opts("image", "reference", "pixel_mm", "options"))
+                doc = open_result(p, **self._opts("reference", "pixel_mm", "options"))
+                self.allowed(doc.image_path)  # the image a result folder records must be inside the roots too
             else:
                 doc = open_image(p, progress=progress, model=self.session.model,
                                  **self._opts("reference", "pixel_mm", "options"))
@@ -240,16 +241,17 @@ def create_app(studio: Studio):
         return Response(studio.image_png, media_type="image/png", headers={"Cache-Control": "no-store"})
 
     async def state(request):
-        return JSONResponse(studio.state())
+        return JSONResponse(await asyncio.to_thread(studio.state))
+
+    lock = asyncio.Lock()  # one request at a time, from any connection, without blocking the event loop
 
     async def ws_endpoint(ws):
         await ws.accept()
-        lock = asyncio.Lock()
 
         async def send(obj):
             await ws.send_json(obj)
 
-        await send(studio.state())
+        await send(await asyncio.to_thread(studio.state))  # waits in a thread if an edit holds the session
         while True:
             try:
                 msg = await ws.receive_json()

@@ -191,10 +191,12 @@ class Session:
                 self.modes.feasibility(m)
 
     # -- the dynamics -----------------------------------------------------------------------------
-    def _step(self, mesh, node, point, stiffness, hold, steps=None):
+    def _step(self, mesh, node, point, stiffness, hold, steps=None, force=None):
         import jaxmesh as jm
 
-        force = jm.user_force(int(node), [np.asarray(point, np.float64)], stiffness=stiffness, dtype=mesh.x.dtype)
+        if force is None:
+            force = jm.user_force(int(node), [np.asarray(point, np.float64)], stiffness=stiffness,
+                                  dtype=mesh.x.dtype)
         out = mesh
         for _ in range(steps or 1):
             out = jm.simulate(out, dt=self.dt, steps=self.physics.steps_per_update, kv=self.physics.kv,
@@ -274,6 +276,8 @@ class Session:
     def drag_start(self, node, reach=None):
         """Grab node ``node`` (an int in [0, N)); nodes within about ``reach`` px follow it (default
         :attr:`Physics.reach`)."""
+        import jaxmesh as jm
+
         with self.lock:
             self._end_drag()
             self._close()
@@ -284,8 +288,10 @@ class Session:
             reach = self.physics.reach if reach is None else float(reach)
             hold = anchor(base.x, int(node), reach=reach, k=self.physics.anchor_k)
             free = dataclasses.replace(hold, stiffness=jnp.zeros_like(hold.stiffness))
+            force = jm.user_force(int(node), [np.asarray(base.x[int(node)], np.float64)],
+                                  stiffness=self.physics.mouse_k, dtype=base.x.dtype)
             self.drag = dict(node=int(node), base=base, mesh=base, start=_xy(base.x[int(node)]), to=None,
-                             updates=0, hold=hold, free=free, reach=reach)
+                             updates=0, hold=hold, free=free, reach=reach, force=force)
 
     def drag_to(self, point):
         """One drag update toward ``point`` (row, col) px; returns the new positions (N, 2)."""
@@ -293,8 +299,9 @@ class Session:
             if self.drag is None:
                 raise ValueError("no node is being dragged; press on a node first")
             p = self._clamp(point)
-            self.drag["mesh"] = self._step(self.drag["mesh"], self.drag["node"], p, self.physics.mouse_k,
-                                           self.drag["hold"])
+            d = self.drag
+            force = dataclasses.replace(d["force"], points=jnp.asarray(p[None, :], d["mesh"].x.dtype))
+            d["mesh"] = self._step(d["mesh"], d["node"], p, self.physics.mouse_k, d["hold"], force=force)
             self.drag["to"] = _xy(p)
             self.drag["updates"] += 1
             return np.asarray(self.drag["mesh"].x)

@@ -5,7 +5,7 @@ import { View, springsOfKind } from "./view.js";
 const $ = (id) => document.getElementById(id);
 const DEF_KIND = { S: 0, B: 1, TL: 2, TR: 3 };
 const S = (window.studio = {
-  ready: false, state: null, errors: [], frames: 0, lastFit: null, lastExport: null, exports: 0,
+  ready: false, state: null, errors: [], frames: 0, lastFit: null, lastExport: null, exports: 0, progress: [],
   stats: { dragUpdates: 0, dragSeconds: 0, rate: 0, drags: [] },
 });
 
@@ -48,11 +48,14 @@ S.idle = () => Object.values(lanes).every((l) => l.id === null && !l.pending);  
 function onMessage(m) {
   if (m.type === "state") applyState(m);
   else if (m.type === "frame") applyFrame(m);
-  else if (m.type === "progress") $("fit-progress").textContent = m.text;
+  else if (m.type === "progress") { S.progress.push(m.text); $("fit-progress").textContent = m.text; }
   else if (m.type === "region") view.setRegion(m.region);
   else if (m.type === "sliders") showSliderValues(m.key, m.values);
   else if (m.type === "confirm") confirmDialog(m);
-  else if (m.type === "error") showError(m.message);
+  else if (m.type === "error") {
+    if (m.request === "drag" || m.request === "drag_start") dragging = false;  // stop sending a failed drag
+    showError(m.message);
+  }
   if (m.re !== undefined && m.re !== null) settled(m.re);
 }
 

@@ -46,12 +46,19 @@ export class View {
     const [h, w] = doc.shape;
     this.img.setAttribute("href", doc.image_url);
     for (const [k, v] of Object.entries({ x: -0.5, y: -0.5, width: w, height: h })) this.img.setAttribute(k, v);
+    // one path per spring kind (stretch drawn last, on top), and one for the highlighted springs
     this.springG.replaceChildren();
-    this.lines = topo.springs.map((s, i) => el("line", { stroke: topo.colors[String(topo.kind[i])] || "#888",
-      "data-kind": topo.kind[i] }, this.springG));
-    // draw stretch springs last (on top): reorder by kind
-    const order = [5, 4, 1, 2, 3, 0];
-    for (const k of order) this.lines.forEach((l, i) => { if (topo.kind[i] === k) this.springG.appendChild(l); });
+    this.kindPaths = [];
+    for (const k of [5, 4, 1, 2, 3, 0]) {
+      const idx = [];
+      topo.kind.forEach((kk, i) => { if (kk === k) idx.push(i); });
+      if (!idx.length) continue;
+      const path = el("path", { stroke: topo.colors[String(k)] || "#888", "data-kind": k, "data-count": idx.length },
+        this.springG);
+      this.kindPaths.push({ path, idx });
+    }
+    this.hlPath = el("path", { class: "hl", "data-count": 0 }, this.springG);
+    this.hl = [];
     this.nodeG.replaceChildren();
     const medial = new Set(topo.medial);
     const n = topo.medial.length + topo.left.length + topo.right.length;
@@ -70,11 +77,13 @@ export class View {
     this.x = x;
     const t = this.topo;
     if (!t) return;
-    t.springs.forEach(([i, j], k) => {
-      const l = this.lines[k];
-      l.setAttribute("x1", x[i][1]); l.setAttribute("y1", x[i][0]);
-      l.setAttribute("x2", x[j][1]); l.setAttribute("y2", x[j][0]);
-    });
+    const segs = (idx) => {
+      let d = "";
+      for (const k of idx) { const [i, j] = t.springs[k]; d += `M${x[i][1]},${x[i][0]}L${x[j][1]},${x[j][0]}`; }
+      return d;
+    };
+    for (const { path, idx } of this.kindPaths) path.setAttribute("d", segs(idx));
+    this.hlPath.setAttribute("d", segs(this.hl));
     this.circles.forEach((c, i) => { c.setAttribute("cx", x[i][1]); c.setAttribute("cy", x[i][0]); });
     this.contour.setAttribute("d", pathOf(t.polygon.map((i) => x[i]), true));
     if (this.grabbed >= 0 && this.point) this.drawMouse();
@@ -89,8 +98,11 @@ export class View {
   }
 
   highlight(indices) {
-    const on = new Set(indices || []);
-    this.lines.forEach((l, i) => l.classList.toggle("hl", on.has(i)));
+    this.hl = indices || [];
+    const kind = this.hl.length ? this.topo.kind[this.hl[0]] : 0;
+    this.hlPath.setAttribute("stroke", this.topo.colors[String(kind)] || "#888");
+    this.hlPath.setAttribute("data-count", this.hl.length);
+    if (this.x.length) this.setPositions(this.x);
   }
 
   fitView() {
