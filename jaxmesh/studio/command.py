@@ -93,9 +93,11 @@ class Running:
         self.thread = None
 
     def serve(self):
+        """Serve until Ctrl+C (uvicorn handles the signal) or :meth:`stop`."""
         self.server.run(sockets=[self.sock])
 
     def start(self, timeout: float = 30.0):
+        """Serve in a daemon thread; returns once the server accepts connections."""
         self.thread = threading.Thread(target=self.serve, name="jaxmesh-studio", daemon=True)
         self.thread.start()
         for _ in range(int(timeout / 0.05)):
@@ -105,6 +107,7 @@ class Running:
         raise RuntimeError(f"the studio server did not start within {timeout} s")
 
     def stop(self):
+        """Stop the server started by :meth:`start` and close the socket."""
         self.server.should_exit = True
         if self.thread is not None:
             self.thread.join(10)
@@ -182,6 +185,11 @@ def build_studio(args, *, progress=print):
 
 def run(args) -> int:
     """The ``jaxmesh studio`` command: check everything, then serve until Ctrl+C."""
+    import importlib.util
+
+    missing = [m for m in ("starlette", "uvicorn") if importlib.util.find_spec(m) is None]
+    if missing:
+        raise ValueError(f"jaxmesh studio needs {' and '.join(missing)}: pip install 'jaxmesh[studio]'")
     sock = bind(args.host, args.port)
     try:
         studio = build_studio(args)

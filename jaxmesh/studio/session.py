@@ -167,6 +167,7 @@ class Session:
 
     @property
     def mesh(self):
+        """The mesh on screen: the current history entry's, or the one being dragged."""
         return self.entries[self.i].mesh if self.drag is None else self.drag["mesh"]
 
     def warm(self):
@@ -263,6 +264,7 @@ class Session:
 
     @property
     def dirty(self) -> bool:
+        """True when the current entry is not the opening one."""
         return self.i > 0
 
     # -- dragging (sec. 3.1) -------------------------------------------------------------------------
@@ -427,6 +429,7 @@ class Session:
             self._push(self._actuate(base, rest), edit, group)
 
     def sliders(self, key):
+        """The current shape's weights (in sd, unclamped) of region ``key``'s modes."""
         with self.lock:
             return self._need_modes().sliders(self.entries[self.i].mesh, key)
 
@@ -460,10 +463,12 @@ class Session:
         return live_measures(self.mesh if mesh is None else mesh, pixel_mm=self.doc.pixel_mm)
 
     def frame(self, phase: str) -> dict:
+        """A drawing update: positions and measures (``phase``: drag, settle or actuate)."""
         with self.lock:
             return dict(type="frame", phase=phase, x=_xy(self.mesh.x), measures=self.measures())
 
     def topology(self) -> dict:
+        """Springs, kinds, node roles, the outline's node order and the kinds' colours (jaxmesh.viz)."""
         from jaxmesh.viz import KIND_COLORS
 
         m = self.entries[0].mesh

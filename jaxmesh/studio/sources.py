@@ -347,9 +347,11 @@ class Subject:
 
     @property
     def openable(self) -> bool:
+        """Status ok and a result folder (mesh.json) to open."""
         return self.status == "ok" and is_result_dir(self.folder)
 
     def to_json(self) -> dict:
+        """The row for the page's subject list."""
         return dict(subject=self.subject, status=self.status, error=self.error, flags=list(self.flags),
                     confidence=self.confidence, corrected=self.corrected, openable=self.openable)
 
