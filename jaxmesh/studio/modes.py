@@ -56,7 +56,7 @@ def _slider_rest(basis, rest, x, w, w0):
 
     import jaxmesh as jm
 
-    sm = jm.shape_model
+    sm = jm.shape
     log_s = sm.medial_log_scale(basis, rest)
     sign = sm.turn_signs(x, basis.n_medial)
     target = rest + sm.rest_lengths(basis, w, log_s, sign) - sm.rest_lengths(basis, w0, log_s, sign)
@@ -95,7 +95,7 @@ class ModeEditor:
         """Levels, regions and modes for the page: ``[{level, regions: [{key, def, name, span, modes}]}]``."""
         import jaxmesh as jm
 
-        sizes = jm.shape_model.def_sizes(self.n_medial)
+        sizes = jm.shape.def_sizes(self.n_medial)
         out = []
         for level in range(self.model.n_levels):
             regions = []
@@ -192,7 +192,7 @@ class ModeEditor:
                 self._level_basis[level] = self.model.basis(keys, modes="all" if level == self.model.n_levels - 1
                                                             else "kept")
             basis = self._level_basis[level]
-            d = math.sqrt(float(jm.shape_model.mahalanobis(basis, basis.flatten({key: enc[key] for key in keys}))))
+            d = math.sqrt(float(jm.shape.mahalanobis(basis, basis.flatten({key: enc[key] for key in keys}))))
             bound = math.sqrt(float(chi2.ppf(FEASIBLE_COVERAGE, basis.n_weights)))
             levels.append(dict(level=level, d=d, k=basis.n_weights, bound=bound, warn=bool(d > bound)))
         head = levels[0] if levels else dict(level=0, d=0.0, k=0, bound=0.0, warn=False)
@@ -202,7 +202,7 @@ class ModeEditor:
         """``{"mean", "low", "high"}``: the population thickness (px) at each medial node (module docstring)."""
         import jaxmesh as jm
 
-        sl = jm.shape_model.def_slices(self.n_medial)
+        sl = jm.shape.def_slices(self.n_medial)
         x = np.asarray(mesh.x, np.float64)
         med = np.asarray(mesh.medial)
         length = float(np.sum(np.linalg.norm(np.diff(x[med], axis=0), axis=1)))
