@@ -236,10 +236,21 @@ def open_image(path, *, init_mask=None, model=None, out=None, reference=None, pi
                     suffix="", title=path.name, opened=opened, reference=ref, pixel_mm=pixel_mm, source_files=files)
 
 
-def stage_record(s: dict) -> dict:
-    """A fit stage (``info.stages`` entry) as JSON-able values (non-finite numbers dropped)."""
+def stage_record(s) -> dict:
+    """A fit stage (an ``info.stages`` entry: a ``Stage`` record, or a dict) as JSON-able values.
+
+    ``{"stage": name, "sigma", "steps", "status", "energy", "dt", **details}``; non-finite numbers and
+    None are dropped, other values become strings.
+    """
+    if dataclasses.is_dataclass(s):
+        fields = {f.name: getattr(s, f.name) for f in dataclasses.fields(s)}
+        details = fields.pop("details", None) or {}
+        fields["stage"] = fields.pop("name", "")
+        s = {**fields, **details}
     out = {}
     for k, v in s.items():
+        if v is None:
+            continue
         if isinstance(v, (float, np.floating)):
             v = float(v)
             if not np.isfinite(v):
