@@ -80,7 +80,9 @@ def _cmd_segment(args) -> int:
     out = Path(args.out)
     m = _write_outputs(out, image, mask, mesh, init=init, reference=reference, title=title,
                        pixel_mm=args.pixel_mm, anterior=getattr(args, "anterior", None) or "right",
-                       meta=dict(command="segment", method=args.method, image=str(Path(args.image).resolve()),
+                       meta=dict(command="segment", method=args.method, image=Path(args.image).name,
+                                 image_path=str(Path(args.image).resolve()), slice=args.slice, axis=args.axis,
+                                 rot90=args.rot90,
                                  model=(Path(args.model).name if args.model else
                                         f"trained from {args.training_masks}" if args.training_masks else None)))
     line += (f"; CC area {m['area_mm2']:.1f} mm2, length {m['length_mm']:.1f} mm, mean thickness "
@@ -512,6 +514,10 @@ def build_parser() -> argparse.ArgumentParser:
     from jaxmesh.morphometry.command import add_parsers  # jaxmesh measure, jaxmesh report
 
     add_parsers(sub)
+
+    from jaxmesh.studio.command import add_parser as add_studio_parser
+
+    add_studio_parser(sub)
     return p
 
 
