@@ -29,7 +29,7 @@ MAX_LINES = 600
 
 #: Layers, bottom first: (name, module prefixes). A module may import from its own layer and the ones below.
 LAYERS = (
-    ("geometry", ("geometry", "mesh", "templates", "version")),
+    ("geometry", ("geometry", "mesh", "templates", "version", "cache")),
     ("forces, image, operators, files, data", ("forces", "image", "operators", "transforms", "io", "viz", "metrics",
                                                "data", "phantoms")),
     ("dynamics", ("integrators", "stability", "simulate", "actuation", "pose")),

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -396,7 +397,12 @@ def _cmd_deform(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="jaxmesh", description="Physics-based medial deformable models in JAX.")
+    p = argparse.ArgumentParser(
+        prog="jaxmesh", description="Physics-based medial deformable models in JAX.",
+        epilog="Compiled programs are kept in a persistent cache ($JAXMESH_CACHE_DIR, default "
+               "~/.cache/jaxmesh/xla), so a second run starts in seconds; --no-cache (anywhere on the command "
+               "line) or JAXMESH_CACHE_DIR=off turns it off.")
+    p.add_argument("--no-cache", action="store_true", help="do not use the persistent compilation cache")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     d = sub.add_parser("demo", help="the whole job on the bundled T1 volume: plane, slice, automatic init, CC fit",
@@ -522,8 +528,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    use_cache = "--no-cache" not in argv  # anywhere on the line: jaxmesh segment ... --no-cache
+    argv = [a for a in argv if a != "--no-cache"]
     parser = build_parser()
     args, rest = parser.parse_known_args(argv)
+    if use_cache:
+        from jaxmesh.cache import enable_compilation_cache
+
+        enable_compilation_cache()
+    else:
+        os.environ["JAXMESH_CACHE_DIR"] = "off"  # for the processes this one starts too (cohort workers)
     if args.command != "bench" and rest:
         parser.error(f"unrecognized arguments: {' '.join(rest)}")
     args.rest = rest

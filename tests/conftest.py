@@ -3,6 +3,9 @@
 import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+# the commands the tests run in process or as subprocesses compile as they would without a cache; the cache
+# itself is tested on its own folder (tests/test_cache.py)
+os.environ.setdefault("JAXMESH_CACHE_DIR", "off")
 
 import jax  # noqa: E402
 

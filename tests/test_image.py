@@ -199,3 +199,29 @@ def test_field_is_a_pytree_usable_under_jit_and_grad(blob):
     assert np.isfinite(float(f(field, pts)))
     g = jax.grad(lambda p: jnp.sum(field.value(p)))(pts)
     assert g.shape == pts.shape
+
+
+def test_bucketed_field_equals_the_unpadded_one():
+    """Padding a field to its bucket size changes no value, gradient or stiffness bound, and two images of one
+    bucket share the compiled sampler."""
+    import jax
+
+    from jaxmesh.image.field import ImageField
+
+    rng = np.random.default_rng(3)
+    img = rng.normal(size=(45, 70))
+    exact = ImageField.from_arrays(img, bucket=1, dtype="float64")
+    padded = ImageField.from_arrays(img, dtype="float64")
+    assert padded.data.shape == (1, 64 + 4, 96 + 4) and exact.data.shape == (1, 49, 74)
+    assert padded.shape == exact.shape == (45, 70)
+    pts = jnp.asarray(rng.uniform([-3.0, -3.0], [48.0, 73.0], size=(200, 2)))  # inside, on and past the border
+    np.testing.assert_allclose(np.asarray(padded.value(pts)), np.asarray(exact.value(pts)), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(padded.gradient(pts)), np.asarray(exact.gradient(pts)), atol=1e-12)
+    for a, b in zip(padded.derivative_bounds(), exact.derivative_bounds()):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12)
+    f = jax.jit(lambda field, p: field.value(p))
+    f(padded, pts)
+    other = ImageField.from_arrays(rng.normal(size=(60, 90)), dtype="float64")  # the same 64 x 96 bucket
+    n = f._cache_size()
+    f(other, pts)
+    assert f._cache_size() == n

@@ -2,6 +2,7 @@
 
 import dataclasses
 import hashlib
+import json
 import subprocess
 import sys
 
@@ -285,7 +286,11 @@ def test_cli_segment_writes_outputs(cli_inputs, tmp_path):
     assert jm.load_mesh(out / "mesh.json").n_nodes == 90
     assert (out / "overlay.png").stat().st_size > 1000
     assert {p.name: _sha(p) for p in cli_inputs.iterdir()} == before  # inputs untouched
-    assert sorted(p.name for p in out.iterdir()) == ["mask.png", "mesh.json", "overlay.png"]
+    assert sorted(p.name for p in out.iterdir()) == ["mask.png", "measures.json", "mesh.json", "overlay.png"]
+    measures = json.loads((out / "measures.json").read_text())  # issue 15: segment writes the measures too
+    assert measures["pixel_mm"] == 1.0 and measures["anterior"] == "right" and len(measures["thickness_mm"]) == 100
+    assert abs(measures["area_mm2"] - m.astype(bool).sum()) < 0.1 * m.astype(bool).sum()
+    assert json.loads((out / "mesh.json").read_text())["meta"]["image_path"] == str((cli_inputs / "img.png").resolve())
 
 
 @pytest.mark.parametrize(
@@ -331,8 +336,10 @@ def test_cli_help_lists_every_option():
         assert opt in r.stdout
 
 
-def test_demo_runs(tmp_path):
-    r = _run("demo", "--out", str(tmp_path / "demo"))
+def test_demo_mni_slice_runs(tmp_path):
+    """The earlier 2-D demo (``jaxmesh demo --mni-slice``); ``jaxmesh demo`` itself is the volume job
+    (tests/test_volume.py)."""
+    r = _run("demo", "--mni-slice", "--out", str(tmp_path / "demo"))
     assert r.returncode == 0, r.stderr
     assert "Dice" in r.stdout
     d = float(r.stdout.split("->")[1].split(",")[0])

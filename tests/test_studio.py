@@ -345,9 +345,13 @@ def test_export_writes_valid_files_and_asks_before_replacing(browser, image_stud
     np.testing.assert_array_equal(mask > 0, np.asarray(jm.rasterize(mesh, mask.shape)))
     meta = json.loads((dest / "mesh.json").read_text())["meta"]
     assert meta["image_path"] == str((files / "mni0.png").resolve()) and meta["edits"][0]["op"] == "open"
-    measures = json.loads((dest / "measures.json").read_text())["measures"]
+    measures = json.loads((dest / "measures.json").read_text())  # jm.measure's keys, as every command writes
     live = page.evaluate("window.studio.state.measures")
-    assert abs(measures["area_px2"] - live["area_px2"]) < 1e-6 and measures["area_px2"] > 500
+    morph = page.evaluate("window.studio.state.morphometry")
+    assert abs(measures["area_mm2"] - morph["area_mm2"]) < 1e-6 and measures["area_mm2"] > 500
+    assert abs(measures["area_mm2"] - live["area_px2"]) < 0.01 * live["area_px2"]  # both the mesh's polygon area
+    assert len(measures["thickness_mm"]) == 100 and len(measures["subdivisions"]["witelson"]) == 5
+    assert page.locator("#subdivisions").inner_text().startswith("Witelson")
     edits = json.loads((dest / "edits.json").read_text())
     assert edits["format"] == "jaxmesh.studio.edits" and edits["edits"] == meta["edits"]
     overlay = read_image(dest / "overlay.png")
@@ -495,7 +499,7 @@ def test_mode_sliders_change_the_shape_clamp_at_3_sd_and_warn_past_the_bound(bro
 def test_result_folder_and_a_correction_beside_the_original(browser, result_studio, result_dir):
     studio, running = result_studio
     originals = {p.name: _sha(p) for p in result_dir.iterdir()}
-    assert sorted(originals) == ["mask.png", "mesh.json", "overlay.png"]
+    assert sorted(originals) == ["mask.png", "measures.json", "mesh.json", "overlay.png"]
     page = _page(browser, running.url)
     assert page.inner_text("#doc-kind") == "correcting a result"
     assert page.inner_text("#export") == "Save correction"

@@ -238,3 +238,23 @@ def test_input_is_not_modified(tmp_path, itk):
     stat = p.stat().st_mtime_ns
     extract_slice(load_volume(p), detect_midsagittal_plane(load_volume(p)))
     assert p.read_bytes() == before and p.stat().st_mtime_ns == stat
+
+
+def test_demo_is_the_volume_job(tmp_path, capsys):
+    """``jaxmesh demo``: the bundled real volume to DIR/SUBJECT/ with measures.json and qc.png, printing the
+    plane, the CC area, the mean thickness, the Dice against the bundled reference and the time."""
+    import json
+
+    from jaxmesh.cli import main
+
+    assert main(["demo", "--out", str(tmp_path / "demo")]) == 0
+    line = capsys.readouterr().out.strip()
+    assert "plane normal" in line and "CC area" in line and "mean thickness" in line and " s in all" in line
+    dice = float(line.split("Dice ")[1].split(" ")[0])
+    assert dice >= 0.90, line
+    folder = tmp_path / "demo" / "KmeansTest_T1UCharRaw"
+    assert sorted(p.name for p in folder.iterdir()) == ["cc_mask.nii.gz", "measures.json", "mesh.json",
+                                                        "midsagittal.nii.gz", "qc.png"]
+    m = json.loads((folder / "measures.json").read_text())
+    assert m["fit_status"] and len(m["thickness_mm"]) == 100 and m["msp_brain_area_mm2"] > 5 * m["area_mm2"]
+    assert set(m["plane"]) == {"normal", "point", "score"} or {"normal", "point"} <= set(m["plane"])

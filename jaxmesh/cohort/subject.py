@@ -38,6 +38,7 @@ import time
 import zlib
 from pathlib import Path
 
+from ..cache import enable_compilation_cache
 from ..io import atomic_write
 from ..version import __version__
 from .record import SubjectRecord, error_record, one_line, record_from_result
@@ -157,6 +158,7 @@ def fit_subject(task: SubjectTask, subject_fn=None) -> SubjectRecord:
         Any other exception propagates: the scheduler retries the task (``retries=``) and the
         runner turns a final failure into an error row.
     """
+    enable_compilation_cache()  # on the worker, before its first compilation ($JAXMESH_CACHE_DIR, inherited)
     d = Path(task.subject_dir)
     d.mkdir(parents=True, exist_ok=True)
     # first: once work starts, an old marker must not vouch for files this run may half rewrite

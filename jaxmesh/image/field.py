@@ -18,7 +18,8 @@ import numpy as np
 
 from .preprocess import as_image, dilate, normalize_image, smooth
 
-__all__ = ["STIFFNESS_REACH", "ImageField", "image_force", "image_potential", "intensity_field", "region_field"]
+__all__ = ["FIELD_BUCKET", "STIFFNESS_REACH", "ImageField", "image_force", "image_potential", "intensity_field",
+           "region_field"]
 
 
 def _grad(a):
@@ -46,6 +47,10 @@ def _keys_derivatives(t):
     d2 = jnp.stack([-3.0 * t + 2.0, 9.0 * t - 5.0, -9.0 * t + 4.0, 3.0 * t - 1.0], axis=-1)
     return d1, d2
 
+
+#: Fields are padded to multiples of this many px (:meth:`ImageField.from_arrays`), so images of
+#: nearby sizes reuse compiled programs.
+FIELD_BUCKET = 32
 
 #: Sub-pixel lattice (per axis, in each cell) on which :meth:`ImageField.derivative_bounds` samples.
 _BOUND_LATTICE = 5
@@ -103,27 +108,46 @@ class ImageField:
 
     Attributes
     ----------
-    data : (C, H + 4, W + 4) float
-        The channels, edge-padded by 2 px on each side (for the 4 x 4 kernel).
+    data : (C, Hb + 4, Wb + 4) float
+        The channels, edge-padded by 2 px on each side (for the 4 x 4 kernel) and, on the bottom and
+        right, up to a bucket size ``Hb >= H``, ``Wb >= W`` (multiples of :data:`FIELD_BUCKET` px), by
+        edge replication: images of nearby sizes share one compiled program (and its entry in the
+        persistent compilation cache), and since positions are clamped to the image the padding
+        changes no value, gradient or bound.
     scale : float
         The normaliser the potential was divided by (informational).
+    extent : (2,) float
+        ``(H, W)`` of the image, px (a leaf, so that another size of one bucket does not recompile).
     """
 
     data: Any
     scale: Any = 1.0
+    extent: Any = None
 
     @classmethod
-    def from_arrays(cls, *channels, dtype=None, scale=1.0) -> ImageField:
-        """Build a field from (H, W) numpy arrays (padded here)."""
+    def from_arrays(cls, *channels, dtype=None, scale=1.0, bucket: int | None = None) -> ImageField:
+        """Build a field from (H, W) numpy arrays (padded here; ``bucket`` px, default :data:`FIELD_BUCKET`)."""
         stack = np.stack([np.asarray(c, np.float64) for c in channels])
-        padded = np.pad(stack, ((0, 0), (2, 2), (2, 2)), mode="edge")
+        h, w = stack.shape[-2:]
+        q = int(FIELD_BUCKET if bucket is None else bucket)
+        if q < 1:
+            raise ValueError(f"bucket={bucket!r} must be a positive number of pixels")
+        hb, wb = -(-h // q) * q, -(-w // q) * q
+        padded = np.pad(stack, ((0, 0), (2, 2 + hb - h), (2, 2 + wb - w)), mode="edge")
         dtype = jnp.dtype(dtype) if dtype is not None else jnp.zeros(()).dtype
-        return cls(data=jnp.asarray(padded, dtype), scale=jnp.asarray(scale, dtype))
+        return cls(data=jnp.asarray(padded, dtype), scale=jnp.asarray(scale, dtype),
+                   extent=jnp.asarray([h, w], dtype))
+
+    def _extent(self):
+        if self.extent is None:
+            return jnp.asarray([self.data.shape[-2] - 4, self.data.shape[-1] - 4], self.data.dtype)
+        return jnp.asarray(self.extent, self.data.dtype)
 
     @property
     def shape(self) -> tuple[int, int]:
-        """(H, W) of the underlying image."""
-        return (self.data.shape[-2] - 4, self.data.shape[-1] - 4)
+        """(H, W) of the underlying image (concrete fields only)."""
+        e = np.asarray(self._extent())
+        return (int(e[0]), int(e[1]))
 
     def sample(self, pts):
         """Values of every channel at ``pts``.
@@ -137,10 +161,10 @@ class ImageField:
         (C, ...) float
         """
         pts = jnp.asarray(pts, self.data.dtype)
-        h, w = self.shape
+        ext = self._extent()
         flat = pts.reshape(-1, 2)
-        r = jnp.clip(flat[:, 0], 0.0, h - 1.0)
-        c = jnp.clip(flat[:, 1], 0.0, w - 1.0)
+        r = jnp.clip(flat[:, 0], 0.0, ext[0] - 1.0)
+        c = jnp.clip(flat[:, 1], 0.0, ext[1] - 1.0)
         r0, c0 = jnp.floor(r), jnp.floor(c)
         wr, wc = _keys_weights(r - r0), _keys_weights(c - c0)
         ri = r0.astype(jnp.int32)[:, None] + jnp.arange(-1, 3)[None, :] + 2
