@@ -105,8 +105,11 @@ def _newton_solve(x0, rest, mesh, anchor, eps, iters):
         # full Newton where its Hessian is positive definite (Cholesky succeeds), else the
         # clamped (always positive definite) one: fast near the solution, safe far from it
         full = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(spring_hessian(x, rest, mesh) + eps * eye), g)
-        safe = jax.scipy.linalg.cho_solve(
-            jax.scipy.linalg.cho_factor(spring_hessian(x, rest, mesh, clamp=True) + eps * eye), g)
+        # the second factorisation waits for the first: XLA's CPU runtime runs independent LAPACK calls at once,
+        # and batched (vmapped) ones each wait on the same intra-op pool for their batch chunks, which on a
+        # 2-thread pool deadlocks (both threads waiting, none left to work); chained, one runs at a time
+        full, h_safe = jax.lax.optimization_barrier((full, spring_hessian(x, rest, mesh, clamp=True) + eps * eye))
+        safe = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(h_safe), g)
         step = jnp.where(jnp.all(jnp.isfinite(full)), full, safe)
         return x - step.reshape(x.shape), None
 
