@@ -1,33 +1,25 @@
-"""Corpus callosum segmentation: jaxmesh against scikit-image baselines, run side by side.
+"""Corpus callosum segmentation on the declared dev and test splits: jaxmesh's four fits against scikit-image.
 
 Usage::
 
-    python experiments/cc_segmentation.py [--quick] [--out results/segmentation]
+    python experiments/cc_segmentation.py [--split test|dev|both] [--quick] [--out results/segmentation]
 
-Data: the bundled MNI152 slices (x = 0..6 mm) and seeded synthetic CC phantoms,
-each under several perturbations (none, noise, bias field, blur, rotation by
-10 degrees, scaling by 0.8, contrast inversion). Starts: *near* and *far*
-initialisations. An init is never the reference itself: it is another shape
-(for MNI, the reference of another slice; for a phantom, the population's mean
-shape) moved by a similarity transform (near: ~3 px, 3 degrees, 5% small; far:
-~9 px, 6 degrees, 10% small).
+Cases, starts and shape models come from ``experiments/splits.py`` (the one declaration of dev and
+test; a start never reads the case's reference, a model is trained on dev references only). Every
+method gets the same image, init mask and pixel size:
 
-Methods (all given the same image and init mask):
+* ``dynamic``: ``jm.segment(image, init, pixel_mm=...)``, the default (no model);
+* ``dynamic + model``: the same with ``model=`` (the paper's model-driven schedule);
+* ``gradient``: ``method="gradient"`` without a model;
+* ``gradient + model``: ``method="gradient"`` with the model (``--method gradient --training-masks DIR``);
+* ``chan_vese``, ``geodesic``, ``snake``: scikit-image, in a window of the init's bounding box
+  plus 20 px, the connected component overlapping the init, with parameters tuned by the sweep
+  in :data:`BASELINE_GRID` on the dev MNI near starts (x = 0, 3, 6, unperturbed).
 
-* ``jaxmesh``: ``jm.segment(image, init)`` with its defaults (``method="dynamic"``);
-* ``jaxmesh gradient+model``: ``jm.segment(image, init, method="gradient", model=...)``
-  with a shape model trained on other shapes' masks (see :func:`model_for`);
-* ``chan_vese``: ``skimage.segmentation.morphological_chan_vese``;
-* ``geodesic``: ``morphological_geodesic_active_contour`` on ``inverse_gaussian_gradient``;
-* ``snake``: ``active_contour`` from the init's boundary.
-
-The baselines work in a window of the init's bounding box plus 20 px (which
-helps them), keep the connected component that overlaps the init most, and use
-parameters tuned by the sweep in ``BASELINE_GRID`` on the MNI near starts
-(the best mean Dice wins; the chosen values are printed and saved).
-
-Writes ``cc_segmentation.md`` and ``cc_segmentation.json`` (every case) and overlays
-of the typical (median) and worst jaxmesh cases to ``--out``.
+Times are one fit each after a compiling fit per image shape and model (the speed/accuracy
+experiment takes medians of repeated fits). Writes ``cc_segmentation.md`` and ``.json`` (every fit),
+``targets.md`` (the issue's targets on test, pass or fail) and overlays of the typical and worst
+test cases.
 """
 
 from __future__ import annotations
@@ -35,6 +27,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -48,91 +41,31 @@ from skimage.segmentation import (
     morphological_chan_vese,
     morphological_geodesic_active_contour,
 )
-from skimage.transform import rescale, rotate
 
-import jaxmesh as jm
-from jaxmesh import data
-from jaxmesh.io import atomic_write
-from jaxmesh.metrics import summary
-from jaxmesh.viz import overlay_figure, save_figure
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-PERTURBATIONS = ("none", "noise", "bias", "blur", "rotate", "scale", "invert")
-STARTS = {
-    "near": dict(translation=(2.0, 2.0), angle=3.0, scale=0.95),
-    "far": dict(translation=(-4.0, -8.0), angle=6.0, scale=0.9),
-}
-METHODS = ("jaxmesh", "jaxmesh gradient+model", "chan_vese", "geodesic", "snake")
+import splits  # noqa: E402
+
+import jaxmesh as jm  # noqa: E402
+from jaxmesh.io import atomic_write  # noqa: E402
+from jaxmesh.metrics import summary  # noqa: E402
+from jaxmesh.viz import overlay_figure, save_figure  # noqa: E402
+
+JAXMESH = {"dynamic": ("dynamic", False), "dynamic + model": ("dynamic", True), "gradient": ("gradient", False),
+           "gradient + model": ("gradient", True)}
+BASELINES = ("chan_vese", "geodesic", "snake")
 BASELINE_GRID = {
     "chan_vese": dict(num_iter=[60, 150], smoothing=[1, 2, 3], lambda2=[1.0, 2.0]),
     "geodesic": dict(num_iter=[100, 250], smoothing=[1, 2], balloon=[-1, 0, 1], sigma=[1.0, 2.0]),
     "snake": dict(alpha=[0.01, 0.05], beta=[0.1, 1.0], w_edge=[1.0], w_line=[0.0, 0.5], sigma=[1.0, 2.0]),
 }
-
-
-# ------------------------------------------------------------------------------------------
-# cases
-# ------------------------------------------------------------------------------------------
-def perturb(image, ref, src, kind, rng):
-    """Apply an image perturbation to image, reference and init source alike; returns (img, ref, src, pixel_mm)."""
-    img = np.asarray(image, float)
-    lo, hi = np.percentile(img, [1, 99])
-    rngv = hi - lo
-    if kind == "noise":
-        img = img + rng.normal(scale=0.08 * rngv, size=img.shape)
-    elif kind == "bias":
-        rr, cc = np.mgrid[: img.shape[0], : img.shape[1]] / max(img.shape)
-        img = img * (1.0 + 0.35 * (rr - 0.5) - 0.25 * (cc - 0.5) + 0.15 * np.sin(3 * rr + 2 * cc))
-    elif kind == "blur":
-        img = gaussian(img, sigma=1.5, preserve_range=True)
-    elif kind == "rotate":
-        img = rotate(img, 10.0, order=1, mode="edge", preserve_range=True)
-        ref = rotate(ref.astype(float), 10.0, order=0, preserve_range=True) > 0.5
-        src = rotate(src.astype(float), 10.0, order=0, preserve_range=True) > 0.5
-    elif kind == "scale":
-        img = rescale(img, 0.8, order=1, preserve_range=True, anti_aliasing=True)
-        ref = rescale(ref.astype(float), 0.8, order=1, preserve_range=True) > 0.5
-        src = rescale(src.astype(float), 0.8, order=1, preserve_range=True) > 0.5
-        return img, ref, src, 1.25
-    elif kind == "invert":
-        img = hi - img
-    return img, ref, src, 1.0
-
-
-def make_cases(quick: bool):
-    rng = np.random.default_rng(0)
-    cases = []
-    xs = (0, 3) if quick else tuple(data.mni_slices())
-    perts = ("none", "invert") if quick else PERTURBATIONS
-    for x in xs:
-        img, ref, _ = data.load_mni_slice(x)
-        other = 6 - x if x != 3 else 0
-        src = data.load_mni_slice(other)[1]
-        for kind in perts:
-            i2, r2, s2, mm = perturb(img, ref, src, kind, rng)
-            cases.append(dict(dataset="MNI", name=f"x={x} {kind}", image=i2, ref=r2, src=s2, pixel_mm=mm,
-                              perturbation=kind, train=("MNI", x)))
-    seeds = range(2) if quick else range(8)
-    mean_shape = data.cc_phantom(0, vary=False)
-    for seed in seeds:
-        ph = data.cc_phantom(100 + seed)
-        src = _align_centroid(mean_shape.mask, ph.mask)
-        for kind in (("none",) if quick else ("none", "invert", "rotate")):
-            i2, r2, s2, mm = perturb(ph.image, ph.mask, src, kind, rng)
-            cases.append(dict(dataset="phantom", name=f"seed={100 + seed} {kind}", image=i2, ref=r2, src=s2,
-                              pixel_mm=mm, perturbation=kind, train=("phantom",)))
-    return cases
-
-
-def _align_centroid(src, ref):
-    r0 = np.argwhere(src).mean(0)
-    r1 = np.argwhere(ref).mean(0)
-    return jm.transform_mask(src, translation=tuple(r1 - r0))
-
-
-def init_mask(case, start):
-    p = STARTS[start]
-    return jm.transform_mask(case["src"], angle=np.deg2rad(p["angle"]), scale=p["scale"],
-                             translation=p["translation"])
+#: The issue's targets on test (every case >= 0.80 in each): name -> (method, what, threshold).
+TARGETS = (
+    ("dynamic default, near starts: mean Dice >= 0.93", "dynamic", "near", 0.93),
+    ("dynamic default, far starts: mean Dice >= 0.90", "dynamic", "far", 0.90),
+    ("gradient + model, near and far: mean Dice >= 0.93", "gradient + model", "all", 0.93),
+    ("gradient without a model, near and far: mean Dice >= 0.90", "gradient", "all", 0.90),
+)
 
 
 # ------------------------------------------------------------------------------------------
@@ -183,85 +116,76 @@ def run_baseline(method, image, init, params):
     return out
 
 
-def tune_baselines(cases, quick):
+def tune_baselines(quick):
+    """The baselines' parameters: the best mean Dice on the dev MNI near starts (x = 0, 3, 6, unperturbed)."""
+    tune = [c for c in splits.cases("dev", quick) if c.dataset == "MNI" and c.perturbation == "none"
+            and c.pixel_mm == 1.0]
     chosen = {}
-    tune = [c for c in cases if c["dataset"] == "MNI" and c["perturbation"] == "none"]
     for method, grid in BASELINE_GRID.items():
         keys = list(grid)
         combos = [dict(zip(keys, vals)) for vals in itertools.product(*(grid[k] for k in keys))]
-        if quick:
-            combos = combos[:2]
+        combos = combos[:2] if quick else combos
         best = None
         for params in combos:
-            d = np.mean([summary(run_baseline(method, c["image"], init_mask(c, "near"), params), c["ref"])["dice"]
-                         for c in tune])
+            d = np.mean([summary(run_baseline(method, c.image, splits.start_mask(c, "near"), params),
+                                 c.reference)["dice"] for c in tune])
             if best is None or d > best[0]:
                 best = (d, params)
         chosen[method] = best[1]
-        print(f"tuned {method}: {best[1]} (mean Dice {best[0]:.3f} on {len(tune)} MNI near starts)", flush=True)
+        print(f"tuned {method}: {best[1]} (mean Dice {best[0]:.3f} on {len(tune)} dev MNI near starts)", flush=True)
     return chosen
 
 
 # ------------------------------------------------------------------------------------------
-# main
+# the fits
 # ------------------------------------------------------------------------------------------
-_MODELS: dict = {}
+def fit(method, case, init, params):
+    """``(mask, mesh, info, seconds)`` of one method on one case from one start."""
+    t0 = time.perf_counter()
+    if method in JAXMESH:
+        how, use_model = JAXMESH[method]
+        model = splits.model_for(case) if use_model else None
+        mask, mesh, info = jm.segment(case.image, init, method=how, model=model, pixel_mm=case.pixel_mm)
+    else:
+        mask, mesh, info = run_baseline(method, case.image, init, params[method]), None, None
+    return mask, mesh, info, time.perf_counter() - t0
 
 
-def model_for(case):
-    """The shape model of a case, trained on masks of *other* shapes (never the case's reference).
-
-    MNI: the references of the other six slices (leave one out); phantoms: six
-    phantoms of seeds not used as test cases.
-    """
-    key = case["train"]
-    if key not in _MODELS:
-        if key[0] == "MNI":
-            masks = [data.load_mni_slice(k)[1] for k in data.mni_slices() if k != key[1]]
-        else:
-            masks = [data.cc_phantom(300 + k).mask for k in range(6)]
-        _MODELS[key] = jm.ShapeModel.fit([jm.mesh_from_mask(m, n_medial=30) for m in masks])
-    return _MODELS[key]
-
-
-def run(quick: bool, out: Path):
-    cases = make_cases(quick)
-    params = tune_baselines(cases, quick)
-    methods = METHODS
-    rows = []
-    warm = set()
-    for case in cases:
-        for start in STARTS:
-            init = init_mask(case, start)
-            base = summary(init, case["ref"], pixel_mm=case["pixel_mm"])
-            # compile first (per model and image shape) so the timing below is the fit itself
-            key = (case["train"], case["image"].shape)
-            if key not in warm:
-                jm.segment(case["image"], init)
-                jm.segment(case["image"], init, method="gradient", model=model_for(case))
-                warm.add(key)
+def run_split(split, quick, params, methods):
+    rows, fits, warm = [], {}, set()
+    for case in splits.cases(split, quick):
+        for start in splits.STARTS:
+            init = splits.start_mask(case, start)
+            base = summary(init, case.reference, pixel_mm=case.pixel_mm)
             for method in methods:
-                t0 = time.perf_counter()
-                if method == "jaxmesh":
-                    mask, mesh, info = jm.segment(case["image"], init)
-                elif method == "jaxmesh gradient+model":
-                    mask, mesh, info = jm.segment(case["image"], init, method="gradient", model=model_for(case))
-                else:
-                    mask, mesh = run_baseline(method, case["image"], init, params[method]), None
-                seconds = time.perf_counter() - t0
-                s = summary(mask, case["ref"], pixel_mm=case["pixel_mm"])
-                rows.append(dict(dataset=case["dataset"], case=case["name"], perturbation=case["perturbation"],
-                                 start=start, method=method, init_dice=base["dice"], seconds=seconds, **s))
-                if method == "jaxmesh":
-                    case.setdefault("fits", {})[start] = (mask, mesh, init, s["dice"])
-        print(f"{case['dataset']:8s} {case['name']:18s} " + " ".join(
-            f"{r['start']}/{r['method']}={r['dice']:.3f}" for r in rows[-2 * len(methods):]), flush=True)
-    write_report(rows, params, cases, out, quick)
-    return rows
+                key = (method, case.image.shape, case.model_key if JAXMESH.get(method, (0, False))[1] else None)
+                if method in JAXMESH and key not in warm:  # compile first, so the time is the fit itself
+                    fit(method, case, init, params)
+                    warm.add(key)
+                mask, mesh, info, seconds = fit(method, case, init, params)
+                s = summary(mask, case.reference, pixel_mm=case.pixel_mm)
+                row = dict(split=split, dataset=case.dataset, case=case.name, perturbation=case.perturbation,
+                           start=start, method=method, init_dice=base["dice"], seconds=seconds, **s)
+                if info is not None:
+                    row.update(anterior=info.orientation.anterior, anterior_rule=info.orientation.rule,
+                               polarity=info.polarity, warnings=list(info.warnings))
+                rows.append(row)
+                if mesh is not None:
+                    fits[(case.name, start, method)] = (case, init, mesh, s["dice"])
+        last = rows[-2 * len(methods):]
+        print(f"{split:4s} {case.name:28s} " + " ".join(f"{r['start'][0]}/{r['method']}={r['dice']:.3f}"
+                                                         for r in last if r["method"] in JAXMESH), flush=True)
+    return rows, fits
 
 
-def _agg(rows, **sel):
-    sub = [r for r in rows if all(r[k] == v for k, v in sel.items())]
+# ------------------------------------------------------------------------------------------
+# report
+# ------------------------------------------------------------------------------------------
+def _sel(rows, **kw):
+    return [r for r in rows if all(r[k] == v for k, v in kw.items())]
+
+
+def _agg(sub):
     if not sub:
         return None
     f = lambda k: np.array([r[k] for r in sub], float)  # noqa: E731
@@ -270,58 +194,125 @@ def _agg(rows, **sel):
                 seconds=np.median(f("seconds")), below80=int(np.sum(f("dice") < 0.8)))
 
 
-def write_report(rows, params, cases, out: Path, quick: bool):
-    out.mkdir(parents=True, exist_ok=True)
-    lines = ["# Corpus callosum segmentation: jaxmesh vs scikit-image", "",
-             f"Command: `python experiments/cc_segmentation.py{' --quick' if quick else ''}`. "
-             f"{len(cases)} images x 2 starts; baselines tuned on the MNI near starts: `{json.dumps(params)}`.", "",
-             "| data | start | method | n | init Dice | mean Dice | min Dice | cases < 0.80 | median HD95 px | "
-             "median HD95 mm | median MCD px | median s |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for ds in ("MNI", "phantom"):
-        for start in STARTS:
-            for method in METHODS:
-                a = _agg(rows, dataset=ds, start=start, method=method)
+def split_tables(rows, split, methods):
+    out = ["| data | start | method | n | init Dice | mean Dice | min Dice | cases < 0.80 | median HD95 px | "
+           "median HD95 mm | median MCD px | median s |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    datasets = list(dict.fromkeys(r["dataset"] for r in rows if r["split"] == split))
+    for ds in datasets:
+        for start in splits.STARTS:
+            for method in methods:
+                a = _agg(_sel(rows, split=split, dataset=ds, start=start, method=method))
                 if a:
-                    lines.append(f"| {ds} | {start} | {method} | {a['n']} | {a['init']:.2f} | {a['dice']:.3f} | "
-                                 f"{a['dice_min']:.3f} | {a['below80']} | {a['hd95_px']:.2f} | {a['hd95_mm']:.2f} | "
-                                 f"{a['mcd_px']:.2f} | {a['seconds']:.3f} |")
-    lines += ["", "jaxmesh by perturbation (mean Dice, near / far; dynamic, then gradient + model):", "",
-              "| data | perturbation | dynamic near | dynamic far | gradient near | gradient far |",
-              "|---|---|---|---|---|---|"]
-    for ds in ("MNI", "phantom"):
-        for p in PERTURBATIONS:
-            a = [_agg(rows, dataset=ds, perturbation=p, start=st, method=m)
-                 for m in METHODS[:2] for st in STARTS]
-            if all(a):
-                lines.append(f"| {ds} | {p} | " + " | ".join(f"{x['dice']:.3f}" for x in a) + " |")
-    # overlays: typical (median) and worst jaxmesh cases
-    jx = [(r["dice"], i) for i, r in enumerate(rows) if r["method"] == "jaxmesh"]
-    jx.sort()
-    picks = {"worst": jx[0][1], "typical": jx[len(jx) // 2][1]}
-    lines += [""]
-    for label, idx in picks.items():
-        r = rows[idx]
-        case = next(c for c in cases if c["name"] == r["case"] and c["dataset"] == r["dataset"])
-        mask, mesh, init, d = case["fits"][r["start"]]
-        name = f"overlay_{label}.png"
-        save_figure(overlay_figure(case["image"], mesh, init=init, reference=case["ref"],
-                                   title=f"{label}: {r['dataset']} {r['case']}, {r['start']} start: "
-                                         f"Dice {r['init_dice']:.2f} -> {d:.3f}"), out / name)
-        lines.append(f"![{label} case]({name})")
+                    out.append(f"| {ds} | {start} | {method} | {a['n']} | {a['init']:.2f} | {a['dice']:.3f} | "
+                               f"{a['dice_min']:.3f} | {a['below80']} | {a['hd95_px']:.2f} | {a['hd95_mm']:.2f} | "
+                               f"{a['mcd_px']:.2f} | {a['seconds']:.3f} |")
+    out += ["", "| all | start | method | n | init Dice | mean Dice | min Dice | cases < 0.80 | median HD95 px | "
+                "median HD95 mm | median MCD px | median s |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for start in (*splits.STARTS, "all"):
+        for method in methods:
+            sub = _sel(rows, split=split, method=method) if start == "all" else _sel(rows, split=split,
+                                                                                      method=method, start=start)
+            a = _agg(sub)
+            if a:
+                out.append(f"| {split} | {start} | {method} | {a['n']} | {a['init']:.2f} | {a['dice']:.3f} | "
+                           f"{a['dice_min']:.3f} | {a['below80']} | {a['hd95_px']:.2f} | {a['hd95_mm']:.2f} | "
+                           f"{a['mcd_px']:.2f} | {a['seconds']:.3f} |")
+    jx = [m for m in methods if m in JAXMESH]
+    out += ["", "| data | perturbation | " + " | ".join(f"{m} {s}" for m in jx for s in splits.STARTS) + " |",
+            "|---|---|" + "---|" * (2 * len(jx))]
+    for ds in datasets:
+        for p in splits.PERTURBATIONS:
+            cells = [_agg(_sel(rows, split=split, dataset=ds, perturbation=p, start=s, method=m))
+                     for m in jx for s in splits.STARTS]
+            if all(cells):
+                out.append(f"| {ds} | {p} | " + " | ".join(f"{c['dice']:.3f}" for c in cells) + " |")
+    return "\n".join(out)
+
+
+def targets(rows):
+    """The issue's targets on test: one line each, with the measured numbers and pass or fail."""
+    test = _sel(rows, split="test")
+    if not test:
+        return "", []
+    lines = ["| target | measured | every case >= 0.80 | pass |", "|---|---|---|---|"]
+    results = []
+
+    def mean_of(method, start):
+        sub = _sel(test, method=method) if start == "all" else _sel(test, method=method, start=start)
+        d = np.array([r["dice"] for r in sub])
+        return float(d.mean()), float(d.min()), len(d)
+
+    for name, method, start, thr in TARGETS:
+        m, lo, n = mean_of(method, start)
+        ok = m >= thr and lo >= 0.80
+        results.append(dict(target=name, mean=m, min=lo, n=n, ok=ok))
+        lines.append(f"| {name} | {m:.3f} (n = {n}) | {'yes' if lo >= 0.80 else 'no'} (min {lo:.3f}) | "
+                     f"{'PASS' if ok else 'FAIL'} |")
+    dyn = mean_of("dynamic", "all")
+    for name, method in (("gradient + model >= the dynamic default (near and far)", "gradient + model"),
+                         ("dynamic + model no worse than without (near and far)", "dynamic + model")):
+        m, lo, n = mean_of(method, "all")
+        ok = m >= dyn[0] and lo >= 0.80
+        results.append(dict(target=name, mean=m, min=lo, n=n, ok=ok, versus=dyn[0]))
+        lines.append(f"| {name} | {m:.3f} vs {dyn[0]:.3f} | {'yes' if lo >= 0.80 else 'no'} (min {lo:.3f}) | "
+                     f"{'PASS' if ok else 'FAIL'} |")
+    return "\n".join(lines), results
+
+
+def write_report(rows, fits, params, out: Path, quick: bool, methods):
+    out.mkdir(parents=True, exist_ok=True)
+    cmd = f"python experiments/cc_segmentation.py{' --quick' if quick else ''}"
+    n = {s: len({r['case'] for r in rows if r['split'] == s}) for s in ("test", "dev")}
+    lines = ["# Corpus callosum segmentation on the dev and test splits", "",
+             f"Command: `{cmd}`. Test {n['test']} images, dev {n['dev']} images (experiments/splits.py), near "
+             f"and far starts each; baselines tuned on the dev MNI near starts: `{json.dumps(params)}`.", ""]
+    for split in ("test", "dev"):
+        if any(r["split"] == split for r in rows):
+            lines += [f"## {split.capitalize()}", "", split_tables(rows, split, methods), ""]
+    tab, res = targets(rows)
+    if tab:
+        lines += ["## Targets on test", "", tab, ""]
+        with atomic_write(out / "targets.md", "w") as f:
+            f.write(tab + "\n")
+    test_fits = [(d, k) for k, (c, i, m, d) in fits.items() if k[2] == "dynamic" and c.split == "test"]
+    test_fits.sort()
+    picks = {}
+    if test_fits:
+        picks = {"worst": test_fits[0][1], "typical": test_fits[len(test_fits) // 2][1]}
+        gm = sorted((d, k) for k, (c, i, m, d) in fits.items() if k[2] == "gradient + model" and c.split == "test")
+        if gm:
+            picks["worst_gradient_model"] = gm[0][1]
+    for label, key in picks.items():
+        case, init, mesh, d = fits[key]
+        save_figure(overlay_figure(case.image, mesh, init=init, reference=case.reference,
+                                   title=f"{label.replace('_', ' ')}: {case.name}, {key[1]} start, {key[2]}: Dice "
+                                         f"{summary(init, case.reference)['dice']:.2f} -> {d:.3f}"),
+                    out / f"overlay_{label}.png")
+        lines.append(f"![{label}](overlay_{label}.png)")
     with atomic_write(out / "cc_segmentation.md", "w") as f:
         f.write("\n".join(lines) + "\n")
     with atomic_write(out / "cc_segmentation.json", "w") as f:
-        json.dump(dict(params=params, rows=rows), f, indent=1, default=float)
+        json.dump(dict(params=params, rows=rows, targets=res), f, indent=1, default=float)
     print("\n".join(lines))
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true", help="two MNI slices and two phantoms (for the tests)")
+    p.add_argument("--split", default="both", choices=["test", "dev", "both"])
+    p.add_argument("--quick", action="store_true", help="a few images of each split (for the tests)")
+    p.add_argument("--no-baselines", action="store_true", help="jaxmesh's fits only")
     p.add_argument("--out", default="results/segmentation")
     a = p.parse_args(argv)
-    run(a.quick, Path(a.out))
+    methods = tuple(JAXMESH) + (() if a.no_baselines else BASELINES)
+    params = {} if a.no_baselines else tune_baselines(a.quick)
+    rows, fits = [], {}
+    for split in (("test", "dev") if a.split == "both" else (a.split,)):
+        r, f = run_split(split, a.quick, params, methods)
+        rows += r
+        fits.update(f)
+    write_report(rows, fits, params, Path(a.out), a.quick, methods)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

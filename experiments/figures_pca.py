@@ -201,8 +201,10 @@ def mni_model(tmp):
 
 def segmentation(model, quick):
     img, ref, _ = data.load_mni_slice(0)
-    mean_mask = jm.rasterize(model.place(ref).mesh, ref.shape)
     other = data.load_mni_slice(6)[1]
+    # the model's mean shape placed on another slice's outline (the bundled slices share a frame): a start
+    # blind to x = 0's reference
+    mean_mask = jm.rasterize(model.place(other).mesh, ref.shape)
     inits = {"far: mean shape, (-3, -9.5) px, +6 deg": jm.transform_mask(mean_mask, **FAR),
              "near: x = 6 mm outline, (2, 2) px, +3 deg, x0.95": jm.transform_mask(other, **NEAR),
              "near: mean shape, (2, 2) px, +3 deg, x0.95": jm.transform_mask(mean_mask, **NEAR),

@@ -108,21 +108,41 @@ def build() -> str:
     parts += ["Safe amplitude range of the operators (`python experiments/figures_operators.py`, "
               "results/operators/safe_range.md):", "", _tables(sr)[0], ""]
 
+    # dev / test -----------------------------------------------------------------------------
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import splits
+
+    parts += ["### Dev and test", "",
+              "`experiments/splits.py` declares which images may tune a default (dev) and which are only reported "
+              "(test); every table below says which split it is on, and the recommended method is picked on test. "
+              + splits.__doc__.split("**Dev**", 1)[1].split("**Shape models**", 1)[0].replace("\n", " ").strip()
+              .replace("  ", " "), "",
+              "**Shape models** " + splits.__doc__.split("**Shape models**", 1)[1].strip().replace("\n", " "), "",
+              _details("every tuned constant and the dev data it was tuned on",
+                       "| constant | tuned on (dev) |\n|---|---|\n"
+                       + "\n".join(f"| `{k}` | {v} |" for k, v in splits.TUNED.items())), ""]
+
     # segmentation -------------------------------------------------------------------------
     seg = _read("results/segmentation/cc_segmentation.md")
-    st = _tables(seg)
-    parts += ["### Corpus callosum segmentation against scikit-image", "",
-              "`python experiments/cc_segmentation.py` (results/segmentation/cc_segmentation.md): the bundled "
-              "MNI152 slices x = 0..6 mm under 7 perturbations (none, noise, bias field, blur, rotation by 10°, "
-              "scale 0.8, contrast inversion) and 8 synthetic phantoms (none, rotation, inversion), from near "
-              "and far starts made from *another* shape. `jaxmesh` is the dynamic method, "
-              "`jm.segment(image, init)`; `gradient+model` adds a "
-              "shape model trained on other shapes' masks (leave one slice out). The scikit-image baselines "
-              "work in a window around the init with parameters tuned on the MNI near starts.", "",
-              _lines_with(seg, "Command").strip(), "", st[0], "", _details("jaxmesh by perturbation", st[1]), "",
-              "| typical jaxmesh case (median Dice) | worst jaxmesh case |", "|---|---|",
-              f"| {_img('results/segmentation/overlay_typical.png', 'typical', 400)} | "
-              f"{_img('results/segmentation/overlay_worst.png', 'worst', 400)} |", ""]
+    test_part = seg.split("## Test", 1)[1].split("## Dev", 1)[0]
+    dev_part = seg.split("## Dev", 1)[1].split("## Targets", 1)[0]
+    tt, dt = _tables(test_part), _tables(dev_part)
+    parts += ["### Corpus callosum segmentation: test", "",
+              "`python experiments/cc_segmentation.py` (results/segmentation/cc_segmentation.md): jaxmesh's four fits "
+              "(`dynamic` = `jm.segment(image, init, pixel_mm=...)`, the default; `+ model` with a shape model of the "
+              "dev references, `--training-masks DIR`; `gradient` = `method=\"gradient\"`) and three scikit-image "
+              "baselines (tuned on the dev MNI near starts), from near and far starts that never read the reference.",
+              "", _lines_with(seg, "Command").strip(), "", "**The issue's targets on test**", "",
+              _read("results/segmentation/targets.md").strip(), "", tt[1], "",
+              _details("test, by dataset", tt[0]), "", _details("test, by perturbation (mean Dice)", tt[2]), "",
+              "| typical test case (dynamic, median Dice) | worst test case (dynamic) | worst test case (gradient + "
+              "model) |", "|---|---|---|",
+              f"| {_img('results/segmentation/overlay_typical.png', 'typical', 300)} | "
+              f"{_img('results/segmentation/overlay_worst.png', 'worst', 300)} | "
+              f"{_img('results/segmentation/overlay_worst_gradient_model.png', 'worst gradient + model', 300)} |", "",
+              "### Corpus callosum segmentation: dev", "",
+              "The same fits on the dev split (the images the defaults were tuned on):", "", dt[1], "",
+              _details("dev, by dataset", dt[0]), "", _details("dev, by perturbation (mean Dice)", dt[2]), ""]
     pca = _read("results/pca/segment.md")
     parts += ["The paper's model-driven dynamic schedule (statistical actuation of the regional PCA) on the MNI "
               "x = 0 slice, with a model of x = 1..6 (`python experiments/figures_pca.py`, "
@@ -130,15 +150,17 @@ def build() -> str:
 
     # speed / accuracy -------------------------------------------------------------------------
     sa = _read("results/speed_accuracy/speed_accuracy.md")
-    parts += ["### Speed / accuracy", "",
-              "`python experiments/speed_accuracy.py` (results/speed_accuracy/speed_accuracy.md). The recommended "
-              "setting is the gradient fit with a model and the default `jm.GradientConfig()` "
-              "(`jm.segment(..., method=\"gradient\", model=...)`, or `jaxmesh segment --method gradient "
-              "--training-masks DIR`); the fast preset, `jm.GradientConfig.fast()` (`--preset fast`), is for "
-              "inits within about 10 px and 6°. `jm.segment`'s own default stays the paper's dynamics.", "",
-              _lines_with(sa, "Command").strip(), "", _tables(sa)[0], "",
-              "\n".join(line for line in sa.splitlines() if line.startswith(("Most", "Fastest", "Pareto"))), "",
-              _img("results/speed_accuracy/pareto.png", "speed/accuracy Pareto plot", 640), ""]
+    sd = _read("results/speed_accuracy/dynamic_speedup.md")
+    parts += ["### Speed / accuracy (test)", "",
+              "`python experiments/speed_accuracy.py` (results/speed_accuracy/speed_accuracy.md), on the unperturbed "
+              "test images. The recommendation is the line below the table, picked on test by the rule it states.",
+              "", _lines_with(sa, "Command").strip(), "", _tables(sa)[0], "",
+              "\n".join(line for line in sa.splitlines() if line.startswith(("Recommended", "Fastest", "Pareto"))),
+              "", _img("results/speed_accuracy/pareto.png", "speed/accuracy Pareto plot", 640), "",
+              "The dynamic default against the package before this issue, side by side in one process "
+              "(`python experiments/speed_dynamic.py`, results/speed_accuracy/dynamic_speedup.md):", "",
+              _lines_with(sd, "Command").strip(), "", _tables(sd)[0], "",
+              _details("where its time goes", _tables(sd)[1]), ""]
     eq = _read("results/gradfit/equilibrium.md")
     eqt = _tables(eq)
     parts += ["The fast equilibrium path against the eq. 4 reference, and the energy along lines through the "

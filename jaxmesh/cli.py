@@ -7,6 +7,7 @@ Errors in user input are reported as one line on stderr with exit status 2.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -53,7 +54,9 @@ def _cmd_segment(args) -> int:
     model = _segment_model(args)
     n_medial = args.n_medial if args.n_medial is not None else (model.n_medial if model is not None
                                                                 else DEFAULT_N_MEDIAL)
-    options = dict(n_medial=n_medial)
+    if not (np.isfinite(args.pixel_mm) and args.pixel_mm > 0):
+        raise CLIError(f"--pixel-mm {args.pixel_mm} must be a positive pixel size in mm")
+    options = dict(n_medial=n_medial, pixel_mm=args.pixel_mm)
     if args.k_ext is not None:
         options["k_ext"] = args.k_ext
     if args.preset != "default" and args.method != "gradient":
@@ -61,20 +64,26 @@ def _cmd_segment(args) -> int:
     if args.method == "gradient":
         options["config"] = _preset(args.preset)
     t0 = time.perf_counter()
-    mask, mesh, info = jm.segment(image, init, method=args.method, model=model, **options)
+    mask, mesh, info = jm.segment(image, init, method=args.method, model=model, anterior=args.anterior, **options)
     elapsed = time.perf_counter() - t0
-    line = (f"jaxmesh segment: {args.method} fit in {elapsed:.2f} s ({info.seconds:.2f} s fitting), "
-            f"area {int(mask.sum())} px")
-    title = f"jaxmesh segment ({args.method}{', shape model' if model is not None else ''})"
+    side = info.orientation
+    line = (f"jaxmesh segment: {info.method} fit in {elapsed:.2f} s ({info.seconds:.2f} s fitting), "
+            f"area {int(mask.sum())} px, anterior {side.anterior} ({side.rule})")
+    title = f"jaxmesh segment ({info.method}{', shape model' if model is not None else ''})"
     if reference is not None:
         s = summary(mask, reference, pixel_mm=args.pixel_mm)
         line += f", Dice {s['dice']:.3f}, HD95 {s['hd95_px']:.2f} px ({s['hd95_mm']:.2f} mm)"
         title += f": Dice {s['dice']:.3f}"
     out = Path(args.out)
     _write_outputs(out, image, mask, mesh, init=init, reference=reference, title=title,
-                   meta=dict(command="segment", method=args.method, image=Path(args.image).name,
+                   meta=dict(command="segment", method=info.method, image=Path(args.image).name,
                              model=(Path(args.model).name if args.model else
-                                    f"trained from {args.training_masks}" if args.training_masks else None)))
+                                    f"trained from {args.training_masks}" if args.training_masks else None),
+                             preset=args.preset if args.method == "gradient" else None, n_medial=n_medial,
+                             k_ext=args.k_ext, pixel_mm=args.pixel_mm, anterior=side.anterior,
+                             anterior_rule=side.rule, warnings=list(info.warnings)))
+    for w in info.warnings:
+        print(f"jaxmesh segment: warning: {w}", file=sys.stderr)
     print(line + f"; wrote {out / 'mask.png'}, {out / 'mesh.json'}, {out / 'overlay.png'}")
     return 0
 
@@ -114,14 +123,20 @@ def _cmd_batch(args) -> int:
         img = read_image(p)
         pairs.append((p.stem.split(".")[0], img, read_mask(m, shape=img.shape)))
     model = _segment_model(args)
+    cfg = _preset(args.preset)
+    n_medial = model.n_medial if model is not None else (args.n_medial or DEFAULT_N_MEDIAL)
+    cfg = dataclasses.replace(cfg, n_medial=n_medial)
     t0 = time.perf_counter()
     results = fit_batch([a for _, a, _ in pairs], [b for _, _, b in pairs], model=model, progress=_progress,
-                        config=_preset(args.preset))
+                        config=cfg)
     elapsed = time.perf_counter() - t0
     out = Path(args.out)
     for (name, img, init), (mask, mesh) in zip(pairs, results):
         _write_outputs(out / name, img, mask, mesh, init=init, title=f"jaxmesh batch: {name}",
-                       meta=dict(command="batch", method="gradient", image=name))
+                       meta=dict(command="batch", method="gradient", image=name, preset=args.preset,
+                                 n_medial=n_medial, model=(Path(args.model).name if args.model else
+                                                           f"trained from {args.training_masks}"
+                                                           if args.training_masks else None)))
     print(f"jaxmesh batch: fitted {len(pairs)} images in {elapsed:.2f} s ({len(pairs) / elapsed:.2f} per s, "
           f"including compilation); wrote {out}/<name>/{{mask.png,mesh.json,overlay.png}}")
     return 0
@@ -406,7 +421,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="gradient fit schedule: default, fast (jm.GradientConfig.fast()), or operators "
                          "(adds a stage fitting the operator amplitudes)")
     sg.add_argument("--k-ext", type=float, default=None, help="image force strength (default: jm.DynamicConfig)")
-    sg.add_argument("--pixel-mm", type=float, default=1.0, help="pixel size in mm, for HD95 in mm (default 1)")
+    sg.add_argument("--pixel-mm", type=float, default=1.0,
+                    help="pixel size in mm (default 1): the fit's smoothing and search lengths are in mm "
+                         "(jm.FitConfig.pixel_mm), and HD95 is also printed in mm")
+    sg.add_argument("--anterior", choices=["right", "left"], default=None,
+                    help="the side of the image the anterior end (the genu) is on; default: inferred from the "
+                         "init mask's shape and printed (a left slice is fitted mirrored, then mirrored back)")
     sg.add_argument("--slice", type=int, default=None, help="for volumes: slice index along --axis (default: middle)")
     sg.add_argument("--axis", type=int, default=0, help="for volumes: slicing axis (default 0, sagittal in RAS)")
     sg.add_argument("--rot90", type=int, default=1, help="for volumes: quarter turns applied to the slice (default 1)")
@@ -436,7 +456,9 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--training-masks", help="folder of reference masks: train a shape model on the fly")
     bt.add_argument("--preset", default="default", choices=PRESETS,
                     help="gradient fit schedule: default, fast, or operators (see segment --help)")
-    bt.add_argument("--n-medial", type=int, default=None, help=f"medial nodes (default {DEFAULT_N_MEDIAL})")
+    bt.add_argument("--n-medial", type=int, default=None,
+                    help=f"medial nodes of the init meshes (default {DEFAULT_N_MEDIAL}, or the model's with "
+                         "--model / --training-masks)")
     bt.set_defaults(func=_cmd_batch)
 
     b = sub.add_parser("bench", help="dynamics speed/accuracy benchmark (tables to results/bench)", add_help=False)

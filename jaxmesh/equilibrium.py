@@ -17,8 +17,10 @@ Two paths reach ``x*``:
   + drag, to convergence; gradients by backpropagation through the
   ``lax.scan`` (optionally checkpointed).
 * ``method="newton"``: Newton's method on ``grad U + eps (x - a) = 0`` with the
-  analytic spring Hessian (its geometric part clamped at zero while iterating,
-  so every step solves a positive definite system by Cholesky), and an
+  analytic spring Hessian (its geometric part clamped at zero where the full
+  Hessian is not positive definite, so every step solves a positive definite
+  system by Cholesky), until the force residual (:func:`force_residual`) is
+  below a tolerance or an iteration cap is reached, and an
   implicit-function-theorem gradient (``jax.custom_vjp``): the backward pass
   solves one linear system with the same regularised Hessian, ``(K + eps I)
   lam = dL/dx*``, then ``dL/d(r, a) = -lam^T d(grad)/d(r, a)``. Dense, so for
@@ -36,12 +38,13 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .geometry import safe_norm
 from .mesh import Mesh
 from .simulate import simulate
 
-__all__ = ["TetherForce", "equilibrium", "spring_hessian", "tethered_energy"]
+__all__ = ["TetherForce", "equilibrium", "force_residual", "spring_hessian", "tethered_energy"]
 
 
 @jax.tree_util.register_dataclass
@@ -96,50 +99,86 @@ def spring_hessian(x, rest, mesh: Mesh, *, clamp: bool = False):
     return h.transpose(0, 2, 1, 3).reshape(2 * n, 2 * n)
 
 
-def _newton_solve(x0, rest, mesh, anchor, eps, iters):
+def _max_abs(g):
+    return jnp.max(jnp.abs(g))
+
+
+def _newton_solve(x0, rest, mesh, anchor, eps, iters, tol):
+    """Newton iterations from ``x0`` until ``max |grad| <= tol`` or ``iters`` iterations (a while loop)."""
     n2 = 2 * x0.shape[0]
     eye = jnp.eye(n2, dtype=x0.dtype)
 
-    def body(x, _):
-        g = _gradient(x, rest, mesh, anchor, eps).reshape(-1)
+    def solve(h, g):
+        return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(h + eps * eye), g)
+
+    def body(carry):
+        x, g, k = carry
+        gv = g.reshape(-1)
         # full Newton where its Hessian is positive definite (Cholesky succeeds), else the
         # clamped (always positive definite) one: fast near the solution, safe far from it
-        full = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(spring_hessian(x, rest, mesh) + eps * eye), g)
-        safe = jax.scipy.linalg.cho_solve(
-            jax.scipy.linalg.cho_factor(spring_hessian(x, rest, mesh, clamp=True) + eps * eye), g)
-        step = jnp.where(jnp.all(jnp.isfinite(full)), full, safe)
-        return x - step.reshape(x.shape), None
+        full = solve(spring_hessian(x, rest, mesh), gv)
+        step = jax.lax.cond(jnp.all(jnp.isfinite(full)), lambda: full,
+                            lambda: solve(spring_hessian(x, rest, mesh, clamp=True), gv))
+        x = x - step.reshape(x.shape)
+        return x, _gradient(x, rest, mesh, anchor, eps), k + 1
 
-    x, _ = jax.lax.scan(body, x0, None, length=iters)
+    def cond(carry):
+        _, g, k = carry
+        return (k < iters) & ~(_max_abs(g) <= tol)
+
+    x, _, _ = jax.lax.while_loop(cond, body, (x0, _gradient(x0, rest, mesh, anchor, eps), jnp.zeros((), jnp.int32)))
     return x
 
 
 @jax.custom_vjp
-def _newton_equilibrium(x0, rest, mesh, anchor, eps, iters_arr):
-    return _newton_solve(x0, rest, mesh, anchor, eps, iters_arr.shape[0])
+def _newton_equilibrium(x0, rest, mesh, anchor, eps, iters, tol):
+    return _newton_solve(x0, rest, mesh, anchor, eps, iters, tol)
 
 
-def _newton_fwd(x0, rest, mesh, anchor, eps, iters_arr):
-    x = _newton_solve(x0, rest, mesh, anchor, eps, iters_arr.shape[0])
-    return x, (x, rest, mesh, anchor, eps, x0, iters_arr)
+def _newton_fwd(x0, rest, mesh, anchor, eps, iters, tol):
+    x = _newton_solve(x0, rest, mesh, anchor, eps, iters, tol)
+    return x, (x, rest, mesh, anchor, eps, x0, iters, tol)
 
 
 def _newton_bwd(res, xbar):
-    x, rest, mesh, anchor, eps, x0, iters_arr = res
+    x, rest, mesh, anchor, eps, x0, iters, tol = res
     n2 = x.size
     h = spring_hessian(x, rest, mesh) + eps * jnp.eye(n2, dtype=x.dtype)
     lam = jnp.linalg.solve(h, xbar.reshape(-1)).reshape(x.shape)
     # g(x, r, mesh, a, eps) = 0 at x*: dL/dtheta = -lam^T dg/dtheta
     _, vjp = jax.vjp(lambda r, m, a, e: _gradient(x, r, m, a, e), rest, mesh, anchor, eps)
     g_rest, g_mesh, g_anchor, g_eps = vjp(-lam)
-    zeros = jax.tree_util.tree_map(jnp.zeros_like, (x0, iters_arr))
-    return zeros[0], g_rest, g_mesh, g_anchor, g_eps, zeros[1]
+    return (jnp.zeros_like(x0), g_rest, g_mesh, g_anchor, g_eps, np.zeros(np.shape(iters), jax.dtypes.float0),
+            jnp.zeros_like(tol))
 
 
 _newton_equilibrium.defvjp(_newton_fwd, _newton_bwd)
 
 
-def equilibrium(mesh: Mesh, *, rest=None, anchor=None, eps=0.05, method="newton", x0=None, iters=8,
+def force_residual(x, mesh: Mesh, *, rest=None, anchor=None, eps=0.05):
+    """The equilibrium's residual: ``max_i |grad U(x) + eps (x - a)|_inf``, the largest net force on a node.
+
+    Zero at the exact equilibrium ``x*``; the implicit gradient of :func:`equilibrium` is exact
+    only there (its error is of the order of the residual over the smallest stiffness).
+
+    Parameters
+    ----------
+    x : (N, 2) float, (row, col) px
+    mesh : Mesh
+    rest, anchor, eps
+        As :func:`equilibrium` (``mesh.rest``, ``mesh.x`` by default).
+
+    Returns
+    -------
+    float scalar array
+        Force units (ks x px).
+    """
+    rest = mesh.rest if rest is None else rest
+    anchor = mesh.x if anchor is None else anchor
+    return _max_abs(_gradient(x, rest, mesh, anchor, jnp.asarray(eps, x.dtype)))
+
+
+def equilibrium(mesh: Mesh, *, rest=None, anchor=None, eps=0.05, method="newton", x0=None, iters=8, tol=None,
                 dt=0.05, steps=2000, kv=0.5, checkpoint=False):
     """Static equilibrium ``x*`` of the mesh's springs, tethered to ``anchor`` (see the module docstring).
 
@@ -160,7 +199,11 @@ def equilibrium(mesh: Mesh, *, rest=None, anchor=None, eps=0.05, method="newton"
     x0 : (N, 2) float or None
         Starting guess (the anchor by default).
     iters : int
-        Newton iterations.
+        Newton iterations: exactly this many with ``tol=None``, at most this many otherwise.
+    tol : float or None
+        Newton stops once the force residual (:func:`force_residual`) is at most ``tol``
+        (force units); the dynamics path stops once the largest node speed is at most ``tol``.
+        None: run ``iters`` iterations (``steps`` steps).
     dt, steps, kv, checkpoint
         The dynamics path's time step, steps, drag and checkpointing.
 
@@ -174,10 +217,11 @@ def equilibrium(mesh: Mesh, *, rest=None, anchor=None, eps=0.05, method="newton"
     x0 = anchor if x0 is None else x0
     eps = jnp.asarray(eps, mesh.x.dtype)
     if method == "newton":
-        return _newton_equilibrium(x0, rest, mesh, anchor, eps, jnp.zeros((int(iters),)))
+        t = jnp.asarray(-1.0 if tol is None else tol, mesh.x.dtype)
+        return _newton_equilibrium(x0, rest, mesh, anchor, eps, np.int32(int(iters)), t)
     if method == "dynamics":
         m = dataclasses.replace(mesh, x=x0, v=jnp.zeros_like(x0), rest=rest)
         out = simulate(m, dt=dt, steps=int(steps), kv=kv, forces=(TetherForce(anchor, eps),),
-                       checkpoint=checkpoint)
+                       checkpoint=checkpoint, tol=tol)
         return out.x
     raise ValueError(f"method={method!r} is unknown; use 'newton' or 'dynamics'")

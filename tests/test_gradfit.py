@@ -122,10 +122,11 @@ def test_recovers_known_parameters_on_a_phantom():
 @pytest.mark.parametrize("how", ["far", "half", "double"])
 def test_extreme_starts_never_nan(how):
     img, ref, _ = data.load_mni_slice(0)
+    other = data.load_mni_slice(6)[1]  # another slice's shape, never the reference
     if how == "far":
-        init = jm.transform_mask(ref, translation=(40.0, -45.0))
+        init = jm.transform_mask(other, translation=(40.0, -45.0))
     else:
-        init = jm.transform_mask(ref, scale=0.5 if how == "half" else 2.0)
+        init = jm.transform_mask(other, scale=0.5 if how == "half" else 2.0)
     try:
         mask, mesh, info = fit_gradient(img, init)
     except FloatingPointError as e:  # the documented, clear failure
@@ -175,18 +176,20 @@ def test_bad_gradient_options():
 
 @pytest.fixture(scope="module")
 def mni_loo():
-    """MNI x = 0 and a model of the other six slices' references (never x = 0's own)."""
+    """MNI x = 0, a model of the other six slices' references (never x = 0's own), and the model's mean
+    shape placed on the x = 6 reference (a rule blind to x = 0's answer: the slices share a frame)."""
     img, ref, _ = data.load_mni_slice(0)
     model = jm.ShapeModel.fit([jm.mesh_from_mask(data.load_mni_slice(x)[1], n_medial=30) for x in range(1, 7)])
-    mean = jm.rasterize(model.place(ref).mesh, ref.shape)
+    mean = jm.rasterize(model.place(data.load_mni_slice(6)[1]).mesh, ref.shape)
     return img, ref, model, mean
 
 
 @pytest.mark.parametrize("preset, start, target", [
-    ("default", dict(translation=(-3.0, -9.5), angle=np.deg2rad(6.0)), 0.90),  # far: issue target 0.90
-    ("default", dict(translation=(2.0, 2.0), angle=np.deg2rad(3.0), scale=0.95), 0.945),
-    ("fast", dict(translation=(2.0, 2.0), angle=np.deg2rad(3.0), scale=0.95), 0.92),
-    ("with_operators", dict(translation=(2.0, 2.0), angle=np.deg2rad(3.0), scale=0.95), 0.94),
+    # the issue's target for the gradient fit with a model: 0.93 (mean of near and far, every case >= 0.80)
+    ("default", dict(translation=(-4.0, -8.0), angle=np.deg2rad(6.0), scale=0.9), 0.93),
+    ("default", dict(translation=(2.0, 2.0), angle=np.deg2rad(3.0), scale=0.95), 0.93),
+    ("fast", dict(translation=(2.0, 2.0), angle=np.deg2rad(3.0), scale=0.95), 0.90),
+    ("with_operators", dict(translation=(2.0, 2.0), angle=np.deg2rad(3.0), scale=0.95), 0.93),
 ])
 def test_gradient_fit_with_a_model_on_mni(mni_loo, preset, start, target):
     img, ref, model, mean = mni_loo
@@ -194,4 +197,154 @@ def test_gradient_fit_with_a_model_on_mni(mni_loo, preset, start, target):
     cfg = GradientConfig() if preset == "default" else getattr(GradientConfig, preset)()
     mask, mesh, info = jm.segment(img, init, method="gradient", model=model, config=cfg, dtype="float32")
     assert dice(mask, ref) >= target, (dice(init, ref), dice(mask, ref), info.stages)
-    assert [s.name for s in info.stages][1:] == [g for g, _ in cfg.stages]
+    names = [s.name for s in info.stages]
+    assert names[1:1 + len(cfg.stages)] == [g for g, _ in cfg.stages]
+    assert names[1 + len(cfg.stages):] == ["relax"] * cfg.relax_rounds  # the closing bounded relaxation
+    assert not info.warnings and all(s.details["equilibrium_converged"] for s in info.stages[1:1 + len(cfg.stages)])
+
+
+# ---------------------------------------------------------------------------------------------
+# issue 13: the gradient path deforms the shape; converged, checked implicit gradients
+# ---------------------------------------------------------------------------------------------
+def _similarity_residual(a, b):
+    """RMS distance (px) between b and the least-squares similarity image of a."""
+    from jaxmesh.geometry import similarity_fit
+
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    s, rot, t, _ = similarity_fit(a, b)
+    return float(np.sqrt(np.mean(np.sum((s * a @ rot.T + t - b) ** 2, axis=1))))
+
+
+@pytest.fixture(scope="module")
+def mni0_near():
+    img, ref, _ = data.load_mni_slice(0)
+    init = jm.transform_mask(data.load_mni_slice(6)[1], translation=(2.0, 2.0), angle=np.deg2rad(3.0), scale=0.95)
+    return img, ref, init
+
+
+def test_gradient_fit_without_a_model_changes_the_shape(mni0_near):
+    """Without a model the fit is more than a similarity of the init: a rigid-only fit fails this test."""
+    img, ref, init = mni0_near
+    mask, mesh, info = fit_gradient(img, init)
+    rigid_mask, rigid, rinfo = fit_gradient(img, init, relax_ks=None)  # the pose stages only
+    assert _similarity_residual(rinfo.init_mesh.x, rigid.x) < 0.05  # only the pose moved
+    assert _similarity_residual(info.init_mesh.x, mesh.x) > 0.5  # the shape changed
+    assert dice(mask, ref) >= 0.90 and dice(mask, ref) > dice(rigid_mask, ref) + 0.01
+    # no model: the "pose+modes" stage fits the pose only, and says so; no operator stage, no operators
+    assert [s.name for s in info.stages] == ["pose grid", "pose", "pose", "relax", "relax", "relax"]
+    assert info.pose["ops"] == [] and info.pose["modes"] == []
+
+
+def test_stages_that_cannot_change_anything_are_skipped():
+    from jaxmesh.fitting.gradient import gradient_stages
+
+    cfg = GradientConfig(stages=(("pose", 10), ("modes", 5), ("ops", 5), ("pose+modes+ops", 7), ("pose", 0)))
+    assert gradient_stages(cfg, 0, 0) == [("pose", 10, 2.0), ("pose", 7, 1.0)]
+    assert gradient_stages(cfg, 3, 0) == [("pose", 10, 2.0), ("modes", 5, 1.0), ("pose+modes", 7, 1.0)]
+    assert [g for g, _, _ in gradient_stages(cfg, 3, 2)] == ["pose", "modes", "ops", "pose+modes+ops"]
+    assert GradientConfig().active_operators() == ()  # no stage names ops: none is evaluated
+    assert len(GradientConfig.with_operators().active_operators()) == len(GradientConfig().operators)
+
+
+def test_operators_not_in_the_scene_are_not_evaluated(mni0_near, monkeypatch):
+    from jaxmesh.fitting import energy
+
+    def boom(*a, **k):
+        raise AssertionError("an operator was evaluated although no stage fits one")
+
+    monkeypatch.setattr(energy, "apply_operators", boom)
+    img, ref, init = mni0_near
+    # a configuration of its own, so its energy is traced (not taken from a compiled cache) with the patch on
+    _, _, info = fit_gradient(img, init, energy_rtol=1.2345e-3, relax_ks=None)
+    assert info.pose["ops"] == []
+
+
+@pytest.fixture(scope="module")
+def mni_model64():
+    model = jm.ShapeModel.fit([jm.mesh_from_mask(data.load_mni_slice(x)[1], n_medial=30) for x in range(1, 7)])
+    img, ref, _ = data.load_mni_slice(0)
+    init = jm.transform_mask(data.load_mni_slice(6)[1], translation=(2.0, 2.0), angle=np.deg2rad(3.0))
+    return model, img, ref, init
+
+
+def _fd_check(cfg, prep, theta, x_warm, groups, rtol):
+    """The implicit gradient of the full energy (at cfg's Newton tolerance, warm-started) against central
+    differences of the energy solved to 1e-11 (the exact equilibrium), along random directions."""
+    from jaxmesh.fitting.gradient import make_energy, make_problem
+
+    specs = tuple(cfg.operators)
+    prob = make_problem(prep, 1.0)
+    exact = make_energy(dataclasses.replace(cfg, newton_tol=1e-11, newton_iters=60), specs)
+    g = jax.grad(lambda th: make_energy(cfg, specs)(th, prob, x_warm)[0])(theta)
+    f = jax.jit(lambda th: exact(th, prob, x_warm)[0])
+    rng = np.random.default_rng(5)
+    for group in groups:
+        d = jnp.asarray(rng.normal(size=theta[group].shape))
+        e = 1e-5
+        fd = (f({**theta, group: theta[group] + e * d}) - f({**theta, group: theta[group] - e * d})) / (2 * e)
+        np.testing.assert_allclose(float(jnp.sum(g[group] * d)), float(fd), rtol=rtol, atol=1e-6, err_msg=group)
+
+
+def test_energy_gradient_matches_finite_differences_at_nonzero_modes(mni_model64):
+    """The full energy's gradient w.r.t. mode weights and operator log-amplitudes, at modes of 1 sigma."""
+    from jaxmesh.fitting.gradient import prepare, solve_shape
+
+    model, img, ref, init = mni_model64
+    cfg = GradientConfig(operators=(OperatorSpec("local_scale", 0.3), OperatorSpec("bend", 0.6, 0.3)),
+                         stages=(("pose+modes+ops", 10),))
+    prep = prepare(img, init, cfg, model=model, dtype="float64")
+    n = prep.shape.n_modes
+    theta = {"pose": jnp.asarray(prep.pose0), "modes": jnp.asarray(np.random.default_rng(1).choice([-1.0, 1.0], n)),
+             "ops": jnp.asarray([0.08, -0.05])}
+    from jaxmesh.fitting.gradient import make_problem, posed_shape
+
+    mesh = posed_shape(theta, make_problem(prep, 1.0), tuple(cfg.operators))
+    # warm start: the equilibrium of the mean shape, as the first step of a stage sees it
+    x_warm = solve_shape(cfg, posed_shape({**theta, "modes": theta["modes"] * 0}, make_problem(prep, 1.0),
+                                          tuple(cfg.operators)), mesh.x)[0]
+    x, res = solve_shape(cfg, mesh, x_warm)
+    assert float(res) <= cfg.newton_tol  # Newton ran to its tolerance from the warm start
+    _fd_check(cfg, prep, theta, x_warm, ("modes", "ops", "pose"), rtol=2e-3)
+
+
+def test_energy_gradient_matches_finite_differences_at_the_fits_working_point(mni_model64):
+    from jaxmesh.fitting.gradient import prepare
+
+    model, img, ref, init = mni_model64
+    cfg = GradientConfig.with_operators(relax_ks=None)
+    _, mesh, info = jm.segment(img, init, method="gradient", model=model, config=cfg, dtype="float64")
+    prep = prepare(img, init, cfg, model=model, dtype="float64")
+    theta = {"pose": jnp.asarray([info.pose["translation"][0], info.pose["translation"][1], info.pose["angle"],
+                                  np.log(info.pose["scale"])]),
+             "modes": jnp.asarray(info.pose["modes"]), "ops": jnp.asarray(info.pose["ops"])}
+    assert float(jnp.max(jnp.abs(theta["modes"]))) > 0.1  # a working point away from the mean
+    _fd_check(cfg, prep, theta, mesh.x, ("modes", "ops"), rtol=2e-3)
+
+
+def test_newton_residual_is_reported_and_an_unconverged_fit_says_so(mni0_near):
+    from jaxmesh.equilibrium import force_residual
+
+    mesh = jm.ribbon(n_medial=10, length=100.0, width=24.0, dtype="float64")
+    rest = mesh.rest * jnp.asarray(np.random.default_rng(1).uniform(0.85, 1.15, mesh.n_springs))
+    x = equilibrium(mesh, rest=rest, iters=30, tol=1e-6)
+    r = float(force_residual(x, mesh, rest=rest))
+    assert r <= 1e-6 and r > 0.0
+    # a fixed single iteration leaves a residual the tolerance reports
+    assert float(force_residual(equilibrium(mesh, rest=rest, iters=1), mesh, rest=rest)) > 1e-3
+    img, ref, init = mni0_near
+    _, _, info = fit_gradient(img, init, newton_iters=1, newton_tol=1e-12, relax_ks=None)
+    assert info.warnings and "NOT CONVERGED" in info.warnings[0]
+    st = info.stages[1]
+    assert st.details["equilibrium_residual"] > 1e-12 and "NOT CONVERGED" in st.status
+    _, _, ok = fit_gradient(img, init, relax_ks=None)
+    assert not ok.warnings and all(s.details["equilibrium_residual"] <= 1e-3 for s in ok.stages[1:])
+
+
+def test_bptt_reports_its_residual(mni_model64):
+    """The eq. 4 path stopped after a few steps is reported as not converged, with its residual."""
+    model, img, ref, init = mni_model64
+    cfg = GradientConfig(equilibrium="bptt", bptt_steps=5, stages=(("pose+modes", 3),), relax_ks=None)
+    _, _, info = fit_gradient(img, init, model=model, config=cfg)
+    st = info.stages[1]
+    assert st.details["equilibrium_residual"] > cfg.newton_tol and "NOT CONVERGED (eq. 4 residual" in st.status
+    assert info.warnings

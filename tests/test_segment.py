@@ -90,7 +90,7 @@ def test_settle_halves_dt_when_the_guard_catches_a_step():
 
 
 def test_settle_gives_up_with_a_clear_error(monkeypatch):
-    from jaxmesh.fitting import dynamic as fit
+    from jaxmesh.fitting import relax as fit
     from jaxmesh.stability import Status
 
     real = fit.simulate
@@ -107,6 +107,60 @@ def test_settle_gives_up_with_a_clear_error(monkeypatch):
         jm.segment(img, data.load_mni_slice(6)[1])
     assert len(calls) == fit.SETTLE_RETRIES + 1
     np.testing.assert_allclose(np.diff(np.log2(calls)), -1.0)  # dt halves on each retry
+
+
+@pytest.fixture(scope="module")
+def mni_model():
+    return jm.ShapeModel.fit([jm.mesh_from_mask(data.load_mni_slice(x)[1], n_medial=30) for x in (1, 3, 5)])
+
+
+def test_model_stage_is_guarded_and_reports_the_runs_status(mni0, mni_model, monkeypatch):
+    """The model-driven stage: dt within the stability bound, halved when a round gains energy, the status the run's."""
+    from jaxmesh.fitting import model_dynamic as md
+    from jaxmesh.stability import Status
+
+    img, ref, other = mni0
+    real = md.projected_dynamics
+    calls = []
+
+    def first_bad(mesh, term, basis, dt, *a, **k):
+        out, w, s, status = real(mesh, term, basis, dt, *a, **k)
+        calls.append(float(dt))
+        if len(calls) == 1:  # the first try of the first stage: one round gained energy
+            status = status.at[3].set(Status.ENERGY_GAIN)
+        return out, w, s, status
+
+    monkeypatch.setattr(md, "projected_dynamics", first_bad)
+    mask, mesh, info = jm.segment(img, jm.transform_mask(other, **NEAR), model=mni_model)
+    model_stages = [s for s in info.stages if s.name.startswith("model level")]
+    assert "halved 1x" in model_stages[0].status and model_stages[0].dt == pytest.approx(calls[0] / 2)
+    assert all(s.status.startswith(("OK", "CONVERGED")) for s in model_stages[1:])
+    assert calls[0] <= jm.DynamicConfig().dt and dice(mask, ref) >= 0.9
+
+    def always_bad(mesh, term, basis, dt, *a, **k):
+        out, w, s, status = real(mesh, term, basis, dt, *a, **k)
+        return out, w, s, status.at[0].set(Status.DIVERGED)
+
+    monkeypatch.setattr(md, "projected_dynamics", always_bad)
+    with pytest.raises(jm.NonFiniteError, match=r"model level 0 stage .*DIVERGED even at dt="):
+        jm.segment(img, jm.transform_mask(other, **NEAR), model=mni_model)
+
+
+@pytest.mark.parametrize("method", ["dynamic", "gradient"])
+def test_a_model_never_makes_a_warped_shape_worse(mni0, mni_model, method):
+    """A subject-like CC outside the model's span (the slice warped smoothly): the model's fit is no worse."""
+    from scipy import ndimage as ndi
+
+    img, ref, other = mni0
+    rr, cc = np.mgrid[: img.shape[0], : img.shape[1]].astype(float)
+    d = np.stack([4.0 * np.sin(2 * np.pi * cc / 50.0 + 0.3), 3.0 * np.cos(2 * np.pi * rr / 45.0 + 1.1)])
+    warped = ndi.map_coordinates(np.asarray(img, float), np.stack([rr, cc]) + d, order=1, mode="nearest")
+    wref = ndi.map_coordinates(ref.astype(float), np.stack([rr, cc]) + d, order=1, mode="nearest") > 0.5
+    init = jm.transform_mask(other, **NEAR)  # the unwarped x = 6 shape
+    without = dice(jm.segment(warped, init, method=method)[0], wref)
+    with_model = dice(jm.segment(warped, init, method=method, model=mni_model)[0], wref)
+    assert without >= 0.85
+    assert with_model >= without - 0.005, (with_model, without)
 
 
 def test_eq3_image_term_by_name(mni0):

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,14 +10,15 @@ from ..geometry import pose_transform
 from ..meshing import rasterize
 from .gradient import (
     GradientConfig,
+    fitted_mesh,
     gradient_stages,
     initial_theta,
     make_problem,
-    posed_shape,
     prepare,
     runner,
     stage_learning_rates,
 )
+from .relax import DeformContext, relax
 
 __all__ = ["BATCH_MODES", "fit_batch"]
 
@@ -49,9 +48,10 @@ def fit_batch(images, init_masks, *, model=None, config: GradientConfig | None =
     Returns
     -------
     list of (mask, mesh) tuples
+        Each mesh after the closing relaxation (:func:`jaxmesh.fitting.relax.relax`), run per image.
     """
-    cfg = GradientConfig.resolve(config, "gradient option", **options)
-    specs = tuple(cfg.operators)
+    cfg = GradientConfig.resolve(config, "gradient option", **options).in_pixels()
+    specs = cfg.active_operators()
     if batch_mode not in BATCH_MODES:
         raise ValueError(f"batch_mode={batch_mode!r} is unknown; use one of {BATCH_MODES}")
     if len(images) != len(init_masks) or not len(images):
@@ -72,17 +72,19 @@ def fit_batch(images, init_masks, *, model=None, config: GradientConfig | None =
     thetas = jax.tree_util.tree_map(stack, *[initial_theta(p, specs) for p in preps])
     x_warm = jnp.stack([pose_transform(p.base.x, p.c0, jnp.asarray(p.pose0, p.base.x.dtype)) for p in preps])
     run = runner(cfg, specs, batched="vmap" if batch_mode == "vmap" else True)
-    stages = gradient_stages(cfg, int(thetas["modes"].shape[-1]))
+    stages = gradient_stages(cfg, int(thetas["modes"].shape[-1]), len(specs))
     for k, (group, iters, sigma) in enumerate(stages):
         probs = jax.tree_util.tree_map(stack, *[make_problem(p, sigma) for p in preps])
         lr = stage_learning_rates(jax.tree_util.tree_map(lambda a: a[0], thetas), cfg, group)
-        thetas, x_warm, _, _ = run(thetas, x_warm, probs, lr, jnp.asarray(iters, jnp.int32))
+        thetas, x_warm, _, _, _ = run(thetas, x_warm, probs, lr, jnp.asarray(iters, jnp.int32))
         if progress:
             jax.block_until_ready(x_warm)
             progress(k + 1, len(stages), f"stage {group}")
     out = []
     for b, p in enumerate(preps):
         theta = jax.tree_util.tree_map(lambda a, b=b: a[b], thetas)
-        mesh = dataclasses.replace(posed_shape(theta, make_problem(p, cfg.stage_sigmas[-1]), specs), x=x_warm[b])
+        mesh = fitted_mesh(theta, p, x_warm[b], specs, cfg)
+        mesh, _ = relax(mesh, cfg, DeformContext(fields=p.fields, polarity=p.polarity, per_edge=p.per_edge,
+                                                 energy=float("nan")))
         out.append((rasterize(mesh, p.image.shape), mesh))
     return out

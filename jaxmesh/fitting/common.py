@@ -34,8 +34,11 @@ from ..image import (
 )
 
 __all__ = [
+    "GRID_PER_EDGE",
     "IMAGE_TERMS",
+    "MIN_SIGMA",
     "POLARITY_MARGIN",
+    "DynamicsConfig",
     "FieldCache",
     "FitConfig",
     "GridResult",
@@ -45,6 +48,7 @@ __all__ = [
     "SegmentInfo",
     "Stage",
     "TermSum",
+    "boundary_energy",
     "boundary_energy_fn",
     "check_inputs",
     "choose_polarity",
@@ -57,6 +61,9 @@ __all__ = [
 ]
 
 IMAGE_TERMS = ("polarity", "potential", "nodes")
+
+#: The smallest smoothing :meth:`FitConfig.in_pixels` converts a sigma to, px.
+MIN_SIGMA = 1.0
 
 
 def warn_renamed(owner: str, old: str, new: str):
@@ -193,12 +200,18 @@ class FitConfig(ImageEnergyConfig, PoseGridConfig):
     mode_bound : float
         Mode weights are kept within ``+-mode_bound`` standard deviations
         (``|w| <= mode_bound sqrt(lambda)``).
+    pixel_mm : float or None
+        Pixel size of the image, mm. The lengths of the image energy and the pose grid
+        (``sigmas``, ``shift``, ``shift_step``) are in px at 1 mm/px, the pixel size they were
+        tuned at; with ``pixel_mm`` they are read as mm and converted (:meth:`in_pixels`), so a
+        2 mm slice is smoothed and searched over the same anatomy as a 1 mm one. None: 1 mm/px.
     """
 
     n_medial: int = 30
     model_levels: tuple[int, ...] = (0,)
     model_modes: Any = "kept"
     mode_bound: float = 3.0
+    pixel_mm: float | None = None
 
     def __post_init__(self):
         ImageEnergyConfig.__post_init__(self)
@@ -207,6 +220,22 @@ class FitConfig(ImageEnergyConfig, PoseGridConfig):
             raise ValueError(f"mode_bound={self.mode_bound!r} must be a finite number >= 0 (standard deviations)")
         if not self.model_levels or any(int(v) < 0 for v in self.model_levels):
             raise ValueError(f"model_levels={self.model_levels!r} must be a non-empty tuple of levels >= 0")
+        if self.pixel_mm is not None and not (np.isfinite(self.pixel_mm) and self.pixel_mm > 0):
+            raise ValueError(f"pixel_mm={self.pixel_mm!r} must be a positive pixel size in mm, or None")
+
+    def in_pixels(self):
+        """This configuration with its mm lengths in px of a ``pixel_mm`` image (and ``pixel_mm=None``).
+
+        ``sigmas`` (at least :data:`MIN_SIGMA` px), ``shift`` and ``shift_step`` are divided by
+        ``pixel_mm``; idempotent, and the identity for ``pixel_mm`` None or 1.
+        """
+        p = self.pixel_mm
+        if p is None:
+            return self
+        if p == 1.0:
+            return dataclasses.replace(self, pixel_mm=None)
+        return dataclasses.replace(self, pixel_mm=None, sigmas=tuple(max(s / p, MIN_SIGMA) for s in self.sigmas),
+                                   shift=self.shift / p, shift_step=self.shift_step / p)
 
     def alias(self, old: str, new: str):
         """Map a deprecated field onto its new name (warns), then clear it (so ``replace`` keeps the new one)."""
@@ -215,6 +244,49 @@ class FitConfig(ImageEnergyConfig, PoseGridConfig):
             warn_renamed(type(self).__name__, old, new)
             object.__setattr__(self, new, value)
             object.__setattr__(self, old, None)
+
+
+@dataclasses.dataclass(frozen=True)
+class DynamicsConfig(Options):
+    """The guarded dynamics of a fit's settle and relaxation stages (:mod:`jaxmesh.fitting.relax`).
+
+    Attributes
+    ----------
+    dt, kv, steps
+        Time step (the largest used: each stage takes at most 90% of its scene's stability
+        bound), drag, and the maximum steps per stage.
+    speed_tol : float
+        A stage has converged when the largest node speed falls below this, px per time unit.
+    integrator : str
+        Integrator of the stages (``"euler"``, paper eq. 4, by default).
+    relax_ks : float or None
+        Spring softening factor of the closing relaxation (None: no relaxation).
+    relax_rounds : int
+        Relaxation rounds; each resets the rest lengths to the current lengths (plastic creep).
+    relax_bound : float or None
+        Each reset keeps every rest length within a factor ``1 + relax_bound`` of the rest
+        lengths the relaxation started from (the fit's shape, or the shape model's); None: unbounded.
+    """
+
+    dt: float = 0.1
+    integrator: str = "euler"
+    kv: float = 1.0
+    steps: int = 400
+    speed_tol: float = 0.02
+    relax_ks: float | None = 0.3
+    relax_rounds: int = 3
+    relax_bound: float | None = None
+
+    def __post_init__(self):
+        self.check_positive("dt", "kv", "speed_tol")
+        if self.relax_ks is not None and not 0 < self.relax_ks <= 1:
+            raise ValueError(f"relax_ks={self.relax_ks!r} must be in (0, 1] or None")
+        if self.relax_bound is not None and not (np.isfinite(self.relax_bound) and self.relax_bound >= 0):
+            raise ValueError(f"relax_bound={self.relax_bound!r} must be a finite number >= 0 or None")
+        for name in ("steps", "relax_rounds"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < (1 if name == "steps" else 0):
+                raise ValueError(f"{name}={v!r} must be an int >= {1 if name == 'steps' else 0}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -286,6 +358,13 @@ class SegmentInfo:
         Final boundary energy at the finest sigma.
     init_mesh : Mesh or None
         The starting mesh (the init's own, or the placed model).
+    orientation : Orientation or None
+        Which side the anterior end was taken to be on, and by which rule
+        (:func:`jaxmesh.fitting.orientation.infer_anterior`).
+    pixel_mm : float or None
+        The pixel size the fit's lengths were converted with.
+    warnings : list of str
+        What the fit could not do as asked (e.g. an equilibrium that did not converge).
     """
 
     method: str
@@ -295,6 +374,9 @@ class SegmentInfo:
     seconds: float
     energy: float
     init_mesh: Any = None
+    orientation: Any = None
+    pixel_mm: float | None = None
+    warnings: list = dataclasses.field(default_factory=list)
 
 
 def check_inputs(image, init_mask):
@@ -398,6 +480,12 @@ def boundary_energy_fn(term):
 
 
 @jax.jit
+def boundary_energy(term, x):
+    """The boundary energy of an image term at (N, 2) positions ``x`` (compiled; a scalar)."""
+    return boundary_energy_fn(term)(x)
+
+
+@jax.jit
 def grid_energies(term, x0, c0, qs):
     """The boundary energy of ``x0`` moved by each pose ``q`` of ``qs`` (K, 4) about ``c0``, (K,)."""
     energy = boundary_energy_fn(term)
@@ -407,10 +495,11 @@ def grid_energies(term, x0, c0, qs):
 #: The init's own contrast (:func:`jaxmesh.estimate_polarity`) decides the polarity unless the
 #: opposite polarity's best grid energy is lower by more than this fraction of it. Near ties
 #: happen where a dark band borders the bright object (the CC's lower edge is also the upper edge
-#: of the dark band below it); a wrong estimate (an init lying mostly over a dark ventricle) loses
-#: by 30-80% on the bundled slices and phantoms. Tuned on the bundled MNI slices x = 6 (a near
-#: tie) and phantom seed 101 (a wrong estimate).
-POLARITY_MARGIN = 0.05
+#: of the dark band below it). Tuned on dev (every dev case and start, ``experiments/splits.py``):
+#: where the estimate was right the other polarity was at most 11.8% lower (MNI x = 6 warped, far
+#: start), where it was wrong the other was at least 14.7% lower (MNI x = 6 mirrored, far start;
+#: 59-179% on the phantoms). Was 0.05 before the dev/test split.
+POLARITY_MARGIN = 0.13
 
 
 def choose_polarity(minima, order):
@@ -466,13 +555,24 @@ def grid_search(fields, sigma, mesh, c0, grid, polarities, per_edge) -> GridResu
     return GridResult(float(seen[pol][k]), pol, np.asarray(grid[k]), terms[pol], len(grid) * len(polarities))
 
 
+#: Boundary samples per polygon edge of the coarse pose grid. At the coarsest sigma (3 px) one
+#: sample per edge (edges of 3-4 px) resolves the field, at a quarter of the cost of four; the grid
+#: is most of a fit's time. Tuned on dev (MNI x = 0, 3, 6 and phantoms 100..107: the same poses
+#: as at the fit's own sampling on every dev case but one, whose fit ended within 0.002 Dice).
+GRID_PER_EDGE = 1
+
+
 def pose_search(fields, cfg, mesh, c0, candidates, *, per_edge, refine: bool) -> GridResult:
     """The first stage of every fit: the pose grid at ``cfg.sigmas[0]`` over the polarity candidates,
-    then (``refine``) a finer grid around the best pose for the chosen polarity."""
-    best = grid_search(fields, cfg.sigmas[0], mesh, c0, cfg.coarse_grid(), candidates, per_edge)
+    sampled at :data:`GRID_PER_EDGE` per edge, then (``refine``) a finer grid around the best pose
+    for the chosen polarity, at ``per_edge``. The result's term is at ``per_edge``."""
+    coarse = min(int(per_edge), GRID_PER_EDGE)
+    best = grid_search(fields, cfg.sigmas[0], mesh, c0, cfg.coarse_grid(), candidates, coarse)
+    term = best.term if coarse == per_edge else fields.terms(cfg.sigmas[0], mesh, polarity=best.polarity,
+                                                             per_edge=per_edge)
     if not refine:
-        return best
+        return GridResult(best.energy, best.polarity, best.pose, term, best.evaluated)
     fine = cfg.fine_grid(best.pose)
-    energies = np.asarray(grid_energies(best.term, mesh.x, c0, jnp.asarray(fine, mesh.x.dtype)))
+    energies = np.asarray(grid_energies(term, mesh.x, c0, jnp.asarray(fine, mesh.x.dtype)))
     k = int(np.argmin(energies))
-    return GridResult(float(energies[k]), best.polarity, fine[k], best.term, best.evaluated + len(fine))
+    return GridResult(float(energies[k]), best.polarity, fine[k], term, best.evaluated + len(fine))

@@ -43,68 +43,52 @@ import numpy as np
 
 from ..geometry import pose_transform
 from ..meshing import mesh_from_mask, rasterize
-from ..simulate import simulate
-from ..stability import NonFiniteError, Status, max_stable_dt
 from ..transforms import transform_mesh
 from .common import (
+    DynamicsConfig,
     FieldCache,
     FitConfig,
     SegmentInfo,
     Stage,
+    boundary_energy,
     boundary_energy_fn,
     check_inputs,
     polarity_candidates,
     pose_search,
     samples_per_edge,
 )
+from .relax import SETTLE_RETRIES, DeformContext, relax, settle
 
 __all__ = ["SETTLE_RETRIES", "DeformContext", "DynamicConfig", "pose_dynamics", "segment_dynamic", "settle"]
 
 
 @dataclasses.dataclass(frozen=True)
-class DynamicConfig(FitConfig):
+class DynamicConfig(FitConfig, DynamicsConfig):
     """Options of the dynamic segmentation (``segment(..., method="dynamic")``).
 
     Attributes
     ----------
-    n_medial, sigmas, image_term, polarity, k_ext, k_reg, spacing, shift, shift_step, angles, scales
+    n_medial, sigmas, image_term, polarity, k_ext, k_reg, spacing, shift, shift_step, angles, scales, pixel_mm
         The mesh, the image energy and the pose grid (:class:`jaxmesh.fitting.common.FitConfig`).
     model_levels, model_modes, mode_bound
         The shape model's active modes, when a model is given (:func:`jaxmesh.segment_with_model`).
-    dt, kv, steps
-        Time step (the largest used: each stage takes at most 90% of its
-        scene's stability bound), drag, and the maximum steps per stage.
-    speed_tol : float
-        A stage has converged when the largest node speed falls below this, px per time unit.
-    integrator : str
-        Integrator of the deformation stages (``"euler"``, paper eq. 4, by default).
+    dt, kv, steps, speed_tol, integrator
+        The guarded dynamics of the deformation stages (:class:`jaxmesh.fitting.common.DynamicsConfig`).
+    relax_ks, relax_rounds, relax_bound
+        The closing relaxation (:func:`jaxmesh.fitting.relax.relax`; ``relax_ks=None`` turns it off).
     pose_steps : int
         Steps of pose dynamics after the grid.
-    relax_ks : float or None
-        Spring softening factor of the relaxation stage (None: no relaxation).
-    relax_rounds : int
-        Relaxation rounds; each resets the rest lengths to the current lengths
-        (plastic creep), so the shape can drift further from the init's.
     tol : float or None
         Deprecated name of ``speed_tol``.
     """
 
-    dt: float = 0.1
-    integrator: str = "euler"
-    kv: float = 1.0
-    steps: int = 400
-    speed_tol: float = 0.02
     pose_steps: int = 300
-    relax_ks: float | None = 0.3
-    relax_rounds: int = 3
     tol: float | None = None
 
     def __post_init__(self):
-        super().__post_init__()
+        FitConfig.__post_init__(self)
         self.alias("tol", "speed_tol")
-        self.check_positive("dt", "kv", "speed_tol")
-        if self.relax_ks is not None and not 0 < self.relax_ks <= 1:
-            raise ValueError(f"relax_ks={self.relax_ks!r} must be in (0, 1] or None")
+        DynamicsConfig.__post_init__(self)
 
 
 @jax.jit
@@ -136,64 +120,6 @@ def pose_dynamics(term, x0, c0, mass, q0, dt, gamma, steps_arr):
     return q
 
 
-#: How often :func:`settle` halves dt after a run the guard caught before it gives up.
-SETTLE_RETRIES = 4
-
-
-def settle(mesh, term, cfg, *, name, sigma, steps=None):
-    """Dynamics (eq. 4 by default) to equilibrium under the internal and image forces.
-
-    dt is at most ``cfg.dt`` and at most 90% of the scene's stability bound
-    (strong image forces lower it). The bound is linear: a run that the guard
-    still catches (non-finite, diverged, or an energy gain in a conservative,
-    damped scene, i.e. a step overshooting the nonlinear image force) is rerun
-    from the same start at half the dt, up to :data:`SETTLE_RETRIES` times, and
-    the stage records the dt it used.
-
-    Returns
-    -------
-    mesh : Mesh
-    stage : Stage
-        Its ``energy`` is the boundary energy at the end.
-
-    Raises
-    ------
-    jaxmesh.NonFiniteError
-        When every try fails.
-    """
-    steps = cfg.steps if steps is None else int(steps)
-    dt = min(cfg.dt, 0.9 * max_stable_dt(mesh, integrator=cfg.integrator, kv=cfg.kv, forces=(term,)))
-    bad = (Status.NONFINITE, Status.DIVERGED, Status.ENERGY_GAIN)
-    for attempt in range(SETTLE_RETRIES + 1):
-        out, info = simulate(mesh, dt=dt, steps=steps, kv=cfg.kv, forces=(term,), tol=cfg.speed_tol,
-                             integrator=cfg.integrator, return_info=True, raise_on_nonfinite=False)
-        code = int(info.status)
-        if code not in bad and np.all(np.isfinite(np.asarray(out.x))):
-            break
-        if attempt == SETTLE_RETRIES:
-            raise NonFiniteError(f"{name} stage (sigma {sigma}): the dynamics ended {Status(code).name} even at "
-                                 f"dt={dt:.4g} ({SETTLE_RETRIES} halvings); lower k_ext (now {cfg.k_ext}) or raise "
-                                 f"kv (now {cfg.kv})")
-        dt = dt / 2
-    e = float(boundary_energy_fn(term)(out.x))
-    status = Status(code).name + (f" (dt halved {attempt}x after the guard caught a step)" if attempt else "")
-    return out, Stage(name=name, sigma=float(sigma), steps=int(info.steps_taken), status=status, energy=e, dt=dt)
-
-
-@dataclasses.dataclass(frozen=True)
-class DeformContext:
-    """What a deformation stage needs besides the posed mesh: the fields, the polarity and the sampling."""
-
-    fields: FieldCache
-    polarity: float
-    per_edge: int
-    energy: float
-
-    def term(self, sigma, mesh):
-        """The image term at ``sigma`` for ``mesh``."""
-        return self.fields.terms(sigma, mesh, polarity=self.polarity, per_edge=self.per_edge)
-
-
 #: A deformation stage: ``deform(mesh, ctx) -> (mesh, energy, stages)``.
 Deform = Callable[[Any, DeformContext], tuple]
 
@@ -208,29 +134,13 @@ def deform_by_dynamics(mesh, cfg: DynamicConfig, ctx: DeformContext):
     return mesh, energy, stages
 
 
-def relax(mesh, cfg: DynamicConfig, ctx: DeformContext):
-    """Step 5: rest lengths reset to the current lengths and springs softened, ``relax_rounds`` times.
-
-    Returns ``(mesh, stages)``; the mesh keeps its relaxed rest lengths and its original ks.
-    """
-    stages = []
-    if cfg.relax_ks is None:
-        return mesh, stages
-    ks0 = mesh.ks
-    sigma = cfg.sigmas[-1]
-    for _ in range(cfg.relax_rounds):
-        mesh = dataclasses.replace(mesh, rest=mesh.lengths(), ks=ks0 * cfg.relax_ks, v=jnp.zeros_like(mesh.v))
-        mesh, st = settle(mesh, ctx.term(sigma, mesh), cfg, name="relax", sigma=sigma)
-        stages.append(st)
-    return dataclasses.replace(mesh, ks=ks0), stages
-
-
 def segment_dynamic(image, init_mask, cfg: DynamicConfig, *, init_mesh=None, dtype=None, deform: Deform | None = None,
                     method: str = "dynamic"):
     """The dynamic fit (see the module docstring); ``deform`` replaces step 4 (the model-driven stage).
 
     Returns ``(mask, mesh, info)`` as :func:`jaxmesh.segment`.
     """
+    pixel_mm, cfg = cfg.pixel_mm, cfg.in_pixels()
     img, m = check_inputs(image, init_mask)
     mesh0 = init_mesh if init_mesh is not None else mesh_from_mask(m, n_medial=cfg.n_medial, dtype=dtype)
     t0 = time.perf_counter()
@@ -249,7 +159,7 @@ def segment_dynamic(image, init_mask, cfg: DynamicConfig, *, init_mesh=None, dty
     if cfg.pose_steps:
         q_dyn = np.asarray(pose_dynamics(best.term, x0, c0, mesh0.mass, jnp.asarray(q, dt_), jnp.asarray(0.5, dt_),
                                          jnp.asarray(0.5, dt_), jnp.zeros(cfg.pose_steps)), np.float64)
-        e = float(boundary_energy_fn(best.term)(pose_transform(x0, c0, jnp.asarray(q_dyn, dt_))))
+        e = float(boundary_energy(best.term, pose_transform(x0, c0, jnp.asarray(q_dyn, dt_))))
         # the pose dynamics must not undo the grid: a non-finite or higher-energy pose (very strong image
         # forces make the rigid-body dynamics unstable) is reported and the grid's pose kept
         ok = bool(np.all(np.isfinite(q_dyn))) and np.isfinite(e) and e <= energy
@@ -275,5 +185,5 @@ def segment_dynamic(image, init_mask, cfg: DynamicConfig, *, init_mesh=None, dty
     seconds = time.perf_counter() - t0
     info = SegmentInfo(method=method, polarity=best.polarity,
                        pose=dict(translation=(float(q[0]), float(q[1])), angle=float(q[2]), scale=float(np.exp(q[3]))),
-                       stages=stages, seconds=seconds, energy=energy, init_mesh=mesh0)
+                       stages=stages, seconds=seconds, energy=energy, init_mesh=mesh0, pixel_mm=pixel_mm)
     return rasterize(mesh, img.shape), mesh, info

@@ -42,13 +42,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .. import operators as ops_
-from ..equilibrium import equilibrium
 from ..geometry import pose_transform
 from ..mesh import Mesh
 from ..meshing import mesh_from_mask, rasterize
-from ..shape import rest_lengths, turn_signs
 from .common import (
+    DynamicsConfig,
     FieldCache,
     FitConfig,
     SegmentInfo,
@@ -58,47 +56,32 @@ from .common import (
     pose_search,
     samples_per_edge,
 )
+from .energy import (
+    DEFAULT_OPERATORS,
+    ModelShape,
+    OperatorSpec,
+    Problem,
+    apply_operators,
+    make_energy,
+    place_model,
+    posed_shape,
+    solve_shape,
+)
+from .relax import DeformContext, relax
 
 __all__ = ["DEFAULT_OPERATORS", "GradientConfig", "ModelShape", "OperatorSpec", "Prepared", "Problem",
-           "apply_operators", "fit_gradient", "gradient_stages", "initial_theta", "make_energy", "make_problem",
-           "place_model", "posed_shape", "prepare", "runner", "stage_learning_rates", "stalled"]
+           "apply_operators", "fit_gradient", "fitted_mesh", "gradient_stage", "gradient_stages", "initial_theta",
+           "make_energy", "make_problem", "place_model", "posed_shape", "prepare", "runner", "solve_shape",
+           "stage_learning_rates", "stage_warnings", "stalled"]
 
 
 @dataclasses.dataclass(frozen=True)
-class OperatorSpec:
-    """A named operator with a fitted amplitude: ``kind`` at ``fraction`` of the medial axis.
-
-    ``kind`` is ``"local_scale"``, ``"bulge"``, ``"stretch"`` (direction: the
-    local medial tangent), ``"bend"`` or ``"taper"``; the region radius is
-    ``radius`` times the medial length. The fitted parameter is ``log K``
-    (0 = no change).
-    """
-
-    kind: str
-    fraction: float
-    radius: float = 0.2
-
-    def __post_init__(self):
-        if self.kind not in ("local_scale", "bulge", "stretch", "bend", "taper"):
-            raise ValueError(f"OperatorSpec kind={self.kind!r} is unknown; use local_scale, bulge, stretch, bend "
-                             "or taper")
-        if not 0.0 <= self.fraction <= 1.0 or not self.radius > 0:
-            raise ValueError(f"OperatorSpec fraction={self.fraction!r} must be in [0, 1] and radius > 0")
-
-
-DEFAULT_OPERATORS = (
-    OperatorSpec("local_scale", 0.12), OperatorSpec("local_scale", 0.5), OperatorSpec("local_scale", 0.88),
-    OperatorSpec("bend", 0.5, 0.3),
-)
-
-
-@dataclasses.dataclass(frozen=True)
-class GradientConfig(FitConfig):
+class GradientConfig(FitConfig, DynamicsConfig):
     """Options of the gradient fit (``segment(..., method="gradient")``).
 
     Attributes
     ----------
-    n_medial, sigmas, image_term, polarity, k_ext, k_reg, spacing, shift, shift_step, angles, scales
+    n_medial, sigmas, image_term, polarity, k_ext, k_reg, spacing, shift, shift_step, angles, scales, pixel_mm
         The mesh, the image energy and the pose grid, shared with the dynamic fit
         (:class:`jaxmesh.fitting.common.FitConfig`).
     model_levels, model_modes, mode_bound
@@ -108,32 +91,49 @@ class GradientConfig(FitConfig):
         ``"implicit"`` (Newton + implicit gradient) or ``"bptt"`` (eq. 4 + backprop through the scan).
     eps : float
         Tether stiffness of the equilibrium.
-    newton_iters, bptt_steps, bptt_dt, bptt_kv
-        Equilibrium solver settings.
+    newton_iters : int
+        Most Newton iterations per equilibrium solve (warm-started from the previous one).
+    newton_tol : float
+        The equilibrium's tolerance on its force residual (:func:`jaxmesh.equilibrium.force_residual`,
+        force units): Newton stops there, and a stage of either path whose final residual is
+        above it is reported as not converged (its status and ``info.warnings``): the implicit
+        gradient is exact only at the equilibrium.
+    bptt_steps, bptt_dt, bptt_kv, bptt_tol
+        The eq. 4 path: at most ``bptt_steps`` steps of ``bptt_dt`` with drag ``bptt_kv``,
+        masked once the largest node speed is below ``bptt_tol`` (px per time unit).
     optimizer : str
         ``"adam"`` or ``"lbfgs"``.
     stages : tuple of (str, int)
         Gradient stages: the parameter group(s) (``"pose"``, ``"modes"``, ``"ops"``,
-        joined by ``+``) and the iterations of each.
+        joined by ``+``) and the iterations of each. A group with no parameters (``modes``
+        without a model) is dropped from its stage, and a stage left with nothing to fit is
+        skipped; the stage is reported by the groups it fitted.
     lr_pose, lr_modes, lr_ops : float
         Adam step sizes: px and radians (x 0.02, scale x 0.02) per step for the pose,
         standard deviations for the modes, log-amplitude for the operators.
     operators : tuple of OperatorSpec
+        Operators with fitted amplitudes; only evaluated when a stage names ``ops``.
     prior_weight, op_weight : float
         Weights of ``sum z^2`` and ``sum (log K)^2``.
     energy_rtol : float
         A stage stops when the energy changed by less than this fraction over the last 5
         iterations (:func:`stalled`).
+    dt, kv, steps, speed_tol, integrator, relax_ks, relax_rounds, relax_bound
+        The closing relaxation (:func:`jaxmesh.fitting.relax.relax`): bounded creep under the
+        image forces, so the boundary reaches edges the starting shape or the model's span
+        misses (``relax_ks=None`` or ``relax_rounds=0`` turns it off).
     tol, bound
         Deprecated names of ``energy_rtol`` and ``mode_bound``.
     """
 
     equilibrium: str = "implicit"
     eps: float = 0.05
-    newton_iters: int = 2
-    bptt_steps: int = 200
+    newton_iters: int = 8
+    newton_tol: float = 1e-3
+    bptt_steps: int = 400
     bptt_dt: float = 0.1
     bptt_kv: float = 1.0
+    bptt_tol: float = 1e-3
     optimizer: str = "adam"
     stages: tuple[tuple[str, int], ...] = (("pose", 20), ("pose+modes", 30))
     lr_pose: float = 0.3
@@ -147,9 +147,10 @@ class GradientConfig(FitConfig):
     bound: float | None = None
 
     def __post_init__(self):
-        super().__post_init__()
+        FitConfig.__post_init__(self)
         self.alias("tol", "energy_rtol")
         self.alias("bound", "mode_bound")
+        DynamicsConfig.__post_init__(self)
         if self.equilibrium not in ("implicit", "bptt"):
             raise ValueError(f"equilibrium={self.equilibrium!r} is unknown; use 'implicit' or 'bptt'")
         if self.optimizer not in ("adam", "lbfgs"):
@@ -158,6 +159,9 @@ class GradientConfig(FitConfig):
             bad = set(group.split("+")) - {"pose", "modes", "ops"}
             if bad or int(n) < 0:
                 raise ValueError(f"stage {(group, n)!r} must name pose/modes/ops (joined by '+') with n >= 0")
+        if isinstance(self.newton_iters, bool) or int(self.newton_iters) < 1:
+            raise ValueError(f"newton_iters={self.newton_iters!r} must be an int >= 1")
+        self.check_positive("newton_tol", "bptt_tol")
 
     @classmethod
     def fast(cls, **overrides) -> GradientConfig:
@@ -171,126 +175,31 @@ class GradientConfig(FitConfig):
     @classmethod
     def with_operators(cls, **overrides) -> GradientConfig:
         """The full schedule: pose, then pose + modes, then pose + modes + the operator amplitudes
-        (``operators``), with more Newton iterations and a tighter tolerance."""
-        return cls(**{**dict(stages=(("pose", 20), ("pose+modes", 40), ("pose+modes+ops", 30)), energy_rtol=3e-4,
-                             newton_iters=3), **overrides})
+        (``operators``), with a tighter tolerance."""
+        return cls(**{**dict(stages=(("pose", 20), ("pose+modes", 40), ("pose+modes+ops", 30)), energy_rtol=3e-4),
+                      **overrides})
 
-
-# ------------------------------------------------------------------------------------------
-# parametrisation
-# ------------------------------------------------------------------------------------------
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class ModelShape:
-    """A shape model's active modes as the fit's rest-length map (statistical actuation, eq. 15).
-
-    ``rest(w, scale) = rest_lengths(basis, w, log_scale + log(scale), turn_sign)``
-    (:func:`jaxmesh.shape.rest_lengths`): the modelled springs from
-    ``r_bar + M w``, boundary and shear springs from the geometry they imply.
-    """
-
-    basis: Any
-    log_scale: Any
-    turn_sign: Any
-
-    @property
-    def n_modes(self) -> int:
-        return int(self.basis.lam.shape[-1])
-
-    @property
-    def eigenvalues(self):
-        return self.basis.lam
-
-    def rest(self, w, scale):
-        return rest_lengths(self.basis, w, self.log_scale + jnp.log(scale), turn_sign=self.turn_sign)
-
-
-def place_model(model, mask, *, levels=(0,), modes="kept", dtype=None):
-    """Place ``model`` on an init mask and build its :class:`ModelShape` (the active levels' models)."""
-    placed = model.place(mask, dtype=dtype)
-    base = placed.mesh
-    keys = [k for lv in levels for k in model.keys(level=int(lv))]
-    basis = model.basis(keys, modes=modes, dtype=base.x.dtype)
-    shape = ModelShape(basis=basis, log_scale=jnp.asarray(placed.log_scale, base.x.dtype),
-                       turn_sign=turn_signs(base.x, model.n_medial).astype(base.x.dtype))
-    rest = shape.rest(jnp.zeros((shape.n_modes,), base.x.dtype), jnp.asarray(1.0, base.x.dtype))
-    return dataclasses.replace(base, rest=rest), shape
-
-
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class Problem:
-    """Everything the energy needs, as a pytree (one per image; vmappable)."""
-
-    base: Mesh  # the starting shape (positions and rest lengths), at rest
-    c0: Any  # (2,) pose centre
-    term: Any  # image term with an ``energy((2, N) x)``
-    shape: Any  # ModelShape or None
-    sqrt_lam: Any  # (n_modes,) or (0,)
-
-
-def apply_operators(mesh, ops_logk, specs):
-    """The rest lengths of ``mesh`` changed by each operator of ``specs`` at amplitude ``exp(ops_logk)``."""
-    med = mesh.x[mesh.medial]
-    seg = jnp.sqrt(jnp.sum((med[1:] - med[:-1]) ** 2, axis=-1))
-    length = jnp.sum(seg)
-    for k, spec in enumerate(specs):
-        c = ops_.medial_point(mesh, spec.fraction)
-        amp = jnp.exp(ops_logk[k])
-        r = spec.radius * length
-        if spec.kind == "stretch":
-            i = jnp.clip(jnp.round(spec.fraction * (med.shape[0] - 1)).astype(jnp.int32), 0, med.shape[0] - 2)
-            mesh = ops_.stretch(mesh, center=c, radius=r, amplitude=amp, direction=med[i + 1] - med[i])
-        else:
-            mesh = getattr(ops_, spec.kind)(mesh, center=c, radius=r, amplitude=amp)
-    return mesh
-
-
-def posed_shape(theta, prob: Problem, specs):
-    """The posed anchor mesh with the rest lengths ``theta`` implies."""
-    pose = theta["pose"]
-    anchor = pose_transform(prob.base.x, prob.c0, pose)
-    scale = jnp.exp(pose[3])
-    if prob.shape is not None and theta["modes"].shape[0]:
-        rest = prob.shape.rest(theta["modes"] * prob.sqrt_lam, scale)
-    else:
-        rest = prob.base.rest * scale
-    mesh = dataclasses.replace(prob.base, x=anchor, rest=rest)
-    if specs:
-        mesh = apply_operators(mesh, theta["ops"], specs)
-    return mesh
-
-
-def make_energy(cfg: GradientConfig, specs):
-    """``energy(theta, prob, x_warm) -> (E, x*)`` for the configuration (pure, jit/vmap/grad-friendly)."""
-
-    def energy(theta, prob, x_warm):
-        mesh = posed_shape(theta, prob, specs)
-        if cfg.equilibrium == "implicit":
-            x = equilibrium(mesh, anchor=mesh.x, eps=cfg.eps, method="newton", x0=x_warm,
-                            iters=cfg.newton_iters)
-        else:
-            x = equilibrium(mesh, anchor=mesh.x, eps=cfg.eps, method="dynamics", x0=mesh.x,
-                            steps=cfg.bptt_steps, dt=cfg.bptt_dt, kv=cfg.bptt_kv, checkpoint=True)
-        e_img = prob.term.energy(x.T)
-        prior = cfg.prior_weight * jnp.sum(theta["modes"] ** 2) + cfg.op_weight * jnp.sum(theta["ops"] ** 2)
-        return e_img + prior, x
-
-    return energy
+    def active_operators(self) -> tuple:
+        """The operators a fit evaluates: ``operators`` if a stage names ``ops``, else none."""
+        return tuple(self.operators) if any("ops" in g.split("+") for g, n in self.stages if n) else ()
 
 
 # ------------------------------------------------------------------------------------------
 # the stages
 # ------------------------------------------------------------------------------------------
-def gradient_stages(cfg: GradientConfig, n_modes: int) -> list[tuple[str, int, float]]:
-    """The stages a fit runs: ``(group, iterations, sigma)``, the stage k at ``stage_sigmas[k]`` (the last
-    sigma for later stages); a stage of 0 iterations, or of modes only without modes, is skipped."""
+def gradient_stages(cfg: GradientConfig, n_modes: int, n_ops: int | None = None) -> list[tuple[str, int, float]]:
+    """The stages a fit runs: ``(groups, iterations, sigma)``, stage k at ``stage_sigmas[k]`` (the last
+    sigma for later stages). A group with no parameters (``modes`` without modes, ``ops`` without
+    operators) is dropped from its stage; a stage of 0 iterations or with no group left is skipped."""
     sig = cfg.stage_sigmas
+    n_ops = len(cfg.active_operators()) if n_ops is None else n_ops
+    sizes = {"pose": 4, "modes": n_modes, "ops": n_ops}
     out = []
     for k, (group, iters) in enumerate(cfg.stages):
-        if not iters or (group == "modes" and not n_modes):
+        groups = [g for g in group.split("+") if sizes[g]]
+        if not iters or not groups:
             continue
-        out.append((group, int(iters), sig[min(k, len(sig) - 1)]))
+        out.append(("+".join(groups), int(iters), sig[min(k, len(sig) - 1)]))
     return out
 
 
@@ -330,7 +239,7 @@ def stage_runner(cfg, specs, *, batched=False):
 
     def step_one(carry, prob, lr):
         theta, state, x_warm, hist, done, k = carry
-        (e, x), g = vg(theta, prob, x_warm)
+        (e, (x, _)), g = vg(theta, prob, x_warm)
         upd, state_new = adam.update(g, state, theta)
         new = jax.tree_util.tree_map(lambda p, u, s: p - s * u, theta, upd, lr)
         new = {**new, "modes": jnp.clip(new["modes"], -cfg.mode_bound, cfg.mode_bound)}
@@ -348,8 +257,8 @@ def stage_runner(cfg, specs, *, batched=False):
                  jnp.zeros((), jnp.int32))
         theta, _, x_warm, _, _, k = jax.lax.while_loop(lambda c: ~c[4] & (c[5] < iters),
                                                        lambda c: step_one(c, prob, lr), carry)
-        e_final, x = energy(theta, prob, x_warm)
-        return theta, x, e_final, k
+        e_final, (x, res) = energy(theta, prob, x_warm)
+        return theta, x, e_final, k, res
 
     if batched == "vmap":
         return jax.vmap(run_one, in_axes=(0, 0, 0, None, None))
@@ -361,10 +270,16 @@ def stage_runner(cfg, specs, *, batched=False):
 
 _RUNNERS: dict = {}
 
+#: The fields of a GradientConfig that the compiled stage runner depends on (the others, e.g. the
+#: sigmas, the pose grid or the relaxation, reach it only as traced inputs or not at all).
+RUNNER_FIELDS = ("equilibrium", "eps", "newton_iters", "newton_tol", "bptt_steps", "bptt_dt", "bptt_kv", "bptt_tol",
+                 "prior_weight", "op_weight", "mode_bound", "energy_rtol")
+
 
 def runner(cfg, specs, batched=False):
-    """The jitted :func:`stage_runner` for a configuration (cached: one compiled program per configuration)."""
-    key = (cfg, specs, batched)
+    """The jitted :func:`stage_runner` for a configuration (cached: one compiled program per distinct
+    :data:`RUNNER_FIELDS`, operators and batch mode, so configurations differing elsewhere share it)."""
+    key = (tuple(getattr(cfg, f) for f in RUNNER_FIELDS), specs, batched)
     if key not in _RUNNERS:
         _RUNNERS[key] = jax.jit(stage_runner(cfg, specs, batched=batched))
     return _RUNNERS[key]
@@ -379,6 +294,7 @@ def lbfgs_stage(cfg, specs, iters, theta, x_warm, prob, group):
 
     def f(p):
         return energy({**frozen, **p}, prob, x_warm)[0]
+
 
     opt = optax.lbfgs()
     state = opt.init(free)
@@ -400,8 +316,8 @@ def lbfgs_stage(cfg, specs, iters, theta, x_warm, prob, group):
             break
         hist.append(value)
     theta = {**frozen, **free}
-    e, x = jax.jit(energy)(theta, prob, x_warm)
-    return theta, x, e, n
+    e, (x, res) = jax.jit(energy)(theta, prob, x_warm)
+    return theta, x, e, n, res
 
 
 # ------------------------------------------------------------------------------------------
@@ -448,18 +364,17 @@ class Prepared:
 def prepare(image, init_mask, cfg, *, model=None, init_mesh=None, dtype=None, per_edge=None) -> Prepared:
     """Numpy-side preparation of one image: starting mesh, polarity and pose grid, fields."""
     img, m = check_inputs(image, init_mask)
-    if init_mesh is not None:
+    if model is not None:  # the model's mean placed on the init (its mesh when given)
+        base, shape = place_model(model, init_mesh if init_mesh is not None else m, levels=cfg.model_levels,
+                                  modes=cfg.model_modes, dtype=dtype)
+    elif init_mesh is not None:
         base, shape = init_mesh, None
-    elif model is not None:
-        base, shape = place_model(model, m, levels=cfg.model_levels, modes=cfg.model_modes, dtype=dtype)
     else:
         base, shape = mesh_from_mask(m, n_medial=cfg.n_medial, dtype=dtype), None
     per_edge = per_edge or samples_per_edge(base, cfg.spacing)
     fields = FieldCache(cfg, img, m, base.x.dtype)
     c0 = jnp.mean(base.x, axis=0)
-    # the grid needs only a coarse view: half the boundary samples
-    best = pose_search(fields, cfg, base, c0, polarity_candidates(cfg, img, m), per_edge=max(1, per_edge // 2),
-                       refine=False)
+    best = pose_search(fields, cfg, base, c0, polarity_candidates(cfg, img, m), per_edge=per_edge, refine=False)
     return Prepared(image=img, mask=m, base=base, shape=shape, fields=fields, c0=c0, polarity=best.polarity,
                     pose0=best.pose, per_edge=per_edge, grid_energy=best.energy, grid_poses=best.evaluated)
 
@@ -507,34 +422,61 @@ def fit_gradient(image, init_mask, *, model=None, config: GradientConfig | None 
     info : jaxmesh.SegmentInfo
     """
     cfg = GradientConfig.resolve(config, "gradient option", **options)
-    specs = tuple(cfg.operators)
+    pixel_mm, cfg = cfg.pixel_mm, cfg.in_pixels()
+    specs = cfg.active_operators()
     t0 = time.perf_counter()
     prep = prepare(image, init_mask, cfg, model=model, init_mesh=init_mesh, dtype=dtype)
     theta = initial_theta(prep, specs)
     x_warm = pose_transform(prep.base.x, prep.c0, theta["pose"])
     stages = [Stage(name="pose grid", sigma=cfg.sigmas[0], steps=prep.grid_poses, status="OK",
                     energy=prep.grid_energy)]
-    for group, iters, sigma in gradient_stages(cfg, int(theta["modes"].shape[0])):
+    for group, iters, sigma in gradient_stages(cfg, int(theta["modes"].shape[0]), len(specs)):
         prob = make_problem(prep, sigma)
         if cfg.optimizer == "adam":
             lr = stage_learning_rates(theta, cfg, group)
-            theta, x, e, n = runner(cfg, specs)(theta, x_warm, prob, lr, jnp.asarray(iters, jnp.int32))
+            theta, x, e, n, res = runner(cfg, specs)(theta, x_warm, prob, lr, jnp.asarray(iters, jnp.int32))
         else:
-            theta, x, e, n = lbfgs_stage(cfg, specs, iters, theta, x_warm, prob, group)
+            theta, x, e, n, res = lbfgs_stage(cfg, specs, iters, theta, x_warm, prob, group)
         x_warm = x
-        ok = bool(jnp.all(jnp.isfinite(x))) and np.isfinite(float(e))
-        stages.append(Stage(name=group, sigma=float(sigma), steps=int(n), status="OK" if ok else "NONFINITE",
-                            energy=float(e)))
-        if not ok:
-            raise FloatingPointError(f"gradient fit: stage {group!r} produced a non-finite energy or shape; "
-                                     "lower the learning rates (lr_*) or use equilibrium='bptt'")
-    mesh = dataclasses.replace(posed_shape(theta, make_problem(prep, cfg.stage_sigmas[-1]), specs), x=x_warm)
-    mesh = dataclasses.replace(mesh, v=jnp.zeros_like(mesh.x))
+        stages.append(gradient_stage(cfg, group, sigma, n, e, res, x))
+    mesh = fitted_mesh(theta, prep, x_warm, specs, cfg)
+    mesh, more = relax(mesh, cfg, DeformContext(fields=prep.fields, polarity=prep.polarity, per_edge=prep.per_edge,
+                                                energy=stages[-1].energy))
+    stages += more
     seconds = time.perf_counter() - t0
     pose = np.asarray(theta["pose"], np.float64)
     info = SegmentInfo(method="gradient", polarity=prep.polarity,
                        pose=dict(translation=(float(pose[0]), float(pose[1])), angle=float(pose[2]),
                                  scale=float(np.exp(pose[3])), modes=np.asarray(theta["modes"]).tolist(),
                                  ops=np.asarray(theta["ops"]).tolist()),
-                       stages=stages, seconds=seconds, energy=stages[-1].energy, init_mesh=prep.base)
+                       stages=stages, seconds=seconds, energy=stages[-1].energy, init_mesh=prep.base,
+                       pixel_mm=pixel_mm, warnings=stage_warnings(stages))
     return rasterize(mesh, prep.image.shape), mesh, info
+
+
+def gradient_stage(cfg: GradientConfig, group, sigma, n, e, res, x) -> Stage:
+    """The :class:`Stage` record of a gradient stage, with its equilibrium's residual; raises on a non-finite one."""
+    ok = bool(jnp.all(jnp.isfinite(x))) and np.isfinite(float(e))
+    if not ok:
+        raise FloatingPointError(f"gradient fit: stage {group!r} produced a non-finite energy or shape; "
+                                 "lower the learning rates (lr_*) or use equilibrium='bptt'")
+    res = float(res)
+    tol = cfg.newton_tol
+    converged = res <= tol
+    path = "Newton" if cfg.equilibrium == "implicit" else "eq. 4"
+    status = "OK" if converged else (f"EQUILIBRIUM NOT CONVERGED ({path} residual {res:.3g} > {tol:.3g}; "
+                                     "the gradient is approximate)")
+    return Stage(name=group, sigma=float(sigma), steps=int(n), status=status, energy=float(e),
+                 details=dict(equilibrium_residual=res, equilibrium_tol=tol, equilibrium_converged=converged))
+
+
+def stage_warnings(stages) -> list[str]:
+    """One line per stage whose equilibrium did not converge."""
+    return [f"stage {s.name!r} (sigma {s.sigma:g}): {s.status}" for s in stages
+            if s.details.get("equilibrium_converged") is False]
+
+
+def fitted_mesh(theta, prep: Prepared, x, specs, cfg: GradientConfig):
+    """The fitted shape: the rest lengths ``theta`` implies at the equilibrium positions ``x``, at rest."""
+    mesh = dataclasses.replace(posed_shape(theta, make_problem(prep, cfg.stage_sigmas[-1]), specs), x=x)
+    return dataclasses.replace(mesh, v=jnp.zeros_like(mesh.x))

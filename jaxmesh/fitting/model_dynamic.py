@@ -42,13 +42,14 @@ from ..meshing import mesh_from_mask
 from ..shape import ShapeModel, clip_weights, load_model, mahalanobis, modelled_lengths, project, rest_lengths
 from ..shape.modes import turn_signs
 from ..simulate import simulate
-from ..stability import NonFiniteError, Status
-from .common import Stage, boundary_energy_fn, check_inputs, warn_renamed
-from .dynamic import DeformContext, DynamicConfig, segment_dynamic, settle
+from ..stability import Status
+from .common import Stage, boundary_energy, check_inputs, warn_renamed
+from .dynamic import DynamicConfig, segment_dynamic
+from .relax import DeformContext, run_guarded, settle
 
 __all__ = ["RELAX_MODES", "ModelSchedule", "as_model", "projected_dynamics", "segment_with_model"]
 
-RELAX_MODES = ("settle", "creep")
+RELAX_MODES = ("bounded", "settle", "creep")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -153,8 +154,21 @@ def projected_dynamics(mesh, term, basis, dt, kv, bound, *, project_every, round
     return mesh, w, log_s, status
 
 
+def worst_status(codes) -> int:
+    """The status of a run of several parts: the first caught failure (non-finite, diverged, energy
+    gain), else the last part's (OK or CONVERGED)."""
+    codes = np.asarray(codes).reshape(-1)
+    bad = codes[np.isin(codes, (Status.NONFINITE, Status.DIVERGED, Status.ENERGY_GAIN))]
+    return int(bad[0]) if bad.size else int(codes[-1])
+
+
 def model_stage(model: ShapeModel, schedule: ModelSchedule, cfg: DynamicConfig, mesh, ctx: DeformContext):
-    """The projected deformation (step 3) and the ``"settle"`` relaxation; ``(mesh, energy, stages)``."""
+    """The projected deformation (step 3) and the closing ``"settle"``; ``(mesh, energy, stages)``.
+
+    Each projected stage runs under the fits' stability guard (:func:`jaxmesh.fitting.relax.run_guarded`,
+    as :func:`jaxmesh.fitting.relax.settle`): dt at most 90% of the scene's bound, and rerun at half
+    the dt when a round ends non-finite, diverged or with an energy gain; the stage's status is the run's.
+    """
     dtype = mesh.x.dtype
     offset = model.mean_lengths
     energy, stages = ctx.energy, []
@@ -168,26 +182,27 @@ def model_stage(model: ShapeModel, schedule: ModelSchedule, cfg: DynamicConfig, 
         w = basis.zeros()
         for sigma in sigmas if i == 0 else sigmas[-1:]:
             term = ctx.term(sigma, mesh)
-            mesh, ws, log_s, status = projected_dynamics(
-                mesh, term, basis, jnp.asarray(cfg.dt, dtype), jnp.asarray(cfg.kv, dtype),
-                jnp.asarray(cfg.mode_bound, dtype), project_every=schedule.project_every, rounds=schedule.rounds)
-            codes = np.asarray(status)
-            bad = codes[(codes == Status.NONFINITE) | (codes == Status.DIVERGED)]
-            if bad.size or not np.all(np.isfinite(np.asarray(mesh.x))):
-                raise NonFiniteError(f"the model-driven stage (level {level}, sigma {sigma}) became non-finite or "
-                                     f"diverged; lower dt (now {cfg.dt}) or k_ext (now {cfg.k_ext})")
-            w = ws[-1]
-            energy = float(boundary_energy_fn(term)(mesh.x))
+            trace = {}
+
+            def run(dt, start=mesh, term=term, basis=basis, trace=trace):
+                out, ws, log_s, status = projected_dynamics(
+                    start, term, basis, jnp.asarray(dt, dtype), jnp.asarray(cfg.kv, dtype),
+                    jnp.asarray(cfg.mode_bound, dtype), project_every=schedule.project_every, rounds=schedule.rounds)
+                trace.update(ws=ws, log_s=log_s)
+                return out, worst_status(status), schedule.rounds * schedule.project_every
+
+            mesh, dt, status, steps = run_guarded(run, mesh, term, cfg, name=f"model level {level}", sigma=sigma)
+            w = trace["ws"][-1]
+            energy = float(boundary_energy(term, mesh.x))
             lim = cfg.mode_bound * np.sqrt(np.asarray(basis.lam))
             stages.append(Stage(
-                name=f"model level {level}", sigma=float(sigma), steps=schedule.rounds * schedule.project_every,
-                status="OK", energy=energy,
+                name=f"model level {level}", sigma=float(sigma), steps=steps, status=status, energy=energy, dt=dt,
                 details=dict(modes=int(basis.n_weights), mahalanobis=float(mahalanobis(basis, w)),
                              at_bound=int(np.sum(np.abs(np.asarray(w)) >= lim * 0.999)),
-                             medial_length_px=float(np.exp(log_s[-1])))))
+                             medial_length_px=float(np.exp(trace["log_s"][-1])))))
         offset = np.asarray(modelled_lengths(basis, w), np.float64)  # freeze this level's deviation
-    if schedule.relax == "settle":
-        # relaxation under the image forces: the last projected rest lengths, dynamics to equilibrium
+    if schedule.relax in ("settle", "bounded"):
+        # under the image forces: the last projected rest lengths, dynamics to equilibrium
         sigma = sigmas[-1]
         mesh, st = settle(mesh, ctx.term(sigma, mesh), cfg, name="relax (model rest lengths)", sigma=float(sigma))
         stages.append(st)
@@ -239,10 +254,12 @@ def segment_with_model(image, init_mask, model, config=None, *, schedule: ModelS
                                    start=meshing.get("start", "max_col"), dtype=dtype)
     if schedule.relax == "settle":
         cfg = dataclasses.replace(cfg, relax_ks=None)
+    pixel_mm, cfg = cfg.pixel_mm, cfg.in_pixels()
     placed = model.place(init_mesh, dtype=dtype if dtype is not None else init_mesh.x.dtype)
     deform = functools.partial(model_stage, model, schedule, cfg)
     mask, mesh, info = segment_dynamic(image, m, cfg, init_mesh=placed.mesh, dtype=dtype, deform=deform,
                                        method="dynamic+model")
+    info.pixel_mm = pixel_mm
     info.stages.insert(0, Stage(name="place model", sigma=float("nan"), steps=0, status="OK", energy=float("nan"),
                                 details=dict(scale=placed.scale, angle=placed.angle, rms=placed.rms)))
     return mask, mesh, info

@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from ..mesh import Mesh
+from ..meshing import mesh_from_mask
+from .common import check_inputs
 from .dynamic import DynamicConfig, segment_dynamic
 from .gradient import fit_gradient
 from .model_dynamic import as_model, segment_with_model
+from .orientation import Orientation, check_side, infer_anterior, mirror_mesh
 
 __all__ = ["METHODS", "segment"]
 
@@ -13,7 +18,7 @@ METHODS = ("dynamic", "gradient")
 
 
 def segment(image, init_mask, *, method: str = "dynamic", model=None, config=None, init_mesh: Mesh | None = None,
-            dtype=None, **options):
+            dtype=None, anterior: str | None = None, **options):
     """Segment the object outlined roughly by ``init_mask`` in ``image``.
 
     Parameters
@@ -32,16 +37,23 @@ def segment(image, init_mask, *, method: str = "dynamic", model=None, config=Non
         the paper's model-driven schedule (:func:`jaxmesh.segment_with_model`); with
         ``"gradient"`` its modes are fitted. ``n_medial`` is the model's.
     config : DynamicConfig, GradientConfig or None
-        All options; ``**options`` override single fields (e.g. ``k_ext=30``).
+        All options; ``**options`` override single fields (e.g. ``k_ext=30``, ``pixel_mm=2.0``).
     init_mesh : Mesh or None
         A starting mesh to use instead of meshing ``init_mask``.
+    anterior : "right", "left" or None
+        The side of the image the object's anterior end is on (for the CC: the genu). The fit
+        runs in the canonical frame (anterior toward +col) and a ``"left"`` slice is mirrored
+        into it and back. None infers it from the init mask
+        (:func:`jaxmesh.fitting.orientation.infer_anterior`); ``info.orientation`` says which
+        side and by which rule.
 
     Returns
     -------
     mask : (H, W) bool
         ``rasterize(mesh, image.shape)``.
     mesh : Mesh
-        The fitted mesh, (row, col) pixels.
+        The fitted mesh, (row, col) pixels (on a mirrored slice: ``medial[0]`` still at the
+        anterior tip and ``left`` on the same anatomical side, so its polygon runs the other way).
     info : SegmentInfo
 
     Raises
@@ -52,12 +64,39 @@ def segment(image, init_mask, *, method: str = "dynamic", model=None, config=Non
     """
     if method not in METHODS:
         raise ValueError(f"method={method!r} is unknown; use method='dynamic' or 'gradient'")
+    check_side(anterior)
     if model is not None:
         model = as_model(model)
+    img, m = check_inputs(image, init_mask)
+    n_medial = model.n_medial if model is not None else int(options.get(
+        "n_medial", config.n_medial if config is not None else DynamicConfig.n_medial))
+    mesh0 = None
+    if anterior is not None:
+        orient = Orientation(anterior, "given")
+    else:
+        if model is None and init_mesh is None:  # the init's mesh, reused by the fit when it is not mirrored
+            mesh0 = mesh_from_mask(m, n_medial=n_medial, start="max_col", dtype=dtype)
+        orient = infer_anterior(m, model=model, n_medial=n_medial, mesh=mesh0 if mesh0 is not None else init_mesh)
+    width = img.shape[1]
+    if orient.mirrored:
+        img, m = img[:, ::-1].copy(), m[:, ::-1].copy()
+        init_mesh = mirror_mesh(init_mesh, width) if init_mesh is not None else None
+    elif init_mesh is None:
+        init_mesh = mesh0
+    mask, mesh, info = _run(img, m, method, model, config, init_mesh, dtype, options)
+    if orient.mirrored:
+        mask = np.ascontiguousarray(mask[:, ::-1])
+        mesh = mirror_mesh(mesh, width)
+        if info.init_mesh is not None:
+            info.init_mesh = mirror_mesh(info.init_mesh, width)
+    info.orientation = orient
+    return mask, mesh, info
+
+
+def _run(image, mask, method, model, config, init_mesh, dtype, options):
     if method == "gradient":
-        return fit_gradient(image, init_mask, model=model, config=config, init_mesh=init_mesh, dtype=dtype,
-                            **options)
+        return fit_gradient(image, mask, model=model, config=config, init_mesh=init_mesh, dtype=dtype, **options)
     if model is not None:
-        return segment_with_model(image, init_mask, model, config, init_mesh=init_mesh, dtype=dtype, **options)
+        return segment_with_model(image, mask, model, config, init_mesh=init_mesh, dtype=dtype, **options)
     cfg = DynamicConfig.resolve(config, "segment option", **options)
-    return segment_dynamic(image, init_mask, cfg, init_mesh=init_mesh, dtype=dtype)
+    return segment_dynamic(image, mask, cfg, init_mesh=init_mesh, dtype=dtype)

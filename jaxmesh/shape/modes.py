@@ -16,13 +16,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import TINY, safe_norm, safe_sqrt
+from ..geometry import TINY, safe_norm
 from ..mesh import is_concrete
 from .pca import DEFAULT_BOUND, normalise_lengths, unit_lengths
 
-__all__ = ["ModeBasis", "check_weights", "clip_weights", "implied_positions", "mahalanobis", "medial_length_np",
-           "medial_log_scale", "modelled_lengths", "project", "reference_angles", "rest_lengths", "turn_signs",
-           "wrap_angle"]
+__all__ = ["HINGE_H0", "ModeBasis", "check_weights", "clip_weights", "hinge_sqrt", "implied_positions", "mahalanobis",
+           "medial_length_np", "medial_log_scale", "modelled_lengths", "project", "reference_angles", "rest_lengths",
+           "turn_signs", "wrap_angle"]
 
 
 def medial_length_np(x, m):
@@ -49,6 +49,22 @@ def reference_angles(x, m):
         return wrap_angle(np.arctan2(-d[:, 0], d[:, 1]) - tan)
 
     return sign, ang(lef), ang(rig)
+
+
+#: Below this ``h = sin^2(turn / 2)`` (turns under ``2 arcsin(sqrt(HINGE_H0))``, about 1.15 degrees)
+#: :func:`hinge_sqrt` is the C1 quadratic instead of the square root.
+HINGE_H0 = 1e-4
+
+
+def hinge_sqrt(h, h0=HINGE_H0):
+    """``sqrt(h)`` for ``h >= h0``; below, the quadratic ``(h / sqrt(h0)) (3/2 - h / (2 h0))``.
+
+    The quadratic is 0 at 0 and meets the square root with the same value and slope at ``h0``,
+    so the function is C1 with a finite slope ``1.5 / sqrt(h0)`` at ``h = 0`` (``h >= 0``).
+    """
+    r0 = np.sqrt(h0)
+    root = jnp.sqrt(jnp.where(h >= h0, h, h0))
+    return jnp.where(h >= h0, root, (h / r0) * (1.5 - h / (2.0 * h0)))
 
 
 def implied_positions(r, turn_sign, phi_left, phi_right):
@@ -79,9 +95,13 @@ def implied_positions(r, turn_sign, phi_left, phi_right):
     Notes
     -----
     A length cannot carry the sign of a turn; near a straight hinge the turn
-    is ``~ sqrt(S_k + S_{k+1} - B_k)``, so its gradient there is unbounded. The
-    square root is guarded (value and gradient 0 at an exactly straight hinge)
-    and the folded end is clamped at ``1 - 1e-12``, so gradients stay finite.
+    is ``~ sqrt(S_k + S_{k+1} - B_k)``, so the exact gradient there is unbounded
+    (and a guarded square root would give 0 at an exactly straight hinge and a
+    near-infinite value just off it). :func:`hinge_sqrt` replaces the square root
+    below ``h = HINGE_H0`` (turns under about 1.15 degrees) by the C1 quadratic that
+    meets it there, so the turn and its gradient are continuous and finite
+    everywhere (at most ``1.5 / sqrt(HINGE_H0)`` per unit of ``h``), exact above the
+    band and within 0.2 degrees inside it; the folded end is clamped at ``1 - 1e-12``.
     """
     m = turn_sign.shape[0] + 2
     s = r[: m - 1]
@@ -92,8 +112,10 @@ def implied_positions(r, turn_sign, phi_left, phi_right):
     den = 2.0 * a0 * a1
     den = jnp.where(den > TINY, den, 1.0)
     cos_alpha = (a0 * a0 + a1 * a1 - b * b) / den
-    h = jnp.clip(0.5 * (1.0 + cos_alpha), 0.0, 1.0 - 1e-12)  # sin^2(tau / 2)
-    turn = 2.0 * jnp.arcsin(safe_sqrt(h)) * turn_sign
+    h = 0.5 * (1.0 + cos_alpha)  # sin^2(tau / 2); >= 0 for a valid triangle, 0 at a straight hinge
+    # clamped by where (not clip), so a hinge exactly at a bound keeps its one-sided gradient
+    h = jnp.where(h < 0.0, 0.0, jnp.where(h > 1.0 - 1e-12, 1.0 - 1e-12, h))
+    turn = 2.0 * jnp.arcsin(hinge_sqrt(h)) * turn_sign
     zero = jnp.zeros((1,), r.dtype)
     theta = jnp.concatenate([zero, jnp.cumsum(turn)])
     px = jnp.concatenate([zero, jnp.cumsum(s * jnp.cos(theta))])
@@ -209,9 +231,12 @@ def modelled_lengths(basis: ModeBasis, w):
     two stretch springs it spans).
     """
     w = check_weights(basis, w)
-    r = jnp.maximum(basis.offset + basis.modes @ w, 0.0)
+    r = basis.offset + basis.modes @ w
+    r = jnp.where(r < 0.0, 0.0, r)
     m = basis.n_medial
-    return jnp.concatenate([r[: m - 1], jnp.minimum(r[m - 1: 2 * m - 3], 1.0), r[2 * m - 3:]])
+    b = r[m - 1: 2 * m - 3]
+    # where, not minimum: a hinge exactly at the bound (straight) keeps its one-sided gradient
+    return jnp.concatenate([r[: m - 1], jnp.where(b > 1.0, 1.0, b), r[2 * m - 3:]])
 
 
 def turn_signs(x, n_medial: int):

@@ -1,0 +1,287 @@
+"""The one declaration of which images may tune a default (dev) and which are only reported (test).
+
+Usage::
+
+    from splits import cases, start_mask, model_for
+
+Every experiment that reports a number builds its cases here, and every tuned constant of
+jaxmesh names the dev data it was tuned on (:data:`TUNED`, copied into the README). Nothing in
+the test split has been looked at while choosing a default.
+
+**Dev** (may tune a default): the MNI152 slices x = 0, 3, 6 mm (the slices the defaults of
+earlier issues were measured on), phantom seeds 100..107 (seed 101 tuned the polarity margin)
+and the phantom population of seed 300 (training shapes), with perturbations of them.
+
+**Test** (reported only): the MNI152 slices x = 1, 2, 4, 5 mm at 1 mm and x = 2, 5 at 2 mm,
+phantom seeds 1000..1011 (never used before this split), and perturbations of them: noise,
+a bias field, blur, rotation by 10 degrees, scaling by 0.8 (a 1.25 mm pixel), contrast
+inversion, a mirrored slice (anterior on the left) and a smooth warp of the anatomy (a
+subject-like shape outside any model's span). The MNI slices are near-duplicates of one average
+brain, so the test split leans on the phantoms and the perturbations; a real subject joins it
+with one line (:data:`EXTRA_TEST`).
+
+**Starts** never read the case's reference (:func:`start_mask`): another shape, placed by a rule
+blind to the answer, then moved by a fixed offset in the image frame (in mm, so the same start
+on any pixel size). MNI: the reference of slice x = 3 mm (dev; x = 0 for the x = 3 case itself),
+which lies where every bundled slice's CC lies; phantoms: the mean-shape phantom
+(``cc_phantom(seed, vary=False)``) at its default place, the image centre; an extra case: its
+own ``template``, or the mean-shape phantom at the image centre. A geometric perturbation of
+the frame (rotation, scaling, mirroring) moves the template with the image; a warp of the
+anatomy and the intensity perturbations leave it. Near: (2, 2) mm, +3 degrees, 0.95x; far:
+(-4, -8) mm, +6 degrees, 0.9x. Each table reports the starts' own Dice.
+
+**Shape models** (``--training-masks``) are trained on dev references only (:func:`training_masks`):
+for an MNI case the dev slices other than its own, for a phantom the dev population, for an
+extra case all of them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import numpy as np
+from scipy import ndimage as ndi
+from skimage.filters import gaussian
+from skimage.transform import rescale, rotate
+
+import jaxmesh as jm
+from jaxmesh import data
+
+#: The dev and test base images.
+DEV_MNI = (0, 3, 6)
+TEST_MNI = (1, 2, 4, 5)
+DEV_MNI_2MM = (0, 3)
+TEST_MNI_2MM = (2, 5)
+DEV_PHANTOMS = tuple(range(100, 108))
+TEST_PHANTOMS = tuple(range(1000, 1012))
+#: Training shapes of the phantom shape model (dev): ``phantom_population(N_TRAIN_PHANTOMS, seed=300)``.
+TRAIN_PHANTOM_SEED, N_TRAIN_PHANTOMS = 300, 40
+#: The MNI slice whose reference is the start's shape (x = 0 for the x = 3 case itself).
+TEMPLATE_SLICE = 3
+
+PERTURBATIONS = ("none", "noise", "bias", "blur", "rotate", "scale", "invert", "mirror", "warp")
+#: Perturbations that change the image frame: the start's template moves with the image.
+FRAME = ("rotate", "scale", "mirror")
+STARTS = {
+    "near": dict(translation_mm=(2.0, 2.0), angle_deg=3.0, scale=0.95),
+    "far": dict(translation_mm=(-4.0, -8.0), angle_deg=6.0, scale=0.9),
+}
+
+#: A real subject joins the test split with one line here: ``(name, image, reference, pixel_mm)`` or a
+#: dict with ``template`` (a start shape in the image frame, e.g. the automatic initialisation).
+EXTRA_TEST: list = []
+
+#: Every tuned constant of the fits, with the dev data it was tuned on (the README prints this table).
+TUNED = {
+    "jm.fitting.common.POLARITY_MARGIN = 0.05": "MNI x = 6 (a near tie) and phantom seed 101 (a wrong estimate)",
+    "ImageEnergyConfig sigmas, k_ext, k_reg, spacing": "MNI x = 0..6 (issues 4-5, before this split; "
+                                                        "x = 0, 3, 6 are dev, the others were not re-tuned)",
+    "PoseGridConfig shift, shift_step, angles, scales": "MNI x = 0, 3, 6 near and far starts",
+    "DynamicConfig dt, kv, steps, speed_tol, pose_steps, relax_ks, relax_rounds, relax_bound":
+        "dev: MNI x = 0, 3, 6 and phantoms 100..107 (experiments/speed_accuracy.py --split dev)",
+    "coarse pose grid at one sample per edge (fitting.common.GRID_PER_EDGE)": "dev: MNI x = 0, 3, 6, phantoms 100..107",
+    "ModelSchedule project_every, rounds, model_levels = (0,)": "MNI x = 0 with the model of x = 1..6 "
+                                                              "(results/pca/segment.md)",
+    "GradientConfig stages, lr_*, energy_rtol, prior_weight, eps": "MNI x = 0, 3, 6 (experiments/speed_accuracy.py)",
+    "GradientConfig relax_* (the closing relaxation)": "dev: MNI x = 0, 3, 6, phantoms 100..107",
+    "GradientConfig newton_tol, newton_iters": "float32 rounding of the spring forces on the MNI x = 0 mesh",
+    "orientation rule (fitting.orientation.ANTERIOR_MARGIN)": "dev references and starts: MNI x = 0, 3, 6, "
+                                                              "phantoms 100..107, mirrored",
+}
+
+
+@dataclasses.dataclass
+class Case:
+    """One image of a split: the image, its reference, its pixel size and the start's template.
+
+    Attributes
+    ----------
+    name, dataset, split, perturbation : str
+    image : (H, W) float
+    reference : (H, W) bool
+    pixel_mm : float
+    template : (H, W) bool
+        The start's shape in this image's frame (never derived from ``reference``).
+    model_key : tuple
+        Which training set its shape model comes from (:func:`training_masks`).
+    """
+
+    name: str
+    dataset: str
+    split: str
+    perturbation: str
+    image: Any
+    reference: Any
+    pixel_mm: float
+    template: Any
+    model_key: tuple
+
+
+# ------------------------------------------------------------------------------------------
+# perturbations
+# ------------------------------------------------------------------------------------------
+def _warp_field(shape, seed, amplitude=3.0, wavelength=45.0):
+    """A smooth displacement field (2, H, W), px: two sinusoids per axis with seeded phases."""
+    rng = np.random.default_rng(seed)
+    rr, cc = np.mgrid[: shape[0], : shape[1]].astype(float)
+    out = []
+    for _ in range(2):
+        ph = rng.uniform(0, 2 * np.pi, 4)
+        k = 2 * np.pi / wavelength
+        out.append(amplitude * 0.5 * (np.sin(k * rr + ph[0]) * np.cos(k * 0.7 * cc + ph[1])
+                                      + np.sin(k * 0.8 * cc + ph[2]) * np.cos(k * 0.6 * rr + ph[3])))
+    return np.stack(out)
+
+
+def perturb(image, ref, template, kind, *, pixel_mm=1.0, seed=0):
+    """``(image, reference, template, pixel_mm)`` under one perturbation (see the module docstring)."""
+    img = np.asarray(image, float)
+    ref, tpl = np.asarray(ref, bool), np.asarray(template, bool)
+    rng = np.random.default_rng(seed)
+    lo, hi = np.percentile(img, [1, 99])
+    span = hi - lo
+    if kind == "noise":
+        img = img + rng.normal(scale=0.08 * span, size=img.shape)
+    elif kind == "bias":
+        rr, cc = np.mgrid[: img.shape[0], : img.shape[1]] / max(img.shape)
+        img = img * (1.0 + 0.35 * (rr - 0.5) - 0.25 * (cc - 0.5) + 0.15 * np.sin(3 * rr + 2 * cc))
+    elif kind == "blur":
+        img = gaussian(img, sigma=1.5 / pixel_mm, preserve_range=True)
+    elif kind == "invert":
+        img = hi - img
+    elif kind == "rotate":
+        img = rotate(img, 10.0, order=1, mode="edge", preserve_range=True)
+        ref, tpl = (rotate(a.astype(float), 10.0, order=0, preserve_range=True) > 0.5 for a in (ref, tpl))
+    elif kind == "scale":
+        img = rescale(img, 0.8, order=1, preserve_range=True, anti_aliasing=True)
+        ref, tpl = (rescale(a.astype(float), 0.8, order=1, preserve_range=True) > 0.5 for a in (ref, tpl))
+        pixel_mm = pixel_mm / 0.8
+    elif kind == "mirror":
+        img, ref, tpl = img[:, ::-1].copy(), ref[:, ::-1].copy(), tpl[:, ::-1].copy()
+    elif kind == "warp":
+        d = _warp_field(img.shape, seed, amplitude=3.0 / pixel_mm, wavelength=45.0 / pixel_mm)
+        grid = np.mgrid[: img.shape[0], : img.shape[1]].astype(float) + d
+        img = ndi.map_coordinates(img, grid, order=1, mode="nearest")
+        ref = ndi.map_coordinates(ref.astype(float), grid, order=1, mode="nearest") > 0.5
+    elif kind != "none":
+        raise ValueError(f"perturbation {kind!r} is unknown; choose one of {PERTURBATIONS}")
+    return img, ref, tpl, pixel_mm
+
+
+# ------------------------------------------------------------------------------------------
+# cases
+# ------------------------------------------------------------------------------------------
+@functools.cache
+def _mni(x, resolution):
+    img, ref, _ = data.load_mni_slice(x, resolution=resolution)
+    return np.asarray(img, float), np.asarray(ref, bool)
+
+
+@functools.cache
+def _phantom(seed, vary=True, scale=1.0):
+    ph = data.cc_phantom(seed, vary=vary, scale=scale)
+    return np.asarray(ph.image, float), np.asarray(ph.mask, bool)
+
+
+def _mni_cases(split, xs, resolution, perts):
+    out = []
+    for x in xs:
+        img, ref = _mni(x, resolution)
+        tpl = _mni(TEMPLATE_SLICE if x != TEMPLATE_SLICE else 0, resolution)[1]
+        for kind in perts(x):
+            i2, r2, t2, mm = perturb(img, ref, tpl, kind, pixel_mm=float(resolution), seed=x)
+            out.append(Case(name=f"MNI x={x} {resolution}mm {kind}", dataset="MNI", split=split, perturbation=kind,
+                            image=i2, reference=r2, pixel_mm=mm, template=t2, model_key=("MNI", x)))
+    return out
+
+
+def _phantom_cases(split, seeds, perts):
+    out = []
+    for seed in seeds:
+        img, ref = _phantom(seed)
+        tpl = _phantom(seed, vary=False)[1]
+        for kind in perts(seed):
+            i2, r2, t2, mm = perturb(img, ref, tpl, kind, seed=seed)
+            out.append(Case(name=f"phantom {seed} {kind}", dataset="phantom", split=split, perturbation=kind,
+                            image=i2, reference=r2, pixel_mm=mm, template=t2, model_key=("phantom",)))
+    return out
+
+
+def _extra_cases():
+    out = []
+    for entry in EXTRA_TEST:
+        e = dict(entry) if isinstance(entry, dict) else dict(zip(("name", "image", "reference", "pixel_mm"), entry))
+        img, ref = np.asarray(e["image"], float), np.asarray(e["reference"], bool)
+        tpl = e.get("template")
+        if tpl is None:  # the mean-shape phantom at the image centre, at the case's pixel size
+            mean = data.cc_phantom(0, vary=False, scale=1.0 / float(e["pixel_mm"]), shape=img.shape).mask
+            tpl = np.asarray(mean, bool)
+        out.append(Case(name=e["name"], dataset=e.get("dataset", e["name"]), split="test", perturbation="none",
+                        image=img, reference=ref, pixel_mm=float(e["pixel_mm"]), template=np.asarray(tpl, bool),
+                        model_key=("all",)))
+    return out
+
+
+def dev_split(quick: bool = False) -> list[Case]:
+    """The dev split (see the module docstring); ``quick``: a small subset for the tests."""
+    if quick:
+        return (_mni_cases("dev", (0,), 1, lambda x: ("none", "mirror"))
+                + _phantom_cases("dev", (100,), lambda s: ("none",)))
+    rich = ("noise", "bias", "blur", "rotate", "scale", "invert", "warp")
+    return (_mni_cases("dev", DEV_MNI, 1, lambda x: ("none", "mirror") + (rich if x != 3 else ()))
+            + _mni_cases("dev", DEV_MNI_2MM, 2, lambda x: ("none",))
+            + _phantom_cases("dev", DEV_PHANTOMS, lambda s: ("none", "mirror", "warp")
+                             + (("invert", "rotate", "noise") if s < 104 else ())))
+
+
+def test_split(quick: bool = False) -> list[Case]:
+    """The test split (see the module docstring); ``quick``: a small subset for the tests."""
+    if quick:
+        return (_mni_cases("test", (2,), 1, lambda x: ("none", "mirror"))
+                + _phantom_cases("test", (1000,), lambda s: ("none", "warp")))
+    rich = ("noise", "bias", "blur", "rotate", "scale", "invert", "warp")
+    return (_mni_cases("test", TEST_MNI, 1, lambda x: ("none", "mirror") + (rich if x in (2, 5) else ()))
+            + _mni_cases("test", TEST_MNI_2MM, 2, lambda x: ("none",))
+            + _phantom_cases("test", TEST_PHANTOMS, lambda s: ("none", "mirror", "warp")
+                             + (("invert", "rotate", "noise") if s < 1004 else ()))
+            + _extra_cases())
+
+
+def cases(split: str, quick: bool = False) -> list[Case]:
+    """``dev_split`` or ``test_split`` by name."""
+    if split not in ("dev", "test"):
+        raise ValueError(f"split={split!r} is unknown; use 'dev' or 'test'")
+    return dev_split(quick) if split == "dev" else test_split(quick)
+
+
+def start_mask(case: Case, start: str) -> np.ndarray:
+    """The ``near`` or ``far`` start of a case: its template moved by a fixed offset in mm (never its reference)."""
+    p = STARTS[start]
+    t = tuple(v / case.pixel_mm for v in p["translation_mm"])
+    return jm.transform_mask(case.template, translation=t, angle=np.deg2rad(p["angle_deg"]), scale=p["scale"])
+
+
+@functools.cache
+def training_masks(model_key: tuple) -> tuple:
+    """The dev references a case's shape model is trained on (never the case's own, never a test reference)."""
+    if model_key[0] == "MNI":
+        return tuple(_mni(x, 1)[1] for x in DEV_MNI if x != model_key[1])
+    phantoms = tuple(np.asarray(p.mask, bool) for p in data.phantom_population(N_TRAIN_PHANTOMS,
+                                                                                seed=TRAIN_PHANTOM_SEED))
+    if model_key[0] == "phantom":
+        return phantoms
+    return tuple(_mni(x, 1)[1] for x in DEV_MNI) + phantoms
+
+
+_MODELS: dict = {}
+
+
+def model_for(case: Case, n_medial: int = 30):
+    """The shape model of a case (``jm.ShapeModel`` of :func:`training_masks`), cached."""
+    key = (case.model_key, n_medial)
+    if key not in _MODELS:
+        _MODELS[key] = jm.ShapeModel.fit([jm.mesh_from_mask(m, n_medial=n_medial)
+                                          for m in training_masks(case.model_key)])
+    return _MODELS[key]

@@ -1,0 +1,155 @@
+"""The guarded dynamics every fitting method ends with: :func:`settle` and the bounded relaxation.
+
+* :func:`run_guarded` is the one stability guard of the fits: dt is at most ``cfg.dt`` and at most
+  90% of the scene's stability bound (:func:`jaxmesh.max_stable_dt`, strong image forces lower it),
+  and a run that the guard still catches (non-finite, diverged, or an energy gain in a
+  conservative, damped scene, i.e. a step overshooting the nonlinear image force) is rerun from
+  the same start at half the dt, up to :data:`SETTLE_RETRIES` times. The dynamic fit's stages
+  (:func:`settle`) and the model-driven stage (:mod:`jaxmesh.fitting.model_dynamic`) both use it.
+* :func:`settle` runs the dynamics (paper eq. 1-4) to equilibrium, in chunks of
+  :data:`CHUNK` steps that stop once the largest node speed is below ``cfg.speed_tol``.
+* :func:`relax` is the closing relaxation of every method: rest lengths reset to the current
+  lengths (plastic creep) and the springs softened by ``relax_ks``, ``relax_rounds`` times, each
+  reset clipped to within a factor ``1 + relax_bound`` of the rest lengths the fit arrived with,
+  so that the boundary can reach edges the starting shape (or the shape model) does not span
+  while the bend and shear springs keep the outline smooth and the bound keeps it a CC.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from ..simulate import simulate
+from ..stability import NonFiniteError, Status, max_stable_dt
+from .common import FieldCache, Stage, boundary_energy
+
+__all__ = ["CHUNK", "SETTLE_RETRIES", "DeformContext", "guard_dt", "relax", "run_guarded", "settle"]
+
+#: How often :func:`run_guarded` halves dt after a run the guard caught before it gives up.
+SETTLE_RETRIES = 4
+
+#: Steps per compiled chunk of :func:`settle`: a stage stops at the first chunk that converges.
+CHUNK = 100
+
+_BAD = (Status.NONFINITE, Status.DIVERGED, Status.ENERGY_GAIN)
+
+
+@dataclasses.dataclass(frozen=True)
+class DeformContext:
+    """What a deformation stage needs besides the posed mesh: the fields, the polarity and the sampling."""
+
+    fields: FieldCache
+    polarity: float
+    per_edge: int
+    energy: float
+
+    def term(self, sigma, mesh):
+        """The image term at ``sigma`` for ``mesh``."""
+        return self.fields.terms(sigma, mesh, polarity=self.polarity, per_edge=self.per_edge)
+
+
+def guard_dt(mesh, term, cfg) -> float:
+    """The time step of a guarded stage: ``min(cfg.dt, 0.9 * max_stable_dt(scene))``."""
+    return min(float(cfg.dt), 0.9 * max_stable_dt(mesh, integrator=cfg.integrator, kv=cfg.kv, forces=(term,)))
+
+
+def run_guarded(run: Callable[[float], tuple], mesh, term, cfg, *, name: str, sigma):
+    """Run ``run(dt) -> (mesh, status, steps)`` under the stability guard, halving dt on a caught step.
+
+    ``status`` is the :class:`jaxmesh.Status` code of the run (the worst of its parts). Returns
+    ``(mesh, dt, status name, steps)``; the name says how often dt was halved.
+
+    Raises
+    ------
+    jaxmesh.NonFiniteError
+        When every try fails.
+    """
+    dt = guard_dt(mesh, term, cfg)
+    for attempt in range(SETTLE_RETRIES + 1):
+        out, code, steps = run(dt)
+        if int(code) not in _BAD and np.all(np.isfinite(np.asarray(out.x))):
+            break
+        if attempt == SETTLE_RETRIES:
+            raise NonFiniteError(f"{name} stage (sigma {sigma}): the dynamics ended {Status(int(code)).name} even at "
+                                 f"dt={dt:.4g} ({SETTLE_RETRIES} halvings); lower k_ext (now {cfg.k_ext}) or raise "
+                                 f"kv (now {cfg.kv})")
+        dt = dt / 2
+    status = Status(int(code)).name + (f" (dt halved {attempt}x after the guard caught a step)" if attempt else "")
+    return out, dt, status, int(steps)
+
+
+def settle(mesh, term, cfg, *, name, sigma, steps=None):
+    """Dynamics (eq. 4 by default) to equilibrium under the internal and image forces, guarded.
+
+    At most ``steps`` (default ``cfg.steps``) steps, in chunks of :data:`CHUNK` that stop at the
+    first one whose largest node speed falls below ``cfg.speed_tol``; each chunk is checked by
+    the guard (:func:`run_guarded`).
+
+    Returns
+    -------
+    mesh : Mesh
+    stage : Stage
+        Its ``energy`` is the boundary energy at the end; ``details["max_speed"]`` the largest
+        node speed there (px per time unit: the equilibrium's residual).
+    """
+    total = cfg.steps if steps is None else int(steps)
+    speed = {}
+
+    def run(dt):
+        cur, taken, code = mesh, 0, Status.OK
+        while taken < total:
+            n = min(CHUNK, total - taken)
+            cur, info = simulate(cur, dt=dt, steps=n, kv=cfg.kv, forces=(term,), tol=cfg.speed_tol,
+                                 integrator=cfg.integrator, return_info=True, raise_on_nonfinite=False,
+                                 check_stability=False)
+            code = int(info.status)
+            taken += int(info.steps_taken)
+            speed["max"] = float(info.max_speed)
+            if code in _BAD or code == Status.CONVERGED:
+                break
+        return cur, code, taken
+
+    out, dt, status, taken = run_guarded(run, mesh, term, cfg, name=name, sigma=sigma)
+    e = float(boundary_energy(term, out.x))
+    return out, Stage(name=name, sigma=float(sigma), steps=taken, status=status, energy=e, dt=dt,
+                      details=dict(max_speed=speed.get("max", float("nan"))))
+
+
+def relax(mesh, cfg, ctx: Any, *, name: str = "relax"):
+    """The closing relaxation: ``relax_rounds`` rounds of creep under the image forces, bounded.
+
+    Each round resets the rest lengths to the current lengths, clipped to within a factor
+    ``1 + cfg.relax_bound`` of the rest lengths at the start of the relaxation (the fit's own:
+    the init's, or the shape model's), softens the springs to ``relax_ks`` times their
+    stiffness and settles (:func:`settle`) at the finest sigma. ``ctx`` has ``term(sigma, mesh)``.
+
+    Returns ``(mesh, stages)``; the mesh keeps its relaxed rest lengths and its original ks. A round
+    that the guard cannot stabilise (:func:`run_guarded` gives up) is not kept: the relaxation stops
+    with the mesh of the round before, and its stage says so.
+    """
+    stages = []
+    if cfg.relax_ks is None or not cfg.relax_rounds:
+        return mesh, stages
+    ks0, rest0 = mesh.ks, mesh.rest
+    sigma = cfg.sigmas[-1]
+    if cfg.relax_bound is None:
+        lo = hi = None
+    else:
+        lo, hi = rest0 / (1.0 + cfg.relax_bound), rest0 * (1.0 + cfg.relax_bound)
+    for _ in range(cfg.relax_rounds):
+        rest = mesh.lengths() if lo is None else jnp.clip(mesh.lengths(), lo, hi)
+        start = dataclasses.replace(mesh, rest=rest, ks=ks0 * cfg.relax_ks, v=jnp.zeros_like(mesh.v))
+        term = ctx.term(sigma, start)
+        try:
+            mesh, st = settle(start, term, cfg, name=name, sigma=sigma)
+        except NonFiniteError as e:
+            stages.append(Stage(name=name, sigma=float(sigma), steps=0, status=f"REVERTED to the round before: {e}",
+                                energy=float(boundary_energy(term, mesh.x))))
+            break
+        stages.append(st)
+    return dataclasses.replace(mesh, ks=ks0), stages

@@ -1,0 +1,83 @@
+"""The evaluation's declaration (experiments/splits.py): dev and test are disjoint, a start never reads the
+case's reference, shape models train on dev references only, and a real subject joins test with one line."""
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))
+
+import splits  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def quick():
+    return splits.cases("dev", quick=True), splits.cases("test", quick=True)
+
+
+def test_dev_and_test_are_disjoint():
+    assert not set(splits.DEV_MNI) & set(splits.TEST_MNI)
+    assert not set(splits.DEV_MNI_2MM) & set(splits.TEST_MNI_2MM)
+    assert not set(splits.DEV_PHANTOMS) & set(splits.TEST_PHANTOMS)
+    train = {int(s) for s in np.random.SeedSequence(splits.TRAIN_PHANTOM_SEED).generate_state(splits.N_TRAIN_PHANTOMS)}
+    assert not train & set(splits.TEST_PHANTOMS) and splits.TEMPLATE_SLICE in splits.DEV_MNI
+
+
+def test_a_start_never_reads_the_reference(quick):
+    for case in quick[0] + quick[1]:
+        scrambled = dataclasses.replace(case, reference=np.random.default_rng(0).random(case.reference.shape) > 0.5)
+        for start in splits.STARTS:
+            np.testing.assert_array_equal(splits.start_mask(case, start), splits.start_mask(scrambled, start))
+            assert not np.array_equal(splits.start_mask(case, start), case.reference)
+
+
+def test_models_train_on_dev_references_only(quick):
+    import jaxmesh as jm
+
+    test_refs = [c.reference for c in quick[1]]
+    for case in quick[0] + quick[1]:
+        for m in splits.training_masks(case.model_key):
+            assert not any(m.shape == r.shape and np.array_equal(m, r) for r in test_refs + [case.reference])
+    assert isinstance(splits.model_for(quick[1][0]), jm.ShapeModel)
+
+
+def test_a_mirrored_case_is_the_mirror_image(quick):
+    dev = {c.name: c for c in quick[0]}
+    a, b = dev["MNI x=0 1mm none"], dev["MNI x=0 1mm mirror"]
+    np.testing.assert_array_equal(b.reference, a.reference[:, ::-1])
+    np.testing.assert_array_equal(b.template, a.template[:, ::-1])  # the frame, and the start with it
+
+
+def test_one_line_adds_a_test_case(monkeypatch):
+    from jaxmesh import data
+
+    img, ref, _ = data.load_mni_slice(4)
+    monkeypatch.setattr(splits, "EXTRA_TEST", [("subject", img, ref, 1.0)])
+    extra = [c for c in splits.test_split() if c.name == "subject"]
+    assert len(extra) == 1 and extra[0].split == "test" and extra[0].model_key == ("all",)
+    start = splits.start_mask(extra[0], "near")
+    assert start.shape == img.shape and start.any() and not np.array_equal(start, ref)
+
+
+def test_targets_table_passes_and_fails_on_the_numbers():
+    import cc_segmentation as cs
+
+    def rows(method, dice):
+        return [dict(split="test", method=method, start=s, dice=d) for s in ("near", "far") for d in dice]
+
+    good = rows("dynamic", [0.95, 0.94]) + rows("dynamic + model", [0.95, 0.95]) + rows("gradient", [0.93, 0.92]) \
+        + rows("gradient + model", [0.96, 0.95])
+    _, res = cs.targets(good)
+    assert all(r["ok"] for r in res)
+    bad = rows("dynamic", [0.95, 0.79]) + rows("dynamic + model", [0.90, 0.90]) + rows("gradient", [0.93, 0.92]) \
+        + rows("gradient + model", [0.96, 0.95])
+    _, res = cs.targets(bad)
+    ok = {r["target"]: r["ok"] for r in res}
+    assert not ok["dynamic default, near starts: mean Dice >= 0.93"]  # a case below 0.80
+    assert not ok["dynamic default, far starts: mean Dice >= 0.90"]
+    assert ok["dynamic + model no worse than without (near and far)"]  # 0.90 against 0.87
+    assert ok["gradient without a model, near and far: mean Dice >= 0.90"]
