@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 
 import jaxmesh as jm  # noqa: E402
 from jaxmesh import data  # noqa: E402
-from jaxmesh.equilibrium import equilibrium  # noqa: E402
+from jaxmesh.equilibrium import equilibrium, force_residual  # noqa: E402
 from jaxmesh.fitting.gradient import GradientConfig, initial_theta, make_energy, make_problem, prepare  # noqa: E402
 from jaxmesh.io import atomic_write  # noqa: E402
 from jaxmesh.metrics import dice  # noqa: E402
@@ -117,6 +117,8 @@ def equilibrium_paths(quick: bool):
         gn, gd = g_n(rest), g_d(rest)
         row = dict(dtype=dtype, nodes=mesh.n_nodes, springs=mesh.n_springs, eq4_steps=steps,
                    max_x_diff_px=float(jnp.max(jnp.abs(xn - xd))),
+                   newton_residual=float(force_residual(xn, mesh, rest=rest)),
+                   eq4_residual=float(force_residual(xd, mesh, rest=rest)),
                    grad_rel_diff=float(jnp.linalg.norm(gn - gd) / jnp.linalg.norm(gd)),
                    newton_forward_ms=1e3 * _median(lambda: f_n(rest), reps),
                    newton_grad_ms=1e3 * _median(lambda: g_n(rest), reps),
@@ -177,12 +179,15 @@ def main(argv=None):
     lines = ["# Equilibrium paths: Newton + implicit gradient vs paper eq. 4 + backprop through the scan", "",
              f"Command: `python experiments/figures_gradfit.py{' --quick' if a.quick else ''}`. The CC mesh of MNI "
              "x = 0 (n_medial = 30), rest lengths from a local scale and a bend; loss = a random linear function of "
-             "the equilibrium. The equilibrium holds the springs and a weak tether (eps = 0.05), no image force.", "",
-             "| dtype | nodes | springs | eq. 4 steps | max x diff px | grad rel. diff | Newton fwd ms | "
-             "implicit grad ms | grad/fwd | eq. 4 fwd ms | BPTT grad ms | grad/fwd | speed-up fwd | speed-up grad |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "the equilibrium. The equilibrium holds the springs and a weak tether (eps = 0.05), no image force. "
+             "Residual: the largest net force on a node at the end (jaxmesh.equilibrium.force_residual, ks x px).", "",
+             "| dtype | nodes | springs | eq. 4 steps | Newton residual | eq. 4 residual | max x diff px | "
+             "grad rel. diff | Newton fwd ms | implicit grad ms | grad/fwd | eq. 4 fwd ms | BPTT grad ms | grad/fwd | "
+             "speed-up fwd | speed-up grad |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['dtype']} | {r['nodes']} | {r['springs']} | {r['eq4_steps']} | {r['max_x_diff_px']:.2e} | "
+        lines.append(f"| {r['dtype']} | {r['nodes']} | {r['springs']} | {r['eq4_steps']} | "
+                     f"{r['newton_residual']:.1e} | {r['eq4_residual']:.1e} | {r['max_x_diff_px']:.2e} | "
                      f"{r['grad_rel_diff']:.2e} | {r['newton_forward_ms']:.2f} | {r['newton_grad_ms']:.2f} | "
                      f"{r['implicit_ratio']:.2f} | {r['eq4_forward_ms']:.1f} | {r['eq4_grad_ms']:.1f} | "
                      f"{r['bptt_ratio']:.2f} | {r['speedup_forward']:.1f} | {r['speedup_grad']:.1f} |")

@@ -74,21 +74,36 @@ STARTS = {
 EXTRA_TEST: list = []
 
 #: Every tuned constant of the fits, with the dev data it was tuned on (the README prints this table).
+#: "dev small": MNI x = 0, 3, 6 unperturbed, mirrored, warped (x = 0 also scaled), at 1 and 2 mm, and
+#: phantoms 100..103 unperturbed, mirrored and warped, near and far starts (46 fits per setting).
 TUNED = {
-    "jm.fitting.common.POLARITY_MARGIN = 0.05": "MNI x = 6 (a near tie) and phantom seed 101 (a wrong estimate)",
-    "ImageEnergyConfig sigmas, k_ext, k_reg, spacing": "MNI x = 0..6 (issues 4-5, before this split; "
-                                                        "x = 0, 3, 6 are dev, the others were not re-tuned)",
-    "PoseGridConfig shift, shift_step, angles, scales": "MNI x = 0, 3, 6 near and far starts",
-    "DynamicConfig dt, kv, steps, speed_tol, pose_steps, relax_ks, relax_rounds, relax_bound":
-        "dev: MNI x = 0, 3, 6 and phantoms 100..107 (experiments/speed_accuracy.py --split dev)",
-    "coarse pose grid at one sample per edge (fitting.common.GRID_PER_EDGE)": "dev: MNI x = 0, 3, 6, phantoms 100..107",
+    "POLARITY_MARGIN = 0.15 (fitting/common.py)": "every dev case and start: the gap between the estimate "
+                                                  "right (other polarity never lower) and wrong (>= 31% lower)",
+    "GRID_PER_EDGE = 1 (fitting/common.py)": "every dev case and start: the same grid pose as at 2 per edge on "
+                                             "114 of 116",
+    "ImageEnergyConfig.k_reg = 0.2 (was 0.05)": "dev small: dynamic mean Dice 0.933 -> 0.954 (0.1, 0.2, 0.3, 0.5 "
+                                                "tried on the hard cases)",
+    "ImageEnergyConfig.spacing = 2.0 (was 1.0)": "dev small: the same Dice (dynamic 0.9535 / 0.9538, gradient "
+                                                 "0.9194 / 0.9193), fewer samples",
+    "ImageEnergyConfig sigmas, k_ext": "MNI x = 0..6 (issues 4-5, before this split)",
+    "MIN_SIGMA = 1.0 px (fitting/common.py)": "dev MNI x = 0, 3 at 2 mm: at 0.5 px the relaxation gained energy "
+                                              "at every dt",
+    "PoseGridConfig shift, shift_step, angles, scales, pose_steps": "MNI x = 0, 3, 6 (earlier issues); pose_steps "
+                                                                    "= 0 lowered dev small 0.9535 -> 0.9488",
+    "DynamicsConfig steps = 250, relax_bound = 0.3, relax_ks, relax_rounds": "dev small (steps 150 / 250 / 400, "
+                                                                             "bound 0.2 / 0.3 / none, 2 or 3 rounds)",
+    "GradientConfig.stages = (('shape', 30),)": "dev small: pose from the grid and pose dynamics, then the shape "
+                                                "(0.953 with a model, 0.950 without; re-fitting the pose at finer "
+                                                "sigma: 0.928 / 0.919)",
+    "GradientConfig lr_*, energy_rtol, prior_weight, eps": "MNI x = 0, 3, 6 (earlier issues)",
+    "GradientConfig.newton_tol = 1e-3, newton_iters = 8": "float32 force residuals of the MNI x = 0 mesh "
+                                                          "(3e-4 to 9e-4 after warm-started Newton)",
+    "ModelSchedule.relax = 'bounded'": "dev small: 0.9528 against 0.9517 for 'settle'",
     "ModelSchedule project_every, rounds, model_levels = (0,)": "MNI x = 0 with the model of x = 1..6 "
-                                                              "(results/pca/segment.md)",
-    "GradientConfig stages, lr_*, energy_rtol, prior_weight, eps": "MNI x = 0, 3, 6 (experiments/speed_accuracy.py)",
-    "GradientConfig relax_* (the closing relaxation)": "dev: MNI x = 0, 3, 6, phantoms 100..107",
-    "GradientConfig newton_tol, newton_iters": "float32 rounding of the spring forces on the MNI x = 0 mesh",
-    "orientation rule (fitting.orientation.ANTERIOR_MARGIN)": "dev references and starts: MNI x = 0, 3, 6, "
-                                                              "phantoms 100..107, mirrored",
+                                                               "(results/pca/segment.md)",
+    "ANTERIOR_MARGIN = 0.1 (fitting/orientation.py)": "dev references and starts (1 and 2 mm, as given and "
+                                                      "mirrored): end-thickness ratios 1.21-2.1 at 1 mm, 0.98-1.02 "
+                                                      "on the 2 mm far starts",
 }
 
 

@@ -197,10 +197,14 @@ def test_gradient_fit_with_a_model_on_mni(mni_loo, preset, start, target):
     cfg = GradientConfig() if preset == "default" else getattr(GradientConfig, preset)()
     mask, mesh, info = jm.segment(img, init, method="gradient", model=model, config=cfg, dtype="float32")
     assert dice(mask, ref) >= target, (dice(init, ref), dice(mask, ref), info.stages)
-    names = [s.name for s in info.stages]
-    assert names[1:1 + len(cfg.stages)] == [g for g, _ in cfg.stages]
-    assert names[1 + len(cfg.stages):] == ["relax"] * cfg.relax_rounds  # the closing bounded relaxation
-    assert not info.warnings and all(s.details["equilibrium_converged"] for s in info.stages[1:1 + len(cfg.stages)])
+    from jaxmesh.fitting.gradient import gradient_stages
+
+    fitted = [g for g, _, _ in gradient_stages(cfg, len(info.pose["modes"]), len(info.pose["ops"]))]
+    assert "modes" in fitted[-1]  # with a model the shape stage fits the modes
+    # the pose stage, the gradient stages, the closing bounded relaxation
+    assert [s.name for s in info.stages] == ["pose grid", "pose dynamics"] + fitted + ["relax"] * cfg.relax_rounds
+    grad = [s for s in info.stages if "equilibrium_converged" in s.details]
+    assert len(grad) == len(fitted) and not info.warnings and all(s.details["equilibrium_converged"] for s in grad)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -224,15 +228,21 @@ def mni0_near():
 
 def test_gradient_fit_without_a_model_changes_the_shape(mni0_near):
     """Without a model the fit is more than a similarity of the init: a rigid-only fit fails this test."""
+    from jaxmesh.fitting.gradient import gradient_stages
+
     img, ref, init = mni0_near
     mask, mesh, info = fit_gradient(img, init)
-    rigid_mask, rigid, rinfo = fit_gradient(img, init, relax_ks=None)  # the pose stages only
+    rigid_mask, rigid, rinfo = fit_gradient(img, init, relax_ks=None, stages=(("pose", 20),))  # the pose only
     assert _similarity_residual(rinfo.init_mesh.x, rigid.x) < 0.05  # only the pose moved
     assert _similarity_residual(info.init_mesh.x, mesh.x) > 0.5  # the shape changed
     assert dice(mask, ref) >= 0.90 and dice(mask, ref) > dice(rigid_mask, ref) + 0.01
-    # no model: the "pose+modes" stage fits the pose only, and says so; no operator stage, no operators
-    assert [s.name for s in info.stages] == ["pose grid", "pose", "pose", "relax", "relax", "relax"]
-    assert info.pose["ops"] == [] and info.pose["modes"] == []
+    # no model: the shape stage fits the operator amplitudes along the axis, and says so
+    cfg = GradientConfig()
+    fitted = [g for g, _, _ in gradient_stages(cfg, 0)]
+    assert any("ops" in g for g in fitted)
+    assert [s.name for s in info.stages] == ["pose grid", "pose dynamics"] + fitted + ["relax"] * cfg.relax_rounds
+    assert info.pose["modes"] == [] and len(info.pose["ops"]) == len(cfg.operators)
+    assert max(abs(k) for k in info.pose["ops"]) > 1e-3  # the operators moved
 
 
 def test_stages_that_cannot_change_anything_are_skipped():
@@ -242,8 +252,14 @@ def test_stages_that_cannot_change_anything_are_skipped():
     assert gradient_stages(cfg, 0, 0) == [("pose", 10, 2.0), ("pose", 7, 1.0)]
     assert gradient_stages(cfg, 3, 0) == [("pose", 10, 2.0), ("modes", 5, 1.0), ("pose+modes", 7, 1.0)]
     assert [g for g, _, _ in gradient_stages(cfg, 3, 2)] == ["pose", "modes", "ops", "pose+modes+ops"]
-    assert GradientConfig().active_operators() == ()  # no stage names ops: none is evaluated
-    assert len(GradientConfig.with_operators().active_operators()) == len(GradientConfig().operators)
+    # "shape": the modes with a model, the operators without one
+    shape = GradientConfig(stages=(("pose+shape", 10),))
+    assert [g for g, _, _ in gradient_stages(shape, 3)] == ["pose+modes"] and shape.active_operators(3) == ()
+    assert [g for g, _, _ in gradient_stages(shape, 0)] == ["pose+ops"]
+    assert len(shape.active_operators(0)) == len(shape.operators)
+    modes = GradientConfig(stages=(("pose", 10), ("pose+modes", 10)))
+    assert modes.active_operators(0) == ()  # no stage fits an operator: none is evaluated
+    assert len(GradientConfig.with_operators().active_operators(3)) == len(GradientConfig().operators)
 
 
 def test_operators_not_in_the_scene_are_not_evaluated(mni0_near, monkeypatch):
@@ -254,9 +270,10 @@ def test_operators_not_in_the_scene_are_not_evaluated(mni0_near, monkeypatch):
 
     monkeypatch.setattr(energy, "apply_operators", boom)
     img, ref, init = mni0_near
-    # a configuration of its own, so its energy is traced (not taken from a compiled cache) with the patch on
-    _, _, info = fit_gradient(img, init, energy_rtol=1.2345e-3, relax_ks=None)
-    assert info.pose["ops"] == []
+    # no stage fits an operator (and "modes" has nothing to fit without a model); a configuration of its own,
+    # so that its energy is traced (not taken from a compiled cache) with the patch on
+    _, _, info = fit_gradient(img, init, energy_rtol=1.2345e-3, relax_ks=None, stages=(("pose", 10), ("pose+modes", 5)))
+    assert info.pose["ops"] == [] and [s.name for s in info.stages] == ["pose grid", "pose dynamics", "pose", "pose"]
 
 
 @pytest.fixture(scope="module")
@@ -334,10 +351,11 @@ def test_newton_residual_is_reported_and_an_unconverged_fit_says_so(mni0_near):
     img, ref, init = mni0_near
     _, _, info = fit_gradient(img, init, newton_iters=1, newton_tol=1e-12, relax_ks=None)
     assert info.warnings and "NOT CONVERGED" in info.warnings[0]
-    st = info.stages[1]
+    st = next(s for s in info.stages if "equilibrium_residual" in s.details)
     assert st.details["equilibrium_residual"] > 1e-12 and "NOT CONVERGED" in st.status
     _, _, ok = fit_gradient(img, init, relax_ks=None)
-    assert not ok.warnings and all(s.details["equilibrium_residual"] <= 1e-3 for s in ok.stages[1:])
+    grad = [s for s in ok.stages if "equilibrium_residual" in s.details]
+    assert grad and not ok.warnings and all(s.details["equilibrium_residual"] <= 1e-3 for s in grad)
 
 
 def test_bptt_reports_its_residual(mni_model64):
@@ -345,6 +363,6 @@ def test_bptt_reports_its_residual(mni_model64):
     model, img, ref, init = mni_model64
     cfg = GradientConfig(equilibrium="bptt", bptt_steps=5, stages=(("pose+modes", 3),), relax_ks=None)
     _, _, info = fit_gradient(img, init, model=model, config=cfg)
-    st = info.stages[1]
+    st = next(s for s in info.stages if "equilibrium_residual" in s.details)
     assert st.details["equilibrium_residual"] > cfg.newton_tol and "NOT CONVERGED (eq. 4 residual" in st.status
     assert info.warnings

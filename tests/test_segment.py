@@ -99,14 +99,33 @@ def test_settle_gives_up_with_a_clear_error(monkeypatch):
     def always_bad(mesh, **kw):
         out, info = real(mesh, **kw)
         calls.append(kw["dt"])
-        return out, dataclasses.replace(info, status=jnp.asarray(Status.ENERGY_GAIN))
+        return out, dataclasses.replace(info, status=jnp.asarray(Status.DIVERGED))
 
     monkeypatch.setattr(fit, "simulate", always_bad)
     img, _, _ = data.load_mni_slice(0)
-    with pytest.raises(jm.NonFiniteError, match=r"ENERGY_GAIN even at dt=.*lower k_ext"):
+    with pytest.raises(jm.NonFiniteError, match=r"DIVERGED even at dt=.*lower k_ext"):
         jm.segment(img, data.load_mni_slice(6)[1])
     assert len(calls) == fit.SETTLE_RETRIES + 1
     np.testing.assert_allclose(np.diff(np.log2(calls)), -1.0)  # dt halves on each retry
+
+
+def test_a_persisting_energy_gain_is_reported_not_raised(monkeypatch):
+    """An energy gain that no halving of dt removes is no time-step instability: kept, and the stage says so."""
+    from jaxmesh.fitting import relax as fit
+    from jaxmesh.stability import Status
+
+    real = fit.simulate
+
+    def always_gain(mesh, **kw):
+        out, info = real(mesh, **kw)
+        return out, dataclasses.replace(info, status=jnp.asarray(Status.ENERGY_GAIN))
+
+    monkeypatch.setattr(fit, "simulate", always_gain)
+    img, ref, _ = data.load_mni_slice(0)
+    mask, mesh, info = jm.segment(img, jm.transform_mask(data.load_mni_slice(6)[1], **NEAR))
+    deform = [s for s in info.stages if s.name == "deform"]
+    assert deform and all("ENERGY_GAIN at every dt" in s.status for s in deform)
+    assert np.all(np.isfinite(np.asarray(mesh.x)))
 
 
 @pytest.fixture(scope="module")

@@ -718,3 +718,45 @@ def test_figures_script_quick(tmp_path):
     assert all(r["dice"] >= 0.90 for r in rows if r["method"] == "model (default)")
     var = json.loads((tmp_path / "variance.json").read_text())
     assert var["support"]["S_pc1_mass_in_last_third"] > 0.8  # the stretch mode lives in the splenium
+
+
+def test_bend_rest_length_gradient_is_finite_and_correct_at_straight_hinges():
+    """Straight hinges (the CC tips): the turn, hence every implied length, has a finite gradient w.r.t. the bend
+    length there and just off it, and it matches finite differences (a guarded sqrt gave 0, then ~1/sqrt(h))."""
+    from jaxmesh.shape.modes import HINGE_H0, hinge_sqrt, implied_positions
+
+    # the regularised root against its definition in numpy: sqrt above h0, the C1 quadratic below
+    h = np.array([0.0, 1e-8, 0.3 * HINGE_H0, HINGE_H0, 4 * HINGE_H0, 0.5])
+    r0 = np.sqrt(HINGE_H0)
+    ref = np.where(h >= HINGE_H0, np.sqrt(h), h / r0 * (1.5 - h / (2 * HINGE_H0)))
+    np.testing.assert_allclose(np.asarray(hinge_sqrt(jnp.asarray(h))), ref, rtol=1e-12, atol=1e-15)
+    slope = jax.vmap(jax.grad(hinge_sqrt))(jnp.asarray([HINGE_H0 * (1 - 1e-9), HINGE_H0 * (1 + 1e-9)]))
+    np.testing.assert_allclose(np.asarray(slope), 0.5 / r0, rtol=1e-6)  # C1 at h0
+    assert float(jax.grad(hinge_sqrt)(0.0)) == pytest.approx(1.5 / r0)  # finite at a straight hinge
+
+    m = 7
+    s = jnp.full((m - 1,), 10.0, jnp.float64)
+    b = s[:-1] + s[1:]  # every hinge exactly straight ...
+    b = b.at[3].set(19.0)  # ... but one, bent
+    b = b.at[1].set(20.0 - 1e-9)  # and one a hair off straight (h ~ 1e-11, inside the band)
+    t = jnp.full((m,), 3.0, jnp.float64)
+    r = jnp.concatenate([s, b, t, t])
+    sign = jnp.ones((m - 2,), jnp.float64)
+    phl, phr = jnp.full((m,), np.pi / 2), jnp.full((m,), -np.pi / 2)
+    w = jnp.asarray(np.random.default_rng(0).normal(size=(3 * m, 2)))
+
+    @jax.jit
+    def f(rr):
+        return jnp.sum(w * implied_positions(rr, sign, phl, phr))
+
+    g = np.asarray(jax.jit(jax.grad(f))(r))
+    assert np.all(np.isfinite(g)) and np.abs(g).max() < 1e4
+    k0 = m - 1  # the first bend length: an exactly straight hinge; a shorter B bends it (one-sided FD, feasible side)
+    for k, e, one_sided in ((k0, 1e-9, True), (k0 + 1, 1e-12, False), (k0 + 3, 1e-6, False)):
+        d = jnp.zeros_like(r).at[k].set(1.0)
+        if one_sided:
+            fd = (float(f(r)) - float(f(r - e * d))) / e
+        else:
+            fd = (float(f(r + e * d)) - float(f(r - e * d))) / (2 * e)
+        np.testing.assert_allclose(g[k], fd, rtol=2e-3, atol=1e-6)
+    assert abs(g[k0]) > 1.0  # a straight hinge still responds to its bend length (the guarded sqrt gave 0)

@@ -51,7 +51,6 @@ def fit_batch(images, init_masks, *, model=None, config: GradientConfig | None =
         Each mesh after the closing relaxation (:func:`jaxmesh.fitting.relax.relax`), run per image.
     """
     cfg = GradientConfig.resolve(config, "gradient option", **options).in_pixels()
-    specs = cfg.active_operators()
     if batch_mode not in BATCH_MODES:
         raise ValueError(f"batch_mode={batch_mode!r} is unknown; use one of {BATCH_MODES}")
     if len(images) != len(init_masks) or not len(images):
@@ -65,6 +64,7 @@ def fit_batch(images, init_masks, *, model=None, config: GradientConfig | None =
         preps.append(prepare(img, m, cfg, model=model, dtype=dtype, per_edge=first))
         if progress:
             progress(k + 1, len(images), "prepared")
+    specs = cfg.active_operators(0 if preps[0].shape is None else preps[0].shape.n_modes)
 
     def stack(*leaves):  # on the host: one transfer per leaf, no per-shape compilation
         return jnp.asarray(np.stack([np.asarray(a) for a in leaves]))

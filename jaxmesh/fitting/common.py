@@ -118,15 +118,16 @@ class ImageEnergyConfig(Options):
     k_reg : float
         Strength of the region term (:class:`jaxmesh.image.RegionForce`); 0 turns it off.
     spacing : float
-        Boundary samples per px of arc length (about).
+        About one boundary sample every ``spacing`` px of arc length (quantised per edge,
+        :func:`samples_per_edge`).
     """
 
     sigmas: tuple[float, ...] = (3.0, 2.0, 1.0)
     image_term: str = "polarity"
     polarity: float | None = None
     k_ext: float = 20.0
-    k_reg: float = 0.05
-    spacing: float = 1.0
+    k_reg: float = 0.2
+    spacing: float = 2.0
 
     def __post_init__(self):
         if self.image_term not in IMAGE_TERMS:
@@ -153,12 +154,15 @@ class PoseGridConfig(Options):
         Rotations, degrees.
     scales : tuple of float
         Scale factors.
+    pose_steps : int
+        Steps of pose dynamics after the grid (:func:`jaxmesh.fitting.posing.find_pose`; 0: none).
     """
 
     shift: float = 16.0
     shift_step: float = 4.0
     angles: tuple[float, ...] = (-10.0, -5.0, 0.0, 5.0, 10.0)
     scales: tuple[float, ...] = (0.9, 1.0, 1.1, 1.25)
+    pose_steps: int = 300
 
     def __post_init__(self):
         self.check_positive("shift_step")
@@ -271,11 +275,11 @@ class DynamicsConfig(Options):
     dt: float = 0.1
     integrator: str = "euler"
     kv: float = 1.0
-    steps: int = 400
+    steps: int = 250
     speed_tol: float = 0.02
     relax_ks: float | None = 0.3
     relax_rounds: int = 3
-    relax_bound: float | None = None
+    relax_bound: float | None = 0.3
 
     def __post_init__(self):
         self.check_positive("dt", "kv", "speed_tol")
@@ -495,11 +499,12 @@ def grid_energies(term, x0, c0, qs):
 #: The init's own contrast (:func:`jaxmesh.estimate_polarity`) decides the polarity unless the
 #: opposite polarity's best grid energy is lower by more than this fraction of it. Near ties
 #: happen where a dark band borders the bright object (the CC's lower edge is also the upper edge
-#: of the dark band below it). Tuned on dev (every dev case and start, ``experiments/splits.py``):
-#: where the estimate was right the other polarity was at most 11.8% lower (MNI x = 6 warped, far
-#: start), where it was wrong the other was at least 14.7% lower (MNI x = 6 mirrored, far start;
-#: 59-179% on the phantoms). Was 0.05 before the dev/test split.
-POLARITY_MARGIN = 0.13
+#: of the dark band below it). Tuned on dev (every dev case and start of ``experiments/splits.py``,
+#: with the dynamic fit's defaults): where the estimate was right the other polarity was never
+#: lower (at best 0.8% higher), where it was wrong the other was at least 31% lower (MNI x = 6
+#: mirrored, far start; 52-168% on the phantoms), so 0.15 lies in the middle of the gap. With
+#: the region term at the old ``k_reg = 0.05`` the gap was 11.8-14.7%. Was 0.05 before the split.
+POLARITY_MARGIN = 0.15
 
 
 def choose_polarity(minima, order):
@@ -556,9 +561,10 @@ def grid_search(fields, sigma, mesh, c0, grid, polarities, per_edge) -> GridResu
 
 
 #: Boundary samples per polygon edge of the coarse pose grid. At the coarsest sigma (3 px) one
-#: sample per edge (edges of 3-4 px) resolves the field, at a quarter of the cost of four; the grid
-#: is most of a fit's time. Tuned on dev (MNI x = 0, 3, 6 and phantoms 100..107: the same poses
-#: as at the fit's own sampling on every dev case but one, whose fit ended within 0.002 Dice).
+#: sample per edge (edges of 3-4 px) resolves the field at half the cost of the fits' two; the grid
+#: is most of a fit's time. Tuned on dev (every case and start of ``experiments/splits.py``): the
+#: same best pose as at two samples per edge on 114 of 116, the other two one angle step apart
+#: (MNI x = 6, noise and blur, near start), which the fine grid and the pose dynamics then refine.
 GRID_PER_EDGE = 1
 
 

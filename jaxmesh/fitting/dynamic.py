@@ -37,11 +37,9 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import pose_transform
 from ..meshing import mesh_from_mask, rasterize
 from ..transforms import transform_mesh
 from .common import (
@@ -49,14 +47,11 @@ from .common import (
     FieldCache,
     FitConfig,
     SegmentInfo,
-    Stage,
-    boundary_energy,
-    boundary_energy_fn,
     check_inputs,
     polarity_candidates,
-    pose_search,
     samples_per_edge,
 )
+from .posing import find_pose, pose_dynamics
 from .relax import SETTLE_RETRIES, DeformContext, relax, settle
 
 __all__ = ["SETTLE_RETRIES", "DeformContext", "DynamicConfig", "pose_dynamics", "segment_dynamic", "settle"]
@@ -76,48 +71,16 @@ class DynamicConfig(FitConfig, DynamicsConfig):
         The guarded dynamics of the deformation stages (:class:`jaxmesh.fitting.common.DynamicsConfig`).
     relax_ks, relax_rounds, relax_bound
         The closing relaxation (:func:`jaxmesh.fitting.relax.relax`; ``relax_ks=None`` turns it off).
-    pose_steps : int
-        Steps of pose dynamics after the grid.
     tol : float or None
         Deprecated name of ``speed_tol``.
     """
 
-    pose_steps: int = 300
     tol: float | None = None
 
     def __post_init__(self):
         FitConfig.__post_init__(self)
         self.alias("tol", "speed_tol")
         DynamicsConfig.__post_init__(self)
-
-
-@jax.jit
-def pose_dynamics(term, x0, c0, mass, q0, dt, gamma, steps_arr):
-    """Rigid-body + scale dynamics of the mesh under its image forces (sec. 3.3), eq. 4 in ``q``.
-
-    ``q = (t_row, t_col, angle, log S)`` with generalised masses ``sum m`` (translation) and
-    ``S^2 sum m |x - c|^2`` (rotation, scale); the generalised force is ``J^T f``, the net force,
-    torque and dilation of the image forces. Drag ``gamma``; ``steps_arr.shape[0]`` steps.
-    """
-    energy = boundary_energy_fn(term)
-    d = x0 - jnp.reshape(c0, (1, 2))
-    r2 = jnp.sum(mass[:, None] * d * d)
-    msum = jnp.sum(mass)
-
-    def gen_mass(q):
-        s2 = jnp.exp(2 * q[3])
-        return jnp.stack([msum, msum, s2 * r2, s2 * r2])
-
-    def step(carry, _):
-        q, p = carry
-        force = -jax.grad(lambda qq: energy(pose_transform(x0, c0, qq)))(q)
-        acc = force / gen_mass(q) - gamma * p
-        p = p + acc * dt
-        q = q + p * dt
-        return (q, p), None
-
-    (q, _), _ = jax.lax.scan(step, (q0, jnp.zeros_like(q0)), None, length=steps_arr.shape[0])
-    return q
 
 
 #: A deformation stage: ``deform(mesh, ctx) -> (mesh, energy, stages)``.
@@ -150,23 +113,9 @@ def segment_dynamic(image, init_mask, cfg: DynamicConfig, *, init_mesh=None, dty
     x0 = mesh0.x
     c0 = jnp.mean(x0, axis=0)
 
-    # 2. pose search: a coarse grid (over both polarities unless given), then a fine one around the best
-    best = pose_search(fields, cfg, mesh0, c0, polarity_candidates(cfg, img, m), per_edge=per_edge, refine=True)
-    q, energy = best.pose, best.energy
-    stages = [Stage(name="pose grid", sigma=cfg.sigmas[0], steps=best.evaluated, status="OK", energy=energy)]
-
+    # 2. pose search: a coarse grid (over both polarities unless given), then a fine one around the best,
     # 3. pose dynamics: translation and rotation forces plus global scale actuation
-    if cfg.pose_steps:
-        q_dyn = np.asarray(pose_dynamics(best.term, x0, c0, mesh0.mass, jnp.asarray(q, dt_), jnp.asarray(0.5, dt_),
-                                         jnp.asarray(0.5, dt_), jnp.zeros(cfg.pose_steps)), np.float64)
-        e = float(boundary_energy(best.term, pose_transform(x0, c0, jnp.asarray(q_dyn, dt_))))
-        # the pose dynamics must not undo the grid: a non-finite or higher-energy pose (very strong image
-        # forces make the rigid-body dynamics unstable) is reported and the grid's pose kept
-        ok = bool(np.all(np.isfinite(q_dyn))) and np.isfinite(e) and e <= energy
-        if ok:
-            q, energy = q_dyn, e
-        stages.append(Stage(name="pose dynamics", sigma=cfg.sigmas[0], steps=cfg.pose_steps,
-                            status="OK" if ok else "REVERTED to the grid pose", energy=energy))
+    best, q, energy, stages = find_pose(fields, cfg, mesh0, c0, polarity_candidates(cfg, img, m), per_edge=per_edge)
     mesh = transform_mesh(mesh0, angle=float(q[2]), scale=float(np.exp(q[3])), translation=tuple(q[:2]),
                           center=tuple(np.asarray(c0)))
 

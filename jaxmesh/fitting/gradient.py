@@ -1,34 +1,35 @@
 """Gradient-based fitting: autodiff of a boundary energy tunes pose, mode weights and operator amplitudes.
 
-``E(theta) = E_image(x*(theta)) + prior(theta)`` where
+``E(theta) = E_image(x*(theta)) + prior(theta)`` (:mod:`jaxmesh.fitting.energy`) where
 
 * ``theta = {pose: (t_row, t_col, angle, log S), modes: z, ops: log K}``: the
   pose of the starting shape, the (standardised, ``w = z sqrt(lambda)``) mode
   weights of the selected regional models of a shape model, and the
   log-amplitudes of named operators (eq. 5-10);
 * the forward pass is ``theta -> rest lengths -> equilibrium x* -> boundary
-  polygon -> E``: the posed starting shape (the model's mean placed on the init,
-  or the init's own mesh) is the anchor; its rest lengths come from the model
-  (``r = S (r_mean + M w)``) or the init (``r = S r_init``), then the operators
-  act on them; :func:`jaxmesh.equilibrium.equilibrium` solves for the shape
-  (internal springs plus a weak tether to the anchor: the image forces are *not*
-  in the equilibrium, they only enter through ``E``);
-* ``E_image`` is the same boundary energy as the dynamic fit uses (the
+  polygon -> E``; the image forces are *not* in the equilibrium, they only enter
+  through ``E``, the same boundary energy as the dynamic fit's (the
   polarity-signed normal derivative of ``I_s`` plus the region term, sampled
-  along the whole polygon, tips included, at about one point per px, with C1
-  interpolation), at a smoothing that runs coarse to fine;
+  along the whole polygon, with C1 interpolation), at a smoothing that runs
+  coarse to fine;
 * ``prior = prior_weight sum z^2`` (the Mahalanobis ``sum w^2 / lambda``) plus
   ``op_weight sum (log K)^2``.
 
-Gradients: ``equilibrium="implicit"`` (Newton + implicit function theorem, the
-fast path) or ``"bptt"`` (paper eq. 4 to convergence, backpropagation through
-the ``lax.scan``, the reference). Optimiser: optax Adam (default) or L-BFGS.
-Schedule: pose grid (the global first step, as in the dynamic fit), then
-gradient stages (configurable; default ``pose -> pose+modes``, and
-:meth:`GradientConfig.with_operators` adds ``pose+modes+ops``); each stage
-updates only the parameters it names. Every Adam stage is one compiled
-``lax.while_loop`` that stops on :func:`stalled`; all stages share that program.
-Many images at once: :func:`jaxmesh.fitting.batch.fit_batch`.
+Gradients: ``equilibrium="implicit"`` (Newton to a force-residual tolerance, the
+implicit function theorem; the fast path) or ``"bptt"`` (paper eq. 4,
+backpropagation through the ``lax.scan``, the reference); each stage reports its
+equilibrium's residual, and a stage that ended above the tolerance says so.
+Optimiser: optax Adam (default) or L-BFGS. Schedule: pose grid (the global first
+step, as in the dynamic fit), then gradient stages (configurable; default ``pose
+-> pose+modes``, and :meth:`GradientConfig.with_operators` adds
+``pose+modes+ops``); each stage updates only the parameters it names, a group
+without parameters is dropped and an empty stage skipped. Every Adam stage is one
+compiled ``lax.while_loop`` that stops on :func:`stalled`; all stages share that
+program. The fit ends with the bounded relaxation of :func:`jaxmesh.fitting.relax.relax`
+under the image forces, so the outline reaches edges the starting shape, or the
+model's span, misses; without a model it is what changes the shape (the bend and
+shear springs and the bound keep it a CC). Many images at once:
+:func:`jaxmesh.fitting.batch.fit_batch`.
 """
 
 from __future__ import annotations
@@ -53,7 +54,6 @@ from .common import (
     Stage,
     check_inputs,
     polarity_candidates,
-    pose_search,
     samples_per_edge,
 )
 from .energy import (
@@ -67,6 +67,7 @@ from .energy import (
     posed_shape,
     solve_shape,
 )
+from .posing import find_pose
 from .relax import DeformContext, relax
 
 __all__ = ["DEFAULT_OPERATORS", "GradientConfig", "ModelShape", "OperatorSpec", "Prepared", "Problem",
@@ -104,15 +105,18 @@ class GradientConfig(FitConfig, DynamicsConfig):
     optimizer : str
         ``"adam"`` or ``"lbfgs"``.
     stages : tuple of (str, int)
-        Gradient stages: the parameter group(s) (``"pose"``, ``"modes"``, ``"ops"``,
-        joined by ``+``) and the iterations of each. A group with no parameters (``modes``
-        without a model) is dropped from its stage, and a stage left with nothing to fit is
-        skipped; the stage is reported by the groups it fitted.
+        Gradient stages: the parameter group(s) (``"pose"``, ``"modes"``, ``"ops"``, or
+        ``"shape"``: the modes with a model, the operator amplitudes without one; joined by
+        ``+``) and the iterations of each. A group with no parameters (``modes`` without a
+        model) is dropped from its stage, and a stage left with nothing to fit is skipped; the
+        stage is reported by the groups it fitted.
     lr_pose, lr_modes, lr_ops : float
         Adam step sizes: px and radians (x 0.02, scale x 0.02) per step for the pose,
         standard deviations for the modes, log-amplitude for the operators.
     operators : tuple of OperatorSpec
-        Operators with fitted amplitudes; only evaluated when a stage names ``ops``.
+        Operators with fitted amplitudes (eq. 5-10 at stations along the axis); only evaluated
+        when a stage fits them (``ops``, or ``shape`` without a model): the shape prior of a
+        fit without a model.
     prior_weight, op_weight : float
         Weights of ``sum z^2`` and ``sum (log K)^2``.
     energy_rtol : float
@@ -135,7 +139,7 @@ class GradientConfig(FitConfig, DynamicsConfig):
     bptt_kv: float = 1.0
     bptt_tol: float = 1e-3
     optimizer: str = "adam"
-    stages: tuple[tuple[str, int], ...] = (("pose", 20), ("pose+modes", 30))
+    stages: tuple[tuple[str, int], ...] = (("shape", 30),)
     lr_pose: float = 0.3
     lr_modes: float = 0.05
     lr_ops: float = 0.02
@@ -156,9 +160,9 @@ class GradientConfig(FitConfig, DynamicsConfig):
         if self.optimizer not in ("adam", "lbfgs"):
             raise ValueError(f"optimizer={self.optimizer!r} is unknown; use 'adam' or 'lbfgs'")
         for group, n in self.stages:
-            bad = set(group.split("+")) - {"pose", "modes", "ops"}
+            bad = set(group.split("+")) - {"pose", "modes", "ops", "shape"}
             if bad or int(n) < 0:
-                raise ValueError(f"stage {(group, n)!r} must name pose/modes/ops (joined by '+') with n >= 0")
+                raise ValueError(f"stage {(group, n)!r} must name pose/modes/ops/shape (joined by '+') with n >= 0")
         if isinstance(self.newton_iters, bool) or int(self.newton_iters) < 1:
             raise ValueError(f"newton_iters={self.newton_iters!r} must be an int >= 1")
         self.check_positive("newton_tol", "bptt_tol")
@@ -170,18 +174,19 @@ class GradientConfig(FitConfig, DynamicsConfig):
         +-16 px, 5 angles, 4 scales), half the iterations and a looser tolerance. The pose grid is
         most of the default's time. ``experiments/speed_accuracy.py`` measures it beside the default."""
         return cls(**{**dict(shift=8.0, angles=(-5.0, 0.0, 5.0), scales=(0.95, 1.05),
-                             stages=(("pose", 10), ("pose+modes", 15)), energy_rtol=3e-3), **overrides})
+                             stages=(("shape", 15),), energy_rtol=3e-3), **overrides})
 
     @classmethod
     def with_operators(cls, **overrides) -> GradientConfig:
-        """The full schedule: pose, then pose + modes, then pose + modes + the operator amplitudes
-        (``operators``), with a tighter tolerance."""
-        return cls(**{**dict(stages=(("pose", 20), ("pose+modes", 40), ("pose+modes+ops", 30)), energy_rtol=3e-4),
-                      **overrides})
+        """The full schedule: the shape (the modes, or without a model the operators), then the shape
+        and the operator amplitudes (``operators``) together, with a tighter tolerance."""
+        return cls(**{**dict(stages=(("shape", 40), ("shape+ops", 30)), energy_rtol=3e-4), **overrides})
 
-    def active_operators(self) -> tuple:
-        """The operators a fit evaluates: ``operators`` if a stage names ``ops``, else none."""
-        return tuple(self.operators) if any("ops" in g.split("+") for g, n in self.stages if n) else ()
+    def active_operators(self, n_modes: int = 0) -> tuple:
+        """The operators a fit with ``n_modes`` modes evaluates: ``operators`` if a stage names ``ops``
+        (or ``shape`` and there are no modes), else none."""
+        want = {"ops"} | ({"shape"} if not n_modes else set())
+        return tuple(self.operators) if any(want & set(g.split("+")) for g, n in self.stages if n) else ()
 
 
 # ------------------------------------------------------------------------------------------
@@ -189,14 +194,16 @@ class GradientConfig(FitConfig, DynamicsConfig):
 # ------------------------------------------------------------------------------------------
 def gradient_stages(cfg: GradientConfig, n_modes: int, n_ops: int | None = None) -> list[tuple[str, int, float]]:
     """The stages a fit runs: ``(groups, iterations, sigma)``, stage k at ``stage_sigmas[k]`` (the last
-    sigma for later stages). A group with no parameters (``modes`` without modes, ``ops`` without
-    operators) is dropped from its stage; a stage of 0 iterations or with no group left is skipped."""
+    sigma for later stages). ``shape`` is ``modes`` with modes, else ``ops``; a group with no
+    parameters (``modes`` without modes, ``ops`` without operators) is dropped from its stage; a
+    stage of 0 iterations or with no group left is skipped."""
     sig = cfg.stage_sigmas
-    n_ops = len(cfg.active_operators()) if n_ops is None else n_ops
+    n_ops = len(cfg.active_operators(n_modes)) if n_ops is None else n_ops
     sizes = {"pose": 4, "modes": n_modes, "ops": n_ops}
     out = []
     for k, (group, iters) in enumerate(cfg.stages):
-        groups = [g for g in group.split("+") if sizes[g]]
+        names = [("modes" if n_modes else "ops") if g == "shape" else g for g in group.split("+")]
+        groups = [g for g in dict.fromkeys(names) if sizes[g]]
         if not iters or not groups:
             continue
         out.append(("+".join(groups), int(iters), sig[min(k, len(sig) - 1)]))
@@ -344,8 +351,11 @@ class Prepared:
     per_edge : int
         Boundary samples per polygon edge.
     grid_energy : float
+        Boundary energy at ``pose0``.
     grid_poses : int
         Poses the grid evaluated.
+    pose_stages : list of Stage
+        The pose grid and the pose dynamics (:func:`jaxmesh.fitting.posing.find_pose`).
     """
 
     image: Any
@@ -359,6 +369,7 @@ class Prepared:
     per_edge: int
     grid_energy: float
     grid_poses: int
+    pose_stages: list = dataclasses.field(default_factory=list)
 
 
 def prepare(image, init_mask, cfg, *, model=None, init_mesh=None, dtype=None, per_edge=None) -> Prepared:
@@ -374,9 +385,9 @@ def prepare(image, init_mask, cfg, *, model=None, init_mesh=None, dtype=None, pe
     per_edge = per_edge or samples_per_edge(base, cfg.spacing)
     fields = FieldCache(cfg, img, m, base.x.dtype)
     c0 = jnp.mean(base.x, axis=0)
-    best = pose_search(fields, cfg, base, c0, polarity_candidates(cfg, img, m), per_edge=per_edge, refine=False)
+    best, q, energy, stages = find_pose(fields, cfg, base, c0, polarity_candidates(cfg, img, m), per_edge=per_edge)
     return Prepared(image=img, mask=m, base=base, shape=shape, fields=fields, c0=c0, polarity=best.polarity,
-                    pose0=best.pose, per_edge=per_edge, grid_energy=best.energy, grid_poses=best.evaluated)
+                    pose0=q, per_edge=per_edge, grid_energy=energy, grid_poses=best.evaluated, pose_stages=stages)
 
 
 def initial_theta(prep: Prepared, specs):
@@ -423,13 +434,12 @@ def fit_gradient(image, init_mask, *, model=None, config: GradientConfig | None 
     """
     cfg = GradientConfig.resolve(config, "gradient option", **options)
     pixel_mm, cfg = cfg.pixel_mm, cfg.in_pixels()
-    specs = cfg.active_operators()
     t0 = time.perf_counter()
     prep = prepare(image, init_mask, cfg, model=model, init_mesh=init_mesh, dtype=dtype)
+    specs = cfg.active_operators(0 if prep.shape is None else prep.shape.n_modes)
     theta = initial_theta(prep, specs)
     x_warm = pose_transform(prep.base.x, prep.c0, theta["pose"])
-    stages = [Stage(name="pose grid", sigma=cfg.sigmas[0], steps=prep.grid_poses, status="OK",
-                    energy=prep.grid_energy)]
+    stages = list(prep.pose_stages)
     for group, iters, sigma in gradient_stages(cfg, int(theta["modes"].shape[0]), len(specs)):
         prob = make_problem(prep, sigma)
         if cfg.optimizer == "adam":

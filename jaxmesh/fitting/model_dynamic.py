@@ -70,14 +70,15 @@ class ModelSchedule:
     rounds : int
         Projections per stage (a stage: one level at one sigma).
     relax : str
-        The closing relaxation under the image forces. ``"settle"`` (default):
-        the dynamics run to equilibrium (``config.speed_tol``) with the last
-        projected rest lengths at full stiffness, so the shape stays near the
-        model's span. ``"creep"``: the dynamic fit's relaxation rounds (rest
-        lengths reset to the current lengths, springs softened by
-        ``config.relax_ks``), which lets the boundary leave the model's span;
-        on the MNI x = 0 slice with a model of x = 1..6 it follows the fornix
-        and lowers Dice by about 0.02 (``experiments/figures_pca.py``).
+        The closing relaxation under the image forces. ``"bounded"`` (default): the
+        dynamics run to equilibrium (``config.speed_tol``) with the last projected rest
+        lengths at full stiffness, then the bounded creep rounds of every fit
+        (:func:`jaxmesh.fitting.relax.relax`: rest lengths reset to the current lengths within a
+        factor ``1 + config.relax_bound`` of the model's, springs softened by ``config.relax_ks``),
+        so the boundary reaches edges outside the model's span while the bound keeps it near it;
+        on dev (``experiments/splits.py``: MNI x = 0, 3, 6, phantoms 100..107, unperturbed, mirrored
+        and warped) mean Dice 0.953 against 0.952 for ``"settle"``. ``"settle"``: the first part
+        only (the shape stays within the model's span). ``"creep"``: the creep rounds only.
     levels, modes, bound
         Deprecated: set ``model_levels``, ``model_modes`` and ``mode_bound`` of the config
         instead (given here, they override the config's, with a DeprecationWarning).
@@ -85,7 +86,7 @@ class ModelSchedule:
 
     project_every: int = 40
     rounds: int = 10
-    relax: str = "settle"
+    relax: str = "bounded"
     levels: tuple[int, ...] | None = None
     modes: object = None
     bound: float | None = None

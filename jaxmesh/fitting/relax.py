@@ -62,19 +62,27 @@ def run_guarded(run: Callable[[float], tuple], mesh, term, cfg, *, name: str, si
     """Run ``run(dt) -> (mesh, status, steps)`` under the stability guard, halving dt on a caught step.
 
     ``status`` is the :class:`jaxmesh.Status` code of the run (the worst of its parts). Returns
-    ``(mesh, dt, status name, steps)``; the name says how often dt was halved.
+    ``(mesh, dt, status name, steps)``; the name says how often dt was halved. An energy gain
+    that persists through every halving, in a run that stays finite and bounded, is not a
+    time-step instability (those vanish as dt shrinks) but an image energy that is not smooth
+    where the mesh is (e.g. a very short polygon edge turning its normal): the run at the
+    smallest dt is kept and its status says so.
 
     Raises
     ------
     jaxmesh.NonFiniteError
-        When every try fails.
+        When every try ends non-finite or diverged.
     """
     dt = guard_dt(mesh, term, cfg)
     for attempt in range(SETTLE_RETRIES + 1):
         out, code, steps = run(dt)
-        if int(code) not in _BAD and np.all(np.isfinite(np.asarray(out.x))):
+        finite = bool(np.all(np.isfinite(np.asarray(out.x))))
+        if int(code) not in _BAD and finite:
             break
         if attempt == SETTLE_RETRIES:
+            if int(code) == Status.ENERGY_GAIN and finite:
+                return out, dt, (f"ENERGY_GAIN at every dt down to {dt:.4g} ({SETTLE_RETRIES} halvings): not a "
+                                 "time-step instability; the image energy is not smooth here"), int(steps)
             raise NonFiniteError(f"{name} stage (sigma {sigma}): the dynamics ended {Status(int(code)).name} even at "
                                  f"dt={dt:.4g} ({SETTLE_RETRIES} halvings); lower k_ext (now {cfg.k_ext}) or raise "
                                  f"kv (now {cfg.kv})")
