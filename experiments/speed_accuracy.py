@@ -62,6 +62,7 @@ CONFIGS = {
     "dynamic (default)": ("dynamic", 30, "float32", False, {}),
     "dynamic dt=0.05": ("dynamic", 30, "float32", False, dict(dt=0.05)),
     "dynamic steps=400": ("dynamic", 30, "float32", False, dict(steps=400)),
+    "dynamic, no relaxation bound": ("dynamic", 30, "float32", False, dict(relax_bound=None)),
     "dynamic verlet dt=0.09": ("dynamic", 30, "float32", False, dict(integrator="verlet", dt=0.09)),
     "dynamic implicit_euler dt=0.5": ("dynamic", 30, "float32", False, dict(integrator="implicit_euler", dt=0.5,
                                                                            steps=100)),

@@ -62,7 +62,7 @@ def _median(fn, repeats):
 
 def profile_stages(case, init, repeats):
     """Seconds per stage of the current dynamic default (medians), from its own stage records and timers."""
-    from jaxmesh.fitting import common, dynamic, relax
+    from jaxmesh.fitting import common, dynamic, posing, relax
 
     timers = {}
 
@@ -84,8 +84,8 @@ def profile_stages(case, init, repeats):
         setattr(mod, name, g)
         return f
 
-    saved = [(dynamic, "pose_search", timed(dynamic, "pose_search", "pose grid")),
-             (dynamic, "pose_dynamics", timed(dynamic, "pose_dynamics", "pose dynamics")),
+    saved = [(posing, "pose_search", timed(posing, "pose_search", "pose grid (coarse and fine)")),
+             (posing, "pose_dynamics", timed(posing, "pose_dynamics", "pose dynamics")),
              (dynamic, "mesh_from_mask", timed(dynamic, "mesh_from_mask", "meshing the init")),
              (relax, "simulate", timed(relax, "simulate", "deformation and relaxation steps (simulate)")),
              (relax, "max_stable_dt", timed(relax, "max_stable_dt", "stability bounds")),

@@ -90,8 +90,9 @@ TUNED = {
                                               "at every dt",
     "PoseGridConfig shift, shift_step, angles, scales, pose_steps": "MNI x = 0, 3, 6 (earlier issues); pose_steps "
                                                                     "= 0 lowered dev small 0.9535 -> 0.9488",
-    "DynamicsConfig steps = 250, relax_bound = 0.3, relax_ks, relax_rounds": "dev small (steps 150 / 250 / 400, "
-                                                                             "bound 0.2 / 0.3 / none, 2 or 3 rounds)",
+    "DynamicsConfig steps = 150, relax_bound = 0.3, relax_ks, relax_rounds": "dev small (steps 150 / 250 / 400: "
+                                                                             "0.9538 / 0.9539 / 0.9540; bound 0.2 / "
+                                                                             "0.3 / none; 2 or 3 rounds)",
     "GradientConfig.stages = (('shape', 30),)": "dev small: pose from the grid and pose dynamics, then the shape "
                                                 "(0.953 with a model, 0.950 without; re-fitting the pose at finer "
                                                 "sigma: 0.928 / 0.919)",

@@ -275,7 +275,7 @@ class DynamicsConfig(Options):
     dt: float = 0.1
     integrator: str = "euler"
     kv: float = 1.0
-    steps: int = 250
+    steps: int = 150
     speed_tol: float = 0.02
     relax_ks: float | None = 0.3
     relax_rounds: int = 3
@@ -456,7 +456,23 @@ class FieldCache:
         return self._cache[key]
 
     def terms(self, sigma, mesh, *, polarity, per_edge):
-        """The scene's image term at ``sigma``: the edge term, plus the region term if ``k_reg > 0``."""
+        """The scene's image term at ``sigma``: the edge term, plus the region term if ``k_reg > 0``.
+
+        With a fixed ``per_edge`` a term depends on the mesh's topology only (its outline), so it is
+        built once per (sigma, polarity, sampling, outline) and reused by every stage of the fit.
+        """
+        key = None
+        if per_edge is not None:
+            key = ("term", float(sigma), float(polarity), int(per_edge),
+                   np.asarray(mesh.outline_index()).astype(np.int64).tobytes())
+            if key in self._cache:
+                return self._cache[key]
+        term = self._build_terms(sigma, mesh, polarity=polarity, per_edge=per_edge)
+        if key is not None:
+            self._cache[key] = term
+        return term
+
+    def _build_terms(self, sigma, mesh, *, polarity, per_edge):
         cfg = self.cfg
         if cfg.image_term == "polarity":
             edge = PolarityEdgeForce.create(self.get("intensity", sigma), mesh, polarity=polarity, k_ext=cfg.k_ext,
@@ -574,10 +590,12 @@ def pose_search(fields, cfg, mesh, c0, candidates, *, per_edge, refine: bool) ->
     for the chosen polarity, at ``per_edge``. The result's term is at ``per_edge``."""
     coarse = min(int(per_edge), GRID_PER_EDGE)
     best = grid_search(fields, cfg.sigmas[0], mesh, c0, cfg.coarse_grid(), candidates, coarse)
-    term = best.term if coarse == per_edge else fields.terms(cfg.sigmas[0], mesh, polarity=best.polarity,
-                                                             per_edge=per_edge)
+    term, energy = best.term, best.energy
+    if coarse != per_edge:  # the chosen pose's energy at the fits' own sampling
+        term = fields.terms(cfg.sigmas[0], mesh, polarity=best.polarity, per_edge=per_edge)
+        energy = float(boundary_energy(term, pose_transform(mesh.x, c0, jnp.asarray(best.pose, mesh.x.dtype))))
     if not refine:
-        return GridResult(best.energy, best.polarity, best.pose, term, best.evaluated)
+        return GridResult(energy, best.polarity, best.pose, term, best.evaluated)
     fine = cfg.fine_grid(best.pose)
     energies = np.asarray(grid_energies(term, mesh.x, c0, jnp.asarray(fine, mesh.x.dtype)))
     k = int(np.argmin(energies))

@@ -58,11 +58,12 @@ def guard_dt(mesh, term, cfg) -> float:
     return min(float(cfg.dt), 0.9 * max_stable_dt(mesh, integrator=cfg.integrator, kv=cfg.kv, forces=(term,)))
 
 
-def run_guarded(run: Callable[[float], tuple], mesh, term, cfg, *, name: str, sigma):
+def run_guarded(run: Callable[[float], tuple], mesh, term, cfg, *, name: str, sigma, dt: float | None = None):
     """Run ``run(dt) -> (mesh, status, steps)`` under the stability guard, halving dt on a caught step.
 
-    ``status`` is the :class:`jaxmesh.Status` code of the run (the worst of its parts). Returns
-    ``(mesh, dt, status name, steps)``; the name says how often dt was halved. An energy gain
+    ``status`` is the :class:`jaxmesh.Status` code of the run (the worst of its parts). ``dt``: the
+    first try's time step when the caller knows the scene's bound (default :func:`guard_dt`).
+    Returns ``(mesh, dt, status name, steps)``; the name says how often dt was halved. An energy gain
     that persists through every halving, in a run that stays finite and bounded, is not a
     time-step instability (those vanish as dt shrinks) but an image energy that is not smooth
     where the mesh is (e.g. a very short polygon edge turning its normal): the run at the
@@ -73,7 +74,7 @@ def run_guarded(run: Callable[[float], tuple], mesh, term, cfg, *, name: str, si
     jaxmesh.NonFiniteError
         When every try ends non-finite or diverged.
     """
-    dt = guard_dt(mesh, term, cfg)
+    dt = guard_dt(mesh, term, cfg) if dt is None else float(dt)
     for attempt in range(SETTLE_RETRIES + 1):
         out, code, steps = run(dt)
         finite = bool(np.all(np.isfinite(np.asarray(out.x))))
@@ -91,12 +92,12 @@ def run_guarded(run: Callable[[float], tuple], mesh, term, cfg, *, name: str, si
     return out, dt, status, int(steps)
 
 
-def settle(mesh, term, cfg, *, name, sigma, steps=None):
+def settle(mesh, term, cfg, *, name, sigma, steps=None, dt=None):
     """Dynamics (eq. 4 by default) to equilibrium under the internal and image forces, guarded.
 
     At most ``steps`` (default ``cfg.steps``) steps, in chunks of :data:`CHUNK` that stop at the
     first one whose largest node speed falls below ``cfg.speed_tol``; each chunk is checked by
-    the guard (:func:`run_guarded`).
+    the guard (:func:`run_guarded`; ``dt`` as there).
 
     Returns
     -------
@@ -122,7 +123,7 @@ def settle(mesh, term, cfg, *, name, sigma, steps=None):
                 break
         return cur, code, taken
 
-    out, dt, status, taken = run_guarded(run, mesh, term, cfg, name=name, sigma=sigma)
+    out, dt, status, taken = run_guarded(run, mesh, term, cfg, name=name, sigma=sigma, dt=dt)
     e = float(boundary_energy(term, out.x))
     return out, Stage(name=name, sigma=float(sigma), steps=taken, status=status, energy=e, dt=dt,
                       details=dict(max_speed=speed.get("max", float("nan"))))
@@ -135,6 +136,8 @@ def relax(mesh, cfg, ctx: Any, *, name: str = "relax"):
     ``1 + cfg.relax_bound`` of the rest lengths at the start of the relaxation (the fit's own:
     the init's, or the shape model's), softens the springs to ``relax_ks`` times their
     stiffness and settles (:func:`settle`) at the finest sigma. ``ctx`` has ``term(sigma, mesh)``.
+    The rounds share one scene (the same springs, softening and image term), so the stability
+    bound is computed for the first and reused (the guard still checks every run).
 
     Returns ``(mesh, stages)``; the mesh keeps its relaxed rest lengths and its original ks. A round
     that the guard cannot stabilise (:func:`run_guarded` gives up) is not kept: the relaxation stops
@@ -149,12 +152,14 @@ def relax(mesh, cfg, ctx: Any, *, name: str = "relax"):
         lo = hi = None
     else:
         lo, hi = rest0 / (1.0 + cfg.relax_bound), rest0 * (1.0 + cfg.relax_bound)
+    dt = None
     for _ in range(cfg.relax_rounds):
         rest = mesh.lengths() if lo is None else jnp.clip(mesh.lengths(), lo, hi)
         start = dataclasses.replace(mesh, rest=rest, ks=ks0 * cfg.relax_ks, v=jnp.zeros_like(mesh.v))
         term = ctx.term(sigma, start)
+        dt = guard_dt(start, term, cfg) if dt is None else dt
         try:
-            mesh, st = settle(start, term, cfg, name=name, sigma=sigma)
+            mesh, st = settle(start, term, cfg, name=name, sigma=sigma, dt=dt)
         except NonFiniteError as e:
             stages.append(Stage(name=name, sigma=float(sigma), steps=0, status=f"REVERTED to the round before: {e}",
                                 energy=float(boundary_energy(term, mesh.x))))
