@@ -81,7 +81,8 @@ def _cmd_segment(args) -> int:
                                     f"trained from {args.training_masks}" if args.training_masks else None),
                              preset=args.preset if args.method == "gradient" else None, n_medial=n_medial,
                              k_ext=args.k_ext, pixel_mm=args.pixel_mm, anterior=side.anterior,
-                             anterior_rule=side.rule, warnings=list(info.warnings)))
+                             anterior_rule=side.rule, warnings=list(info.warnings),
+                             stages=[[st.name, int(st.steps), st.status] for st in info.stages]))
     for w in info.warnings:
         print(f"jaxmesh segment: warning: {w}", file=sys.stderr)
     print(line + f"; wrote {out / 'mask.png'}, {out / 'mesh.json'}, {out / 'overlay.png'}")

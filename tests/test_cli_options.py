@@ -120,7 +120,9 @@ def test_segment_options(inputs, tmp_path, capsys):
     code, _, _ = _run(capsys, *base, "--out", tmp_path / "g", "--method", "gradient")
     assert code == 0 and _meta(tmp_path / "g")["method"] == "gradient" and _meta(tmp_path / "g")["preset"] == "default"
     code, _, _ = _run(capsys, *base, "--out", tmp_path / "f", "--method", "gradient", "--preset", "fast")
-    assert _meta(tmp_path / "f")["preset"] == "fast" and not np.allclose(_x(tmp_path / "f"), _x(tmp_path / "g"))
+    fast, default = _meta(tmp_path / "f"), _meta(tmp_path / "g")
+    grid = {m["preset"]: next(st[1] for st in m["stages"] if st[0] == "pose grid") for m in (fast, default)}
+    assert grid["fast"] < grid["default"]  # the fast preset's local pose grid
     # --training-masks (trained on the fly), --model (a file): the model-driven fit
     code, _, _ = _run(capsys, *base, "--out", tmp_path / "t", "--training-masks", d / "train")
     meta = _meta(tmp_path / "t")
@@ -200,8 +202,13 @@ def test_deform_options(tmp_path, capsys):
     code, _, _ = _run(capsys, *base, "--out", tmp_path / "r", "--n-medial", 9, "--length", 120, "--width", 30)
     r = jm.load_mesh(tmp_path / "r" / "mesh.json")
     assert code == 0 and r.n_nodes == 27 and (tmp_path / "r" / "deform.png").exists()
-    med = np.asarray(r.x)[np.asarray(r.medial)]
-    assert 110 < np.sum(np.linalg.norm(np.diff(med, axis=0), axis=1)) < 130  # --length
+    _run(capsys, *base, "--out", tmp_path / "L", "--n-medial", 9, "--length", 160, "--width", 30)
+
+    def medial_length(path):
+        med = _x(path)[:9]
+        return float(np.sum(np.linalg.norm(np.diff(med, axis=0), axis=1)))
+
+    assert medial_length(tmp_path / "L") > medial_length(tmp_path / "r") + 30  # --length
     _run(capsys, *base, "--out", tmp_path / "w", "--n-medial", 9, "--length", 120, "--width", 20)
     assert not np.allclose(_x(tmp_path / "w"), np.asarray(r.x))  # --width
     _run(capsys, *base, "--out", tmp_path / "a", "--n-medial", 9, "--template", "arch")

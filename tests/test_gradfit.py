@@ -68,10 +68,10 @@ def phantom_problem():
     from jaxmesh.fitting.gradient import prepare
 
     ph = data.cc_phantom(7, dtype="float64")
-    # the implicit gradient is exact at a converged equilibrium: 6 Newton iterations here (the fit's
-    # default of 2, warm-started from the previous step, trades that for speed)
+    # the implicit gradient is exact at a converged equilibrium: Newton to 1e-10 here (the fit's default
+    # tolerance, warm-started from the previous step, is checked against this in the tests below)
     cfg = GradientConfig(operators=(OperatorSpec("local_scale", 0.3), OperatorSpec("bend", 0.6, 0.3)),
-                         newton_iters=6)
+                         newton_iters=30, newton_tol=1e-10)
     prep = prepare(ph.image, ph.mask, cfg, init_mesh=ph.mesh, dtype="float64")
     return cfg, prep
 
@@ -161,7 +161,7 @@ def test_bad_gradient_options():
     with pytest.raises(ValueError, match="equilibrium='euler' is unknown"):
         GradientConfig(equilibrium="euler")
     with pytest.raises(ValueError, match="must name pose/modes/ops"):
-        GradientConfig(stages=(("shape", 10),))
+        GradientConfig(stages=(("form", 10),))
     with pytest.raises(ValueError, match="OperatorSpec kind='twist'"):
         OperatorSpec("twist", 0.5)
     # the image-energy options shared with the dynamic fit are checked the same way

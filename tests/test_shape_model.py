@@ -277,13 +277,18 @@ def test_implied_geometry_matches_a_plain_numpy_construction(mni_model):
     sp = np.asarray(jm.from_medial(ms[:M], ms[M:2 * M], ms[2 * M:]).springs)
     r = np.linalg.norm(ms[sp[:, 0]] - ms[sp[:, 1]], axis=1)[: 4 * M - 3]  # lengths (not aligned)
     x = np.asarray(sm.implied_positions(jnp.asarray(r), jnp.asarray(sign), jnp.asarray(phl), jnp.asarray(phr)))
-    # plain numpy, node by node: the law of cosines gives each turn, complex numbers place the nodes
+    # plain numpy, node by node: the law of cosines gives each turn (tau = pi - alpha = 2 arcsin sqrt(h),
+    # h = (1 + cos alpha) / 2, with the square root replaced below h0 by the C1 quadratic of
+    # sm.hinge_sqrt), complex numbers place the nodes
     s, b, tl, tr = r[:M - 1], r[M - 1:2 * M - 3], r[2 * M - 3:3 * M - 3], r[3 * M - 3:]
     z = [0j, complex(s[0], 0.0)]
     heading = [0.0]
+    h0 = sm.HINGE_H0
     for k in range(M - 2):
         cos_alpha = (s[k] ** 2 + s[k + 1] ** 2 - b[k] ** 2) / (2 * s[k] * s[k + 1])
-        heading.append(heading[-1] + sign[k] * (np.pi - np.arccos(np.clip(cos_alpha, -1, 1))))
+        h = float(np.clip(0.5 * (1 + cos_alpha), 0.0, 1 - 1e-12))
+        q = np.sqrt(h) if h >= h0 else h / np.sqrt(h0) * (1.5 - h / (2 * h0))
+        heading.append(heading[-1] + sign[k] * 2 * np.arcsin(q))
         z.append(z[-1] + s[k + 1] * np.exp(1j * heading[-1]))
     tang = [heading[0]] + [0.5 * (heading[k - 1] + heading[k]) for k in range(1, M - 1)] + [heading[-1]]
     left = [z[k] + tl[k] * np.exp(1j * (tang[k] + phl[k])) for k in range(M)]
@@ -291,9 +296,10 @@ def test_implied_geometry_matches_a_plain_numpy_construction(mni_model):
     allz = np.array(z + left + right)
     want = np.stack([-allz.imag, allz.real], axis=1)  # display (X, Y) -> (row, col)
     np.testing.assert_allclose(x, want, atol=1e-9)
-    # the mean shape is its own implied geometry (up to a rigid motion)
+    # the mean shape is its own implied geometry (up to a rigid motion), exactly where every hinge turns by more
+    # than the C1 band (about 1.15 degrees) and to within its 0.2 degree turn error where one does not
     _, rot, t, _ = sm.similarity_fit(x, ms, scale=False)
-    np.testing.assert_allclose(x @ rot.T + t, ms, atol=1e-9)
+    np.testing.assert_allclose(x @ rot.T + t, ms, atol=5e-3)
 
 
 @pytest.mark.parametrize("kind, level", [("S", 1), ("B", 1), ("TL", 1), ("S", 0), ("TL", 0)])
@@ -341,7 +347,8 @@ def test_mode_one_at_plus_two_sigma_changes_only_that_models_springs(mni_model, 
         sign, phl, phr = (jnp.asarray(a) for a in mni_model.reference_angles)
         x0 = np.asarray(sm.implied_positions(jnp.asarray(r0[:n_mod]), sign, phl, phr))  # the w = 0 equilibrium
         mesh = mni_model.template_mesh(x0, r0, dtype="float64")
-        assert float(jnp.max(jnp.abs(mesh.lengths() - mesh.rest))) < 1e-6
+        # (a hinge within the C1 band of sm.hinge_sqrt turns a hair less than its bend length says)
+        assert float(jnp.max(jnp.abs(mesh.lengths() - mesh.rest))) < 1e-5
         strain = {}
         for name, rest in (("implied", r1), ("kept", np.concatenate([r1[:n_mod], r0[n_mod:]]))):
             out = jm.actuate(mesh, jnp.asarray(rest), dt=0.1, steps=3000, kv=1.0, tol=None)
@@ -592,8 +599,9 @@ def cli(argv):
 
 
 def far_init(model, ref):
-    """The model's mean shape (placed on the x = 0 reference), shifted ~10 px and rotated 6 degrees."""
-    mean_mask = jm.rasterize(model.place(ref).mesh, ref.shape)
+    """The model's mean shape placed on the x = 6 reference (the bundled slices share a frame: a rule blind to
+    x = 0's answer), shifted ~10 px and rotated 6 degrees."""
+    mean_mask = jm.rasterize(model.place(data.load_mni_slice(6)[1]).mesh, ref.shape)
     return jm.transform_mask(mean_mask, translation=(-3.0, -9.5), angle=np.deg2rad(6.0))
 
 
@@ -606,7 +614,7 @@ def test_segment_with_model_far_and_near_starts(mni0, mni_model):
     assert info.method == "dynamic+model"
     names = [st.name for st in info.stages]
     assert names[:3] == ["place model", "pose grid", "pose dynamics"] and "model level 0" in names
-    assert names[-1] == "relax (model rest lengths)"
+    assert "relax (model rest lengths)" in names and names[-1] == "relax"  # then the bounded creep rounds
     np.testing.assert_array_equal(mask, jm.rasterize(mesh, img.shape))
     for st in info.stages:
         if st.name.startswith("model level") and st.details.get("modes"):

@@ -123,8 +123,10 @@ from .model import ShapeModel as ShapeModel
 from .modelfile import load_model as load_model
 from .modelfile import mask_files as mask_files
 from .modelfile import train_from_masks as train_from_masks
+from .modes import HINGE_H0 as HINGE_H0
 from .modes import ModeBasis as ModeBasis
 from .modes import clip_weights as clip_weights
+from .modes import hinge_sqrt as hinge_sqrt
 from .modes import implied_positions as implied_positions
 from .modes import mahalanobis as mahalanobis
 from .modes import medial_log_scale as medial_log_scale

@@ -62,7 +62,8 @@ def hinge_sqrt(h, h0=HINGE_H0):
     The quadratic is 0 at 0 and meets the square root with the same value and slope at ``h0``,
     so the function is C1 with a finite slope ``1.5 / sqrt(h0)`` at ``h = 0`` (``h >= 0``).
     """
-    r0 = np.sqrt(h0)
+    h0 = float(h0)
+    r0 = float(np.sqrt(h0))  # Python floats: weakly typed, so a float32 h stays float32
     root = jnp.sqrt(jnp.where(h >= h0, h, h0))
     return jnp.where(h >= h0, root, (h / r0) * (1.5 - h / (2.0 * h0)))
 
