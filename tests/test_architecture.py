@@ -20,7 +20,7 @@ def test_every_import_points_down_a_layer():
     assert not bad, "\n".join(bad)
     # the check sees imports inside functions: a module of the bottom layer reaching up would be caught
     edges = arch.imports(mods)
-    assert "simulate" in edges["fitting.dynamic"] and "fitting.dynamic" in edges["fitting.segment"]
+    assert "simulate" in edges["fitting.relax"] and "fitting.dynamic" in edges["fitting.segment"]
 
 
 def test_violation_is_detected(tmp_path, monkeypatch):
