@@ -16,16 +16,19 @@ and the phantom population of seed 300 (training shapes), with perturbations of 
 phantom seeds 1000..1011 (never used before this split), and perturbations of them: noise,
 a bias field, blur, rotation by 10 degrees, scaling by 0.8 (a 1.25 mm pixel), contrast
 inversion, a mirrored slice (anterior on the left) and a smooth warp of the anatomy (a
-subject-like shape outside any model's span). The MNI slices are near-duplicates of one average
-brain, so the test split leans on the phantoms and the perturbations; a real subject joins it
-with one line (:data:`EXTRA_TEST`).
+subject-like shape outside any model's span), and the real subject bundled with jaxmesh (the
+Insight Toolkit's T1 head, :mod:`jaxmesh.volume.subject`) on its reference mid-sagittal plane at
+1 mm, against its CC reference. The MNI slices are near-duplicates of one average brain, so the
+test split leans on the phantoms, the perturbations and the real subject; more real subjects join
+it with one line each (:data:`EXTRA_TEST`).
 
 **Starts** never read the case's reference (:func:`start_mask`): another shape, placed by a rule
 blind to the answer, then moved by a fixed offset in the image frame (in mm, so the same start
 on any pixel size). MNI: the reference of slice x = 3 mm (dev; x = 0 for the x = 3 case itself),
 which lies where every bundled slice's CC lies; phantoms: the mean-shape phantom
 (``cc_phantom(seed, vary=False)``) at its default place, the image centre; an extra case: its
-own ``template``, or the mean-shape phantom at the image centre. A geometric perturbation of
+own ``template``, or the mean-shape phantom at the image centre; the real subject: the automatic
+initialisation (``jm.locate_cc``, the MNI template's CC registered to the slice by intensity). A geometric perturbation of
 the frame (rotation, scaling, mirroring) moves the template with the image; a warp of the
 anatomy and the intensity perturbations leave it. Near: (2, 2) mm, +3 degrees, 0.95x; far:
 (-4, -8) mm, +6 degrees, 0.9x. Each table reports the starts' own Dice.
@@ -240,6 +243,20 @@ def _extra_cases():
     return out
 
 
+@functools.cache
+def _itk_case():
+    """The bundled real subject on its reference mid-sagittal plane (1 mm), its start from ``jm.locate_cc``."""
+    from jaxmesh import volume as jv
+
+    vol = jv.load_volume(jv.itk_subject_path())
+    slc = jv.extract_slice(vol, jv.itk_reference_plane(), 1.0)
+    ref = jv.resample_mask(*jv.itk_cc_reference(), slc)
+    tpl = jv.locate_cc(slc.image, 1.0).init_mask  # reads the image only, never the reference
+    return Case(name="ITK subject", dataset="ITK subject", split="test", perturbation="none",
+                image=np.asarray(slc.image, float), reference=np.asarray(ref, bool), pixel_mm=1.0,
+                template=np.asarray(tpl, bool), model_key=("all",))
+
+
 def dev_split(quick: bool = False) -> list[Case]:
     """The dev split (see the module docstring); ``quick``: a small subset for the tests."""
     if quick:
@@ -262,7 +279,7 @@ def test_split(quick: bool = False) -> list[Case]:
             + _mni_cases("test", TEST_MNI_2MM, 2, lambda x: ("none",))
             + _phantom_cases("test", TEST_PHANTOMS, lambda s: ("none", "mirror", "warp")
                              + (("invert", "rotate", "noise") if s < 1004 else ()))
-            + _extra_cases())
+            + [_itk_case()] + _extra_cases())
 
 
 def cases(split: str, quick: bool = False) -> list[Case]:

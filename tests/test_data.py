@@ -142,7 +142,9 @@ def test_make_mni_data_regenerates_the_bundled_files():
     finally:
         sys.path.pop(0)
     files = make_mni_data.build()
-    assert set(files) == {p.name for p in DATA.iterdir() if p.suffix in (".png", ".json", ".txt")}
+    # the MNI files (the ITK subject's, itk_*, ITK_*, come from experiments/make_itk_reference.py)
+    assert set(files) == {p.name for p in DATA.iterdir() if p.suffix in (".png", ".json", ".txt")
+                          and not p.name.lower().startswith("itk")}
     for name, data in files.items():
         assert (DATA / name).read_bytes() == data, name
 
