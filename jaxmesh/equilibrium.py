@@ -103,13 +103,44 @@ def _max_abs(g):
     return jnp.max(jnp.abs(g))
 
 
+def _one_at_a_time(solve):
+    """``solve(h, g)`` whose ``vmap`` runs the unbatched solve once per example (``lax.map``).
+
+    XLA's CPU runtime runs independent LAPACK calls at once, and a batched (vmapped) LAPACK call
+    splits its batch over the intra-op thread pool and blocks until the chunks are done. Two such
+    calls at once can leave every thread of a small pool (2 on a 2-core machine) waiting for work
+    that no thread is left to run: a vmapped fit hung, all threads idle, inside two concurrent
+    batched ``strsm`` calls. Unbatched calls run inline, so the batched rule keeps them unbatched.
+    """
+    fn = jax.custom_batching.custom_vmap(solve)
+
+    @fn.def_vmap
+    def _rule(axis_size, in_batched, h, g):
+        h, g = (a if b else jnp.broadcast_to(a, (axis_size,) + a.shape) for a, b in zip((h, g), in_batched))
+        return jax.lax.map(lambda hg: fn(*hg), (h, g)), True
+
+    return fn
+
+
+@_one_at_a_time
+def _cholesky_solve(h, g):
+    """``h^-1 g`` by Cholesky for a symmetric positive definite ``h`` (NaN where ``h`` is not)."""
+    return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(h), g)
+
+
+@_one_at_a_time
+def _lu_solve(h, g):
+    """``h^-1 g`` by LU with partial pivoting."""
+    return jnp.linalg.solve(h, g)
+
+
 def _newton_solve(x0, rest, mesh, anchor, eps, iters, tol):
     """Newton iterations from ``x0`` until ``max |grad| <= tol`` or ``iters`` iterations (a while loop)."""
     n2 = 2 * x0.shape[0]
     eye = jnp.eye(n2, dtype=x0.dtype)
 
     def solve(h, g):
-        return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(h + eps * eye), g)
+        return _cholesky_solve(h + eps * eye, g)
 
     def body(carry):
         x, g, k = carry
@@ -117,15 +148,8 @@ def _newton_solve(x0, rest, mesh, anchor, eps, iters, tol):
         # full Newton where its Hessian is positive definite (Cholesky succeeds), else the
         # clamped (always positive definite) one: fast near the solution, safe far from it
         full = solve(spring_hessian(x, rest, mesh), gv)
-
-        def clamped():
-            # the second factorisation waits for the first: XLA's CPU runtime runs independent LAPACK calls at
-            # once, and batched (vmapped, where this cond is a select) ones each wait on the same intra-op pool
-            # for their batch chunks, which on a 2-thread pool deadlocks; chained, one runs at a time
-            _, h = jax.lax.optimization_barrier((full, spring_hessian(x, rest, mesh, clamp=True)))
-            return solve(h, gv)
-
-        step = jax.lax.cond(jnp.all(jnp.isfinite(full)), lambda: full, clamped)
+        step = jax.lax.cond(jnp.all(jnp.isfinite(full)), lambda: full,
+                            lambda: solve(spring_hessian(x, rest, mesh, clamp=True), gv))
         x = x - step.reshape(x.shape)
         return x, _gradient(x, rest, mesh, anchor, eps), k + 1
 
@@ -151,7 +175,7 @@ def _newton_bwd(res, xbar):
     x, rest, mesh, anchor, eps, x0, iters, tol = res
     n2 = x.size
     h = spring_hessian(x, rest, mesh) + eps * jnp.eye(n2, dtype=x.dtype)
-    lam = jnp.linalg.solve(h, xbar.reshape(-1)).reshape(x.shape)
+    lam = _lu_solve(h, xbar.reshape(-1)).reshape(x.shape)
     # g(x, r, mesh, a, eps) = 0 at x*: dL/dtheta = -lam^T dg/dtheta
     _, vjp = jax.vjp(lambda r, m, a, e: _gradient(x, r, m, a, e), rest, mesh, anchor, eps)
     g_rest, g_mesh, g_anchor, g_eps = vjp(-lam)

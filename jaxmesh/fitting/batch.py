@@ -1,4 +1,5 @@
-"""Many gradient fits at once: :func:`fit_batch` runs each gradient stage over a whole batch in one compiled call."""
+"""Many gradient fits at once: :func:`fit_batch` runs each gradient stage over a whole batch in one compiled call,
+images of different sizes grouped by the bucket their fields are padded to."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry import pose_transform
+from ..image import FIELD_BUCKET
 from ..meshing import rasterize
 from .gradient import (
     GradientConfig,
@@ -20,34 +22,42 @@ from .gradient import (
 )
 from .relax import DeformContext, relax
 
-__all__ = ["BATCH_MODES", "fit_batch"]
+__all__ = ["BATCH_MODES", "bucket_of", "fit_batch"]
 
 BATCH_MODES = ("map", "vmap")
 
 
-def fit_batch(images, init_masks, *, model=None, config: GradientConfig | None = None, dtype=None, progress=None,
-              batch_mode: str = "map", **options):
-    """Fit many images at once: the gradient fit mapped over the batch in one compiled program.
+def bucket_of(shape, bucket: int = FIELD_BUCKET) -> tuple:
+    """The padded field shape an image of ``shape`` (H, W) is fitted at (multiples of ``bucket`` px)."""
+    return tuple(-(-int(n) // bucket) * bucket for n in shape)
 
-    Every image must have the same shape; the per-image preparation (meshing
-    the init, pose grid, fields) runs in numpy first, then each gradient stage
-    is one compiled call over the whole batch (each image stops on its own
-    tolerance).
+
+def fit_batch(images, init_masks, *, model=None, config: GradientConfig | None = None, dtype=None, progress=None,
+              batch_mode: str = "vmap", **options):
+    """Fit many images at once: the gradient fit vectorised over the batch in one compiled program.
+
+    The per-image preparation (meshing the init, pose grid, fields) runs in numpy first. Images
+    of different sizes are grouped by the bucket their fields are padded to (:func:`bucket_of`,
+    multiples of :data:`jaxmesh.image.FIELD_BUCKET` px; the padding changes no value or
+    gradient), and each gradient stage is one compiled call over a whole group, in which every
+    image stops on its own tolerance (its steps are masked once it has converged). The closing
+    relaxation runs per image.
 
     Parameters
     ----------
     images, init_masks : sequences of (H, W) arrays
+        One init mask per image, of the image's shape.
     progress : callable or None
         Called as ``progress(done, total, label)`` during the preparation and
         after each stage (e.g. to draw a progress bar).
     batch_mode : str
-        ``"map"`` (default): one compiled program fits the images one after the
-        other (``lax.map``); ``"vmap"``: vectorised over the batch (faster when
-        it runs, but XLA's CPU runtime was seen to deadlock on it).
+        ``"vmap"`` (default): each stage vectorised over the group (``jax.vmap``; its dense
+        linear solves run one example at a time, see :mod:`jaxmesh.equilibrium`); ``"map"``: one
+        compiled program fits the images one after the other (``lax.map``).
 
     Returns
     -------
-    list of (mask, mesh) tuples
+    list of (mask, mesh) tuples, in input order
         Each mesh after the closing relaxation (:func:`jaxmesh.fitting.relax.relax`), run per image.
     """
     cfg = GradientConfig.resolve(config, "gradient option", **options).in_pixels()
@@ -55,9 +65,10 @@ def fit_batch(images, init_masks, *, model=None, config: GradientConfig | None =
         raise ValueError(f"batch_mode={batch_mode!r} is unknown; use one of {BATCH_MODES}")
     if len(images) != len(init_masks) or not len(images):
         raise ValueError(f"fit_batch needs as many init masks as images (got {len(images)} and {len(init_masks)})")
-    shapes = {np.asarray(a).shape for a in images}
-    if len(shapes) != 1:
-        raise ValueError(f"fit_batch needs images of one shape; got {sorted(shapes)}")
+    for k, (img, m) in enumerate(zip(images, init_masks)):
+        if np.shape(img) != np.shape(m):
+            raise ValueError(f"image {k} has shape {np.shape(img)} but its init mask {np.shape(m)}; pass one mask of "
+                             "the image's shape per image")
     preps = []
     for k, (img, m) in enumerate(zip(images, init_masks)):
         first = preps[0].per_edge if preps else None
@@ -65,13 +76,29 @@ def fit_batch(images, init_masks, *, model=None, config: GradientConfig | None =
         if progress:
             progress(k + 1, len(images), "prepared")
     specs = cfg.active_operators(0 if preps[0].shape is None else preps[0].shape.n_modes)
+    run = runner(cfg, specs, batched="vmap" if batch_mode == "vmap" else True)
+    groups: dict = {}
+    for k, img in enumerate(images):
+        groups.setdefault(bucket_of(np.shape(img)), []).append(k)
+    out = [None] * len(images)
+    for members in groups.values():
+        for b, (theta, x_warm) in zip(members, _fit_group([preps[k] for k in members], specs, cfg, run, progress)):
+            p = preps[b]
+            mesh = fitted_mesh(theta, p, x_warm, specs, cfg)
+            mesh, _ = relax(mesh, cfg, DeformContext(fields=p.fields, polarity=p.polarity, per_edge=p.per_edge,
+                                                     energy=float("nan")))
+            out[b] = (rasterize(mesh, p.image.shape), mesh)
+    return out
+
+
+def _fit_group(preps, specs, cfg, run, progress):
+    """The gradient stages over one bucket's prepared images; yields each image's ``(theta, x_warm)``."""
 
     def stack(*leaves):  # on the host: one transfer per leaf, no per-shape compilation
         return jnp.asarray(np.stack([np.asarray(a) for a in leaves]))
 
     thetas = jax.tree_util.tree_map(stack, *[initial_theta(p, specs) for p in preps])
     x_warm = jnp.stack([pose_transform(p.base.x, p.c0, jnp.asarray(p.pose0, p.base.x.dtype)) for p in preps])
-    run = runner(cfg, specs, batched="vmap" if batch_mode == "vmap" else True)
     stages = gradient_stages(cfg, int(thetas["modes"].shape[-1]), len(specs))
     for k, (group, iters, sigma) in enumerate(stages):
         probs = jax.tree_util.tree_map(stack, *[make_problem(p, sigma) for p in preps])
@@ -80,11 +107,5 @@ def fit_batch(images, init_masks, *, model=None, config: GradientConfig | None =
         if progress:
             jax.block_until_ready(x_warm)
             progress(k + 1, len(stages), f"stage {group}")
-    out = []
-    for b, p in enumerate(preps):
-        theta = jax.tree_util.tree_map(lambda a, b=b: a[b], thetas)
-        mesh = fitted_mesh(theta, p, x_warm[b], specs, cfg)
-        mesh, _ = relax(mesh, cfg, DeformContext(fields=p.fields, polarity=p.polarity, per_edge=p.per_edge,
-                                                 energy=float("nan")))
-        out.append((rasterize(mesh, p.image.shape), mesh))
-    return out
+    for b in range(len(preps)):
+        yield jax.tree_util.tree_map(lambda a, b=b: a[b], thetas), x_warm[b]

@@ -236,9 +236,11 @@ def stage_runner(cfg, specs, *, batched=False):
     With ``batched`` every input has a leading batch axis (``lr`` and ``iters``
     excepted): ``"vmap"`` vectorises the whole run over the batch, ``True`` runs
     it for one image after another inside the same compiled program
-    (``lax.map``). The default batch mode is ``lax.map``: on XLA's CPU runtime
-    (jaxlib 0.10) the vmapped run deadlocked intermittently (all threads idle),
-    also with ``--xla_cpu_multi_thread_eigen=false``, while the mapped run did not.
+    (``lax.map``). The vmapped run once deadlocked intermittently on XLA's CPU
+    runtime: two batched LAPACK calls at once waited on the same 2-thread pool;
+    the equilibrium's dense solves now run one example at a time under vmap
+    (:mod:`jaxmesh.equilibrium`), and every image's steps are masked once it
+    has converged (the while loop runs until the last one stops).
     """
     energy = make_energy(cfg, specs)
     vg = jax.value_and_grad(energy, has_aux=True)

@@ -42,6 +42,7 @@ All coordinates are (row, col) pixels. Modules: :mod:`.preprocess` (numpy), :mod
 C1 fields), :mod:`.terms` (the force terms).
 """
 
+from .field import FIELD_BUCKET as FIELD_BUCKET
 from .field import STIFFNESS_REACH as STIFFNESS_REACH
 from .field import ImageField as ImageField
 from .field import image_force as image_force
