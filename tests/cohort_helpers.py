@@ -168,3 +168,27 @@ class Backend:
 
 
 STANDIN = Backend("standin", standin_subject, write_volume)
+
+
+def write_subject_volume(path, seed: int = 0) -> Path:
+    """The bundled real T1 subject (2 x 3 x 2 mm voxels) with seeded Gaussian noise (1% of its range)."""
+    from jaxmesh.volume import itk_subject_path, load_volume, save_nifti
+
+    vol = load_volume(itk_subject_path())
+    rng = np.random.default_rng(seed)
+    data = np.asarray(vol.data, np.float32)
+    data = data + rng.normal(0.0, 0.01 * float(np.ptp(data)), data.shape).astype(np.float32)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return save_nifti(path, data, vol.affine, dtype=np.float32)
+
+
+def pipeline_subject(input_path, subject_dir, **kw) -> dict:
+    """The real subject function (``jaxmesh.volume.pipeline.run_subject``), imported on the worker."""
+    from jaxmesh.volume.pipeline import run_subject
+
+    return run_subject(input_path, subject_dir, **kw)
+
+
+#: The real pipeline on the bundled subject: the resume and worker-kill tests run on it too.
+PIPELINE = Backend("pipeline", pipeline_subject, write_subject_volume)

@@ -40,14 +40,20 @@ from jaxmesh.cohort.table import BASE_COLUMNS, THICKNESS_COLUMNS
 
 pytestmark = pytest.mark.timeout(300)
 
-#: The subject functions the tests run on. The real pipeline joins as a second Backend whose
-#: write_volume writes a 2 mm T1 volume (jaxmesh.volume.pipeline.run_subject as fn).
-BACKENDS = {"standin": helpers.STANDIN}
-RUN_TIMEOUT = 120  # seconds for one run_cohort: far above its few seconds; only a lost task reaches it
+#: The subject functions the tests run on: the stand-in everywhere, and the real pipeline
+#: (jaxmesh.volume.pipeline.run_subject on the bundled 2 x 3 x 2 mm subject, 4 subjects) in the resume
+#: and worker-kill tests.
+BACKENDS = {"standin": helpers.STANDIN, "pipeline": helpers.PIPELINE}
+RUN_TIMEOUT = 400  # seconds for one run_cohort: far above its time (the real pipeline compiles on each worker)
+
+
+@pytest.fixture(scope="module")
+def backend():
+    return helpers.STANDIN
 
 
 @pytest.fixture(scope="module", params=list(BACKENDS))
-def backend(request):
+def any_backend(request):
     return BACKENDS[request.param]
 
 
@@ -226,7 +232,9 @@ def test_rows_in_input_order(tmp_path, client, backend):
     assert "3 of 3 subjects ok" in res.summary() and "3 fitted, 0 resumed" in res.summary()
 
 
-def test_resume_force_and_half_written(tmp_path, client, backend):
+@pytest.mark.timeout(900)
+def test_resume_force_and_half_written(tmp_path, client, any_backend):
+    backend = any_backend
     paths = make_inputs(tmp_path / "in", backend, ["s1", "s2", "s3", "s4"])
     out, log = tmp_path / "out", tmp_path / "log"
     log.mkdir()
@@ -253,7 +261,10 @@ def test_resume_force_and_half_written(tmp_path, client, backend):
     assert (out / "s2" / MARKER).exists() and (out / "s3" / "cc_mask.nii.gz").exists()
     assert [r["status"] for r in read_csv(out / "measures.csv")] == ["ok"] * 4
 
-    # other options refit everything; --force refits everything
+    # other options refit everything; --force refits everything (the runner's bookkeeping, the same for any
+    # subject function: checked on the stand-in only, where the refits are cheap)
+    if backend is not helpers.STANDIN:
+        return
     run(client, paths, out, fn, pixel_mm=0.5)
     assert helpers.calls(log) == {"s1": 2, "s2": 3, "s3": 3, "s4": 2}
     forced = run(client, paths, out, fn, pixel_mm=0.5, force=True)
@@ -429,7 +440,9 @@ def test_scale_benchmark_quick(tmp_path):
 
 # ---------------------------------------------------------------- last: kill a worker mid-run
 
-def test_worker_killed_mid_run(tmp_path, client, backend):
+@pytest.mark.timeout(900)
+def test_worker_killed_mid_run(tmp_path, client, any_backend):
+    backend = any_backend
     names = ["k1", "k2", "k3", "k4"]
     paths = make_inputs(tmp_path / "in", backend, names)
     log = tmp_path / "log"
