@@ -100,15 +100,21 @@ def residual(info):
     return (float(speed[-1]), "speed") if speed else (float("nan"), "")
 
 
-def run(split, quick, out: Path):
-    names = QUICK if quick else tuple(CONFIGS)
+def run(split, quick, out: Path, names=None):
+    given = tuple(names or ())
+    names = given or (QUICK if quick else tuple(CONFIGS))
     cs = cases(split, quick)
     rows = []
     for name in names:
         method, n_medial, dtype, use_model, opts = CONFIGS[name]
-        results, warm = [], set()
+        results, warm, skipped = [], set(), []
         for case in cs:
             model = splits.model_for(case, n_medial) if use_model else None
+            try:  # a mesh of n_medial nodes needs a medial axis of n_medial - 1 px (a 2 mm slice is too short for 45)
+                jm.mesh_from_mask(splits.start_mask(case, "near"), n_medial=n_medial)
+            except ValueError:
+                skipped.append(case.name)
+                continue
             for start in splits.STARTS:
                 init = splits.start_mask(case, start)
                 kw = dict(method=method, model=model, dtype=dtype, pixel_mm=case.pixel_mm, **opts)
@@ -136,12 +142,12 @@ def run(split, quick, out: Path):
                    seconds=float(np.median([r["seconds"] for r in results])),
                    residual=float(np.nanmax([r["residual"] for r in results])),
                    residual_kind=results[0]["residual_kind"],
-                   unconverged=int(sum(bool(r["warnings"]) for r in results)), cases=results)
+                   unconverged=int(sum(bool(r["warnings"]) for r in results)), skipped=skipped, cases=results)
         rows.append(row)
         print(f"{name:42s} Dice mean {row['mean_dice']:.3f} (near {row['near_dice']:.3f}, far {row['far_dice']:.3f},"
               f" min {row['min_dice']:.3f}), HD95 {row['hd95_px']:.2f} px, {row['seconds']:.3f} s, residual "
               f"{row['residual']:.2g} ({row['residual_kind']})", flush=True)
-    report(rows, out, split, quick, len(cs))
+    report(rows, out, split, quick, len(cs), given)
     return rows
 
 
@@ -153,7 +159,7 @@ def _pareto(rows):
     return front
 
 
-def report(rows, out: Path, split, quick, n_cases):
+def report(rows, out: Path, split, quick, n_cases, names=()):
     out.mkdir(parents=True, exist_ok=True)
     front = _pareto(rows)
     fig, ax = plt.subplots(figsize=(8, 5))
@@ -176,20 +182,21 @@ def report(rows, out: Path, split, quick, n_cases):
     best = max(good or rows, key=lambda r: (round(r["mean_dice"], 3), -r["seconds"]))
     fast = min((r for r in rows if r["min_dice"] >= 0.80), key=lambda r: r["seconds"], default=None)
     cmd = f"python experiments/speed_accuracy.py{' --split ' + split if split != 'test' else ''}" \
-          f"{' --quick' if quick else ''}"
+          f"{' --quick' if quick else ''}" + "".join(f" --config {n!r}" for n in (names or ()))
     lines = ["# Speed / accuracy", "",
              f"Command: `{cmd}` ({jax.default_backend()}, jax {jax.__version__}). The {n_cases} unperturbed "
              f"{split} images of experiments/splits.py, near and far starts; time = median over the cases of the "
              f"median of {REPEATS} fits each, after compilation. Residual: force (ks x px) for the gradient fits' "
              "equilibria, final node speed (px per time unit) for the dynamic fits.", "",
              "| configuration | method | n_medial | dtype | model | mean Dice | near | far | min | median HD95 px | "
-             "median s | residual | unconverged fits |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "median s | residual | unconverged fits | images skipped |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         used = "yes" if r["model"] else "no"
         lines.append(f"| {r['config']} | {r['method']} | {r['n_medial']} | {r['dtype']} | {used}"
                      f" | {r['mean_dice']:.3f} | {r['near_dice']:.3f} | {r['far_dice']:.3f} | {r['min_dice']:.3f} | "
                      f"{r['hd95_px']:.2f} | {r['seconds']:.3f} | {r['residual']:.2g} ({r['residual_kind']}) | "
-                     f"{r['unconverged']} |")
+                     f"{r['unconverged']} | {len(r['skipped']) or ''} |")
     lines += ["", f"Recommended (most accurate with every case >= 0.80 within 0.25 s, on {split}): "
                   f"**{best['config']}** (mean Dice {best['mean_dice']:.3f}, {best['seconds']:.3f} s).",
               (f"Fastest with every case >= 0.80: **{fast['config']}** (mean Dice {fast['mean_dice']:.3f}, "
@@ -206,9 +213,11 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--split", default="test", choices=["test", "dev"])
     p.add_argument("--quick", action="store_true", help="three configurations on two images (for the tests)")
+    p.add_argument("--config", action="append", choices=list(CONFIGS), default=None,
+                   help="run only this configuration (repeatable; default: all of them)")
     p.add_argument("--out", default="results/speed_accuracy")
     a = p.parse_args(argv)
-    run(a.split, a.quick, Path(a.out))
+    run(a.split, a.quick, Path(a.out), a.config)
 
 
 if __name__ == "__main__":

@@ -28,9 +28,9 @@ on any pixel size). MNI: the reference of slice x = 3 mm (dev; x = 0 for the x =
 which lies where every bundled slice's CC lies; phantoms: the mean-shape phantom
 (``cc_phantom(seed, vary=False)``) at its default place, the image centre; an extra case: its
 own ``template``, or the mean-shape phantom at the image centre; the real subject: the automatic
-initialisation (``jm.locate_cc``, the MNI template's CC registered to the slice by intensity). A geometric perturbation of
-the frame (rotation, scaling, mirroring) moves the template with the image; a warp of the
-anatomy and the intensity perturbations leave it. Near: (2, 2) mm, +3 degrees, 0.95x; far:
+initialisation (``jm.locate_cc``, the MNI template's CC registered to the slice by intensity). A
+geometric perturbation of the frame (rotation, scaling, mirroring) moves the template with the
+image; a warp of the anatomy and the intensity perturbations leave it. Near: (2, 2) mm, +3 degrees, 0.95x; far:
 (-4, -8) mm, +6 degrees, 0.9x. Each table reports the starts' own Dice.
 
 **Shape models** (``--training-masks``) are trained on dev references only (:func:`training_masks`):

@@ -208,6 +208,21 @@ def build() -> str:
               f"| {_img('results/measure/qc_mni_x0_fit.png', 'measure qc', 400)} | "
               f"{_img('results/measure/profiles_mni.png', 'thickness profiles', 400)} |", ""]
 
+    # throughput: cold start and batches --------------------------------------------------------
+    cs = _read("results/cold_start/cold_start.md")
+    parts += ["### Cold start", "",
+              "`python experiments/cold_start.py` (results/cold_start/cold_start.md): fresh `python -m jaxmesh` "
+              "processes timed from outside, with JAX's persistent compilation cache (`JAXMESH_CACHE_DIR`, "
+              "`--no-cache`) and image fields padded to 32 px buckets.", "",
+              "\n".join(line for line in cs.splitlines() if line.startswith("Command")), "", _tables(cs)[0], "",
+              "\n".join(line for line in cs.splitlines() if line.startswith("A second process")), ""]
+    bt = _read("results/batch/batch.md")
+    parts += ["### Batches", "",
+              "`python experiments/batch_throughput.py` (results/batch/batch.md): `jm.fit_batch` mapped "
+              "(`lax.map`, the default) and vectorised (`vmap`) against `jm.segment(..., method=\"gradient\")` one "
+              "slice after another, side by side in one run.", "",
+              "\n".join(line for line in bt.splitlines() if line.startswith("Command")), "", _tables(bt)[0], ""]
+
     # cohorts on Dask ---------------------------------------------------------------------------
     c = _read("results/cohort/cohort_scale.md")
     ct = _tables(c)
@@ -227,6 +242,20 @@ def build_architecture() -> str:
     return _details("every module, by layer (from its docstring)", table) + "\n"
 
 
+VOLUME_BEGIN = "<!-- VOLUME:BEGIN (written by experiments/update_readme.py) -->"
+VOLUME_END = "<!-- VOLUME:END -->"
+
+
+def build_volume() -> str:
+    """The pose study's table (``python experiments/volume_poses.py`` writes results/volume/poses.md)."""
+    vp = _read("results/volume/poses.md")
+    return ("\n".join(line for line in vp.splitlines() if line.startswith("Command")) + "\n\n"
+            + _tables(vp)[0] + "\n\n"
+            + "| worst test pose | worst dev pose |\n|---|---|\n"
+            + f"| {_img('results/volume/worst_pose_test.png', 'worst test pose', 400)} | "
+            + f"{_img('results/volume/worst_pose_dev.png', 'worst dev pose', 400)} |\n")
+
+
 def _replace(text, begin, end, body):
     if begin not in text or end not in text:
         raise SystemExit(f"README.md lacks the markers {begin!r} ... {end!r}")
@@ -241,6 +270,7 @@ def main(argv=None):
     a = p.parse_args(argv)
     text = README.read_text()
     new = _replace(_replace(text, BEGIN, END, build()), ARCH_BEGIN, ARCH_END, build_architecture())
+    new = _replace(new, VOLUME_BEGIN, VOLUME_END, build_volume())
     if a.check:
         if new != text:
             print("README.md's results section is out of date; run python experiments/update_readme.py")

@@ -95,8 +95,8 @@ def test_segment_options(inputs, tmp_path, capsys):
     base = ["segment", "--image", d / "img.png", "--init-mask", d / "init.png", "--pixel-mm", 2]
     # --image, --init-mask, --out, --pixel-mm: the fit ran in mm (its lengths converted), and wrote its files
     code, out, _ = _run(capsys, *base, "--out", tmp_path / "a")
-    assert code == 0 and sorted(p.name for p in (tmp_path / "a").iterdir()) == ["mask.png", "measures.json", "mesh.json",
-                                                                                        "overlay.png"]
+    files = ["mask.png", "measures.json", "mesh.json", "overlay.png"]
+    assert code == 0 and sorted(p.name for p in (tmp_path / "a").iterdir()) == files
     meta = _meta(tmp_path / "a")
     assert meta["pixel_mm"] == 2.0 and meta["method"] == "dynamic" and "Dice" not in out
     code, _, _ = _run(capsys, "segment", "--image", d / "img.png", "--init-mask", d / "init.png",

@@ -150,6 +150,30 @@ def test_batch_equals_single_fits():
         np.testing.assert_allclose(np.asarray(bmesh.x), np.asarray(mesh.x), atol=1e-3)
 
 
+def test_batch_vmap_equals_map_over_images_of_several_sizes():
+    """Images of different sizes are grouped by field bucket; the vectorised run (whose dense solves run one
+    example at a time, so that no two batched LAPACK calls wait on the same thread pool) gives the mapped
+    run's meshes, in input order."""
+    from jaxmesh.fitting.batch import bucket_of
+
+    img0, _, _ = data.load_mni_slice(0)
+    img2, _, _ = data.load_mni_slice(2)
+    small, _, _ = data.load_mni_slice(3, resolution=2)
+    init0 = jm.transform_mask(data.load_mni_slice(6)[1], translation=(2.0, 2.0))
+    init_small = jm.transform_mask(data.load_mni_slice(5, resolution=2)[1], translation=(1.0, 1.0))
+    imgs = [img0, small, img2[3:, 5:]]
+    inits = [init0, init_small, init0[3:, 5:]]
+    assert len({bucket_of(i.shape) for i in imgs}) == 2 and imgs[0].shape != imgs[2].shape
+    cfg = GradientConfig(stages=(("pose", 10), ("pose+ops", 10)))
+    mapped = fit_batch(imgs, inits, config=cfg, batch_mode="map")
+    vmapped = fit_batch(imgs, inits, config=cfg, batch_mode="vmap")
+    for (m1, a), (m2, b), img in zip(mapped, vmapped, imgs):
+        assert m1.shape == m2.shape == img.shape
+        np.testing.assert_allclose(np.asarray(a.x), np.asarray(b.x), atol=0.1)  # float32 reductions differ
+    with pytest.raises(ValueError, match="init mask"):
+        fit_batch([img0], [init_small], config=cfg)
+
+
 def test_lbfgs_option_runs():
     img, ref, _ = data.load_mni_slice(0)
     init = jm.transform_mask(data.load_mni_slice(6)[1], translation=(2.0, 2.0))

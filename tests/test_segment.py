@@ -86,10 +86,10 @@ def test_settle_halves_dt_when_the_guard_catches_a_step(monkeypatch):
     """
     from skimage.filters import gaussian
 
-    from jaxmesh.fitting import dynamic
+    from jaxmesh.fitting import relax
     from jaxmesh.stability import Status
 
-    real, seen = dynamic.simulate, []
+    real, seen = relax.simulate, []
 
     def overshoot_once(mesh, **kw):
         out, info = real(mesh, **kw)
@@ -100,7 +100,7 @@ def test_settle_halves_dt_when_the_guard_catches_a_step(monkeypatch):
                 return out, dataclasses.replace(info, status=jnp.asarray(Status.ENERGY_GAIN))
         return out, info
 
-    monkeypatch.setattr(dynamic, "simulate", overshoot_once)
+    monkeypatch.setattr(relax, "simulate", overshoot_once)
     img, ref, _ = data.load_mni_slice(5)
     img = gaussian(np.asarray(img, float), sigma=1.5, preserve_range=True)
     init = jm.transform_mask(data.load_mni_slice(1)[1], angle=np.deg2rad(3.0), scale=0.95, translation=(2.0, 2.0))

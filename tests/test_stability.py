@@ -288,7 +288,8 @@ def test_cli_outputs_are_checked_before_writing(tmp_path):
             _write_outputs(out, img, mask if "NaN" in match else np.zeros_like(mask), bad)
         assert not out.exists()
     _write_outputs(tmp_path / "good", img, mask, mesh)
-    assert sorted(p.name for p in (tmp_path / "good").iterdir()) == ["mask.png", "mesh.json", "overlay.png"]
+    assert sorted(p.name for p in (tmp_path / "good").iterdir()) == ["mask.png", "measures.json", "mesh.json",
+                                                                       "overlay.png"]
 
 
 def test_cli_deform_past_the_bound_writes_nothing(tmp_path, capsys):
@@ -302,23 +303,31 @@ def test_cli_deform_past_the_bound_writes_nothing(tmp_path, capsys):
     assert not out.exists()
 
 
-def test_cli_segment_extreme_k_ext_fails_cleanly(tmp_path):
-    # k_ext = 1e4 flings the mesh off the image in the pose stage (1e6 makes it NaN there, which
-    # fails earlier with a ValueError); before, an empty mask.png and that mesh.json were written
-    k_ext = "1e4"
+def test_cli_segment_extreme_k_ext_fails_cleanly_or_writes_whole_finite_outputs(tmp_path):
+    """k_ext = 1e6, a million times the default: before the guarded fit it flung the mesh off the image and an
+    empty mask.png and a NaN mesh.json were written. Now the guard halves dt until the run is stable: the
+    command either fails with one line and writes nothing, or writes all four outputs, finite, with a mask."""
     from jaxmesh import data
-    from jaxmesh.io import write_png
+    from jaxmesh.io import read_mask, write_png
 
     img, ref, _ = data.load_mni_slice(0)
     write_png(tmp_path / "img.png", np.round(img * 65535).astype(np.uint16))
     write_mask(tmp_path / "init.png", jm.transform_mask(data.load_mni_slice(6)[1], translation=(2.0, 2.0)))
     out = tmp_path / "out"
     r = subprocess.run([sys.executable, "-m", "jaxmesh", "segment", "--image", str(tmp_path / "img.png"),
-                        "--init-mask", str(tmp_path / "init.png"), "--out", str(out), "--k-ext", k_ext],
+                        "--init-mask", str(tmp_path / "init.png"), "--out", str(out), "--k-ext", "1e6"],
                        capture_output=True, text=True, timeout=600)
-    assert r.returncode == 2, (r.stdout, r.stderr)
-    assert len(r.stderr.strip().splitlines()) == 1 and "error:" in r.stderr, r.stderr
-    assert not out.exists() or not any(out.iterdir())  # neither a NaN nor an empty mask was written
+    assert r.returncode in (0, 2), (r.stdout, r.stderr)  # never a traceback
+    if r.returncode == 2:
+        assert len(r.stderr.strip().splitlines()) == 1 and "error:" in r.stderr, r.stderr
+        assert not out.exists() or not any(out.iterdir())
+        return
+    assert sorted(p.name for p in out.iterdir()) == ["mask.png", "measures.json", "mesh.json", "overlay.png"]
+    mesh = json.loads((out / "mesh.json").read_text())
+    assert np.all(np.isfinite(np.asarray(mesh["x"], float)))
+    assert read_mask(out / "mask.png").any()
+    assert all(np.isfinite(v) for v in json.loads((out / "measures.json").read_text()).values()
+               if isinstance(v, float))
 
 
 def test_energy_check_ignores_rounding_noise_at_rest():

@@ -33,8 +33,8 @@ def bucket_of(shape, bucket: int = FIELD_BUCKET) -> tuple:
 
 
 def fit_batch(images, init_masks, *, model=None, config: GradientConfig | None = None, dtype=None, progress=None,
-              batch_mode: str = "vmap", **options):
-    """Fit many images at once: the gradient fit vectorised over the batch in one compiled program.
+              batch_mode: str = "map", **options):
+    """Fit many images at once: the gradient fit over the batch in one compiled program per stage.
 
     The per-image preparation (meshing the init, pose grid, fields) runs in numpy first. Images
     of different sizes are grouped by the bucket their fields are padded to (:func:`bucket_of`,
@@ -51,9 +51,11 @@ def fit_batch(images, init_masks, *, model=None, config: GradientConfig | None =
         Called as ``progress(done, total, label)`` during the preparation and
         after each stage (e.g. to draw a progress bar).
     batch_mode : str
-        ``"vmap"`` (default): each stage vectorised over the group (``jax.vmap``; its dense
-        linear solves run one example at a time, see :mod:`jaxmesh.equilibrium`); ``"map"``: one
-        compiled program fits the images one after the other (``lax.map``).
+        ``"map"`` (default): one compiled program fits the images of a group one after the other
+        (``lax.map``); ``"vmap"``: each stage vectorised over the group (``jax.vmap``; its dense
+        linear solves run one example at a time, see :mod:`jaxmesh.equilibrium`). On the 2-core
+        CPU the mapped stages were faster (a vectorised while loop runs until its slowest image
+        has converged; ``experiments/batch_throughput.py``).
 
     Returns
     -------
