@@ -150,6 +150,24 @@ def test_batch_equals_single_fits():
         np.testing.assert_allclose(np.asarray(bmesh.x), np.asarray(mesh.x), atol=1e-3)
 
 
+def test_vmapped_dense_solves_run_one_example_at_a_time():
+    """Under vmap the equilibrium's Cholesky and LU solves are a lax.map of unbatched solves (no batched
+    LAPACK call, which could deadlock XLA's CPU thread pool), with the same values as numpy's solve."""
+    from jaxmesh.equilibrium import _cholesky_solve, _lu_solve
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(4, 6, 6))
+    h = a @ a.transpose(0, 2, 1) + 6 * np.eye(6)
+    g = rng.normal(size=(4, 6))
+    want = np.linalg.solve(h, g[..., None])[..., 0]
+    for solve in (_cholesky_solve, _lu_solve):
+        np.testing.assert_allclose(np.asarray(jax.vmap(solve)(h, g)), want, rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(jax.vmap(solve, in_axes=(None, 0))(h[0], g)),
+                                   np.linalg.solve(h[0], g.T).T, rtol=1e-4, atol=1e-4)
+        prims = {e.primitive.name for e in jax.make_jaxpr(jax.vmap(solve))(h, g).jaxpr.eqns}
+        assert prims == {"scan"}, prims
+
+
 def test_batch_vmap_equals_map_over_images_of_several_sizes():
     """Images of different sizes are grouped by field bucket; the vectorised run (whose dense solves run one
     example at a time, so that no two batched LAPACK calls wait on the same thread pool) gives the mapped
