@@ -36,3 +36,11 @@ def perturbed(mesh, scale=1.0, seed=0):
 @pytest.fixture
 def small_ribbon():
     return jm.ribbon(n_medial=7, length=60.0, width=16.0, center=(50.0, 50.0), dtype="float64")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Run the cohort tests last. They start Dask clusters, whose client keeps an event-loop thread in this
+    process; twice, with that thread alive, a later XLA compilation in this process crashed (a segfault in
+    test_operators, an abort in test_gradfit, both inside backend_compile_and_load). Nothing after them
+    compiles, so their state cannot reach another test."""
+    items.sort(key=lambda item: item.nodeid.startswith("tests/test_cohort.py"))
