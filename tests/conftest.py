@@ -44,3 +44,15 @@ def pytest_collection_modifyitems(config, items):
     test_operators, an abort in test_gradfit, both inside backend_compile_and_load). Nothing after them
     compiles, so their state cannot reach another test."""
     items.sort(key=lambda item: item.nodeid.startswith("tests/test_cohort.py"))
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _free_compiled_programs():
+    """Drop JAX's compiled programs after each test module. One pytest process compiles thousands of XLA
+    programs; kept alive, each holds its JIT code mappings, and twice a long run crashed inside a later XLA
+    compilation (a segfault, an abort) while every file alone passed."""
+    yield
+    import gc
+
+    jax.clear_caches()
+    gc.collect()
