@@ -7,7 +7,8 @@ Usage::
 Each row is a fresh ``python -m jaxmesh ...`` process, timed from outside (wall clock), repeated
 ``--repeats`` times (median): ``--help`` (the import alone); ``segment`` on image A with an empty
 persistent compilation cache (cold); ``segment`` on image B, of another size in the same field bucket,
-with the cache A's run left (warm); the same with ``--no-cache``; and, for reference, the second fit
+with the cache A's run left (warm: the traced programs and XLA executables A's run kept, see
+:mod:`jaxmesh.cache`); the same with ``--no-cache``; and, for reference, the second fit
 of B inside one process (compiled programs in memory). Image A is the bundled MNI152 x = 0 slice
 (189 x 233 px), B the x = 3 slice cropped to 176 x 224 px; a third image C, the 2 mm slice
 (94 x 116 px, another bucket), shows what a new bucket costs. Starts: another slice's reference moved

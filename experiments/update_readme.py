@@ -212,8 +212,13 @@ def build() -> str:
     cs = _read("results/cold_start/cold_start.md")
     parts += ["### Cold start", "",
               "`python experiments/cold_start.py` (results/cold_start/cold_start.md): fresh `python -m jaxmesh` "
-              "processes timed from outside, with JAX's persistent compilation cache (`JAXMESH_CACHE_DIR`, "
-              "`--no-cache`) and image fields padded to 32 px buckets.", "",
+              "processes timed from outside. What a second process reuses (`jaxmesh.cache`; folder "
+              "`JAXMESH_CACHE_DIR`, off with `--no-cache`): the traced programs of the fit's compiled stages, "
+              "kept on disk with `jax.export` (no tracing or lowering again), their XLA executables from JAX's "
+              "persistent compilation cache, and image fields padded to a ladder of bucket sizes (32, 48, 64, "
+              "96, 128, 192, 256, ... px) so that nearby sizes share programs. The preparation around them runs "
+              "in numpy (a `jnp` call on concrete data builds and compiles a program of its own in a fresh "
+              "process).", "",
               "\n".join(line for line in cs.splitlines() if line.startswith("Command")), "", _tables(cs)[0], "",
               "\n".join(line for line in cs.splitlines() if line.startswith("A second process")), ""]
     bt = _read("results/batch/batch.md")

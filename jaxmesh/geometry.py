@@ -9,14 +9,17 @@ helpers serve the data-dependent code that runs outside jit (meshing, phantoms, 
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 __all__ = [
     "TINY",
     "arclength",
+    "concrete",
     "cross2",
     "dedupe",
+    "default_float",
     "first_exit",
     "interp_path",
     "left_normal",
@@ -29,12 +32,44 @@ __all__ = [
     "safe_sqrt",
     "signed_area",
     "similarity_fit",
+    "to_device",
     "transform_points",
     "unit",
 ]
 
 #: Squared-length guard of the safe square roots (below it a length is 0, with a zero gradient).
 TINY = 1e-30
+
+
+def concrete(*trees) -> bool:
+    """True when no leaf of ``trees`` is a JAX tracer.
+
+    The JAX functions here then do their work in numpy and return a JAX array of the same dtype: on
+    concrete inputs (the preparation around the compiled fits) that is the same value without a
+    compiled program per operation, which a fresh process would otherwise have to build for each.
+    """
+    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(trees))
+
+
+def default_float():
+    """JAX's default floating dtype (float32, or float64 with ``jax_enable_x64``), without a computation."""
+    return np.dtype(jax.dtypes.canonicalize_dtype(np.float64))
+
+
+def to_device(x, dtype=None):
+    """``jnp.asarray(x, dtype)`` as a plain transfer: the cast done in numpy, then ``jax.device_put``.
+
+    (``jnp.asarray`` of a numpy array builds and compiles a small program per shape, which a fresh
+    process pays for every array it makes.)
+    """
+    a = np.asarray(x)
+    dtype = np.dtype(jax.dtypes.canonicalize_dtype(a.dtype if dtype is None else dtype))
+    return jax.device_put(a.astype(dtype, copy=False))
+
+
+def _np_safe_sqrt(h):
+    ok = h > TINY
+    return np.where(ok, np.sqrt(np.where(ok, h, 1.0)), 0.0)
 
 
 # ------------------------------------------------------------------------------------------
@@ -84,6 +119,11 @@ def rotation_matrix(angle):
     -------
     (2, 2) float
     """
+    if concrete(angle):
+        a = np.asarray(angle)
+        dtype = a.dtype if np.issubdtype(a.dtype, np.floating) else default_float()
+        c, s = np.cos(a.astype(np.float64)), np.sin(a.astype(np.float64))
+        return to_device(np.stack([np.stack([c, -s]), np.stack([s, c])]), dtype)
     a = jnp.asarray(angle)
     c, s = jnp.cos(a), jnp.sin(a)
     return jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
@@ -117,10 +157,12 @@ def transform_points(points, *, angle=0.0, scale=1.0, translation=(0.0, 0.0), ce
     >>> mesh = jm.ribbon(n_medial=11)
     >>> x = jm.transform_points(mesh.x, angle=0.3, scale=1.2, translation=(5.0, -3.0))
     """
+    if concrete(points, angle, scale, translation, center):
+        return to_device(_np_transform_points(points, angle, scale, translation, center))
     p = jnp.asarray(points)
     if p.ndim < 2 or p.shape[-1] != 2:
         raise ValueError(f"transform_points: points has shape {p.shape}; expected (..., N, 2) (row, col) points")
-    dtype = p.dtype if jnp.issubdtype(p.dtype, jnp.floating) else jnp.zeros(()).dtype
+    dtype = p.dtype if jnp.issubdtype(p.dtype, jnp.floating) else default_float()
     p = p.astype(dtype)
     t = jnp.asarray(translation, dtype)
     if t.shape != (2,):
@@ -136,6 +178,29 @@ def transform_points(points, *, angle=0.0, scale=1.0, translation=(0.0, 0.0), ce
     s = jnp.asarray(scale, dtype)
     return c + s * jnp.einsum("ij,...nj->...ni", rot, p - c) + jnp.reshape(t, c.shape[:-1] + (2,))
 
+
+
+def _np_transform_points(points, angle, scale, translation, center):
+    """:func:`transform_points` in numpy (float64 inside, the points' dtype out)."""
+    p = np.asarray(points)
+    if p.ndim < 2 or p.shape[-1] != 2:
+        raise ValueError(f"transform_points: points has shape {p.shape}; expected (..., N, 2) (row, col) points")
+    dtype = p.dtype if np.issubdtype(p.dtype, np.floating) else default_float()
+    p = p.astype(np.float64)
+    t = np.asarray(translation, np.float64)
+    if t.shape != (2,):
+        raise ValueError(f"transform_points: translation has shape {t.shape}; expected (2,) (row, col)")
+    if center is None:
+        c = np.mean(p, axis=-2, keepdims=True)
+    else:
+        c = np.asarray(center, np.float64)
+        if c.shape != (2,):
+            raise ValueError(f"transform_points: center has shape {c.shape}; expected (2,) (row, col)")
+        c = np.reshape(c, (1,) * (p.ndim - 1) + (2,))
+    a = float(np.asarray(angle))
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    s = float(np.asarray(scale))
+    return (c + s * np.einsum("ij,...nj->...ni", rot, p - c) + np.reshape(t, c.shape[:-1] + (2,))).astype(dtype)
 
 
 def pose_transform(points, center, q):
@@ -155,6 +220,9 @@ def pose_transform(points, center, q):
     -------
     (N, 2) float
     """
+    if concrete(points, center, q):
+        q = np.asarray(q, np.float64)
+        return to_device(_np_transform_points(points, q[2], np.exp(q[3]), q[:2], center))
     return transform_points(points, angle=q[2], scale=jnp.exp(q[3]), translation=q[:2], center=center)
 
 

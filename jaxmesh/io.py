@@ -35,6 +35,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
+from .geometry import default_float
 from .image.preprocess import binarize
 from .mesh import Ladder, Mesh, SpringKind
 
@@ -166,7 +167,7 @@ def load_mesh(path, *, dtype=None) -> Mesh:
             f"mesh file {str(path)!r} has version {obj.get('version')!r}; this jaxmesh reads version "
             f"{MESH_FORMAT_VERSION}; re-create it with this version of jaxmesh"
         )
-    dtype = jnp.dtype(dtype) if dtype is not None else jnp.zeros(()).dtype
+    dtype = jnp.dtype(dtype) if dtype is not None else default_float()
     lay = obj.get("layout")
     layout = Ladder(lay["n_medial"], tuple(lay["kinds"])) if lay else None
     try:

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .geometry import safe_norm
+from .geometry import TINY, default_float, safe_norm, to_device
 
 __all__ = ["Ladder", "Mesh", "SpringKind", "is_concrete", "ladder_groups", "ladder_springs", "make_mesh"]
 
@@ -324,6 +324,11 @@ class Mesh:
 
     def lengths(self):
         """Current spring lengths ``|x_i - x_j|``, (S,) pixels (zero-safe)."""
+        if is_concrete(self.x, self.springs):  # numpy on concrete meshes (no compiled program per call)
+            x, sp = np.asarray(self.x), np.asarray(self.springs)
+            d = (x[..., sp[..., 0], :] - x[..., sp[..., 1], :]).astype(np.float64)
+            h = np.sum(d * d, axis=-1)
+            return to_device(np.where(h > TINY, np.sqrt(np.where(h > TINY, h, 1.0)), 0.0), x.dtype)
         d = self.x[..., self.springs[..., 0], :] - self.x[..., self.springs[..., 1], :]
         return safe_norm(d, axis=-1)
 
@@ -337,13 +342,18 @@ class Mesh:
         The one definition of the boundary polygon's order: :meth:`boundary_polygon`, the image
         terms' polygon samples, :func:`jaxmesh.rasterize` and the measures all use it.
         """
-        return jnp.concatenate(
-            [self.medial[..., :1], self.left, self.medial[..., -1:], self.right[..., ::-1]], axis=-1
-        )
+        parts = (self.medial, self.left, self.right)
+        xp = np if is_concrete(parts) else jnp
+        med, left, right = (xp.asarray(a) for a in parts)
+        idx = xp.concatenate([med[..., :1], left, med[..., -1:], right[..., ::-1]], axis=-1)
+        return to_device(idx) if xp is np else idx
 
     def boundary_polygon(self):
         """Closed outline ``medial[0], left..., medial[-1], right reversed...``, (P, 2) (row, col)."""
         idx = self.outline_index()
+        if is_concrete(self.x, idx):
+            x, i = np.asarray(self.x), np.asarray(idx)
+            return to_device(x[..., i, :] if x.ndim == 2 else np.take_along_axis(x, i[..., None], -2))
         return self.x[..., idx, :] if self.x.ndim == 2 else jnp.take_along_axis(self.x, idx[..., None], -2)
 
     def astype(self, dtype) -> Mesh:
@@ -385,7 +395,7 @@ def make_mesh(
     dtype : floating dtype or None
         Defaults to JAX's default float (float32 unless x64 is enabled).
     """
-    dtype = jnp.dtype(dtype) if dtype is not None else jnp.zeros(()).dtype
+    dtype = jnp.dtype(dtype) if dtype is not None else default_float()
     x = jnp.asarray(x, dtype)
     springs = jnp.asarray(np.asarray(springs, dtype=np.int64).reshape(-1, 2), jnp.int32)
     n, s = x.shape[0], springs.shape[0]

@@ -10,7 +10,6 @@ spring actuation (paper sec. 3.2): rest lengths that change while the dynamics r
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from typing import Any
 
@@ -18,8 +17,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .cache import program
 from .forces import Drag, spring_forces, spring_pair_force
-from .geometry import safe_norm
+from .geometry import safe_norm, to_device
 from .integrators import get_integrator
 from .mesh import Ladder, Mesh, is_concrete, ladder_groups
 from .stability import (
@@ -166,8 +166,7 @@ def _max_speed(v):
     return jnp.sqrt(jnp.max(v[0] * v[0] + v[1] * v[1]))
 
 
-@functools.partial(
-    jax.jit,
+@program(
     static_argnames=("integ", "steps", "record_every", "checkpoint", "use_tol", "want_bound", "structured",
                      "check_energy"),
 )
@@ -419,7 +418,7 @@ def simulate(
             if not np.isfinite(fv) or fv < 0 or (name == "dt" and fv == 0):
                 raise ValueError(f"{name}={fv!r} must be finite and " + ("> 0" if name == "dt" else ">= 0"))
 
-    inv_mass = 1.0 / mesh.mass
+    inv_mass = to_device(1.0 / np.asarray(mesh.mass), mesh.mass.dtype) if concrete else 1.0 / mesh.mass
     if fixed is not None:
         idx = jnp.asarray(fixed, jnp.int32).reshape(-1)
         if concrete and idx.size and (int(idx.min()) < 0 or int(idx.max()) >= mesh.n_nodes):
@@ -427,9 +426,10 @@ def simulate(
         inv_mass = inv_mass.at[idx].set(0.0)
         mesh = dataclasses.replace(mesh, v=mesh.v.at[idx].set(0.0))
     terms = tuple(forces)
+    as_array = to_device if concrete else jnp.asarray
     if kv is not None:
-        terms = (Drag(jnp.asarray(kv, dtype)),) + terms
-    kv_b = None if kv is None else jnp.asarray(kv, dtype)
+        terms = (Drag(as_array(kv, dtype)),) + terms
+    kv_b = None if kv is None else as_array(kv, dtype)
 
     bound = None
     if check_stability and concrete and integ.explicit:

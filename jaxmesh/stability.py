@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from .cache import program
 from .forces import Drag, kinetic_energy, spring_energy, spring_forces
-from .geometry import safe_norm
+from .geometry import safe_norm, to_device
 from .integrators import get_integrator
 from .mesh import Mesh
 
@@ -163,7 +164,7 @@ def with_terms(w2, k_terms, inv_mass):
     return w2 + k_terms * jnp.max(inv_mass, initial=0.0)
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@program(static_argnums=(0,))
 def dt_bound(integ, mesh, kv, inv_mass, terms=()):
     """(bound, w2, g, k_terms) in one compiled call (the guard runs on every concrete simulate call).
 
@@ -186,10 +187,11 @@ def max_stable_dt(mesh: Mesh, *, integrator="euler", kv=None, forces=(), fixed=N
     if not integ.explicit:
         return float("inf")
     dtype = mesh.x.dtype
-    inv_mass = 1.0 / mesh.mass
+    inv_mass = 1.0 / np.asarray(mesh.mass)
     if fixed is not None:
-        inv_mass = inv_mass.at[jnp.asarray(fixed, jnp.int32).reshape(-1)].set(0.0)
-    kv_b = None if kv is None else jnp.asarray(kv, dtype)
+        inv_mass[np.asarray(fixed, np.int64).reshape(-1)] = 0.0
+    inv_mass = to_device(inv_mass, mesh.mass.dtype)
+    kv_b = None if kv is None else to_device(kv, dtype)
     return float(dt_bound(integ, mesh, kv_b, inv_mass, tuple(forces))[0])
 
 

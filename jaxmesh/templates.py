@@ -18,6 +18,7 @@ from collections.abc import Mapping, Sequence
 import jax.numpy as jnp
 import numpy as np
 
+from .geometry import default_float, to_device
 from .mesh import Ladder, Mesh, SpringKind, ladder_table
 
 __all__ = ["STRUCTURES", "arch", "check_n_medial", "from_medial", "ribbon"]
@@ -118,21 +119,21 @@ def from_medial(
     x = np.concatenate([med, lef, rig])
     d = x[springs[:, 0]] - x[springs[:, 1]]
     rest = np.sqrt(np.sum(d * d, axis=1))
-    dtype = jnp.dtype(dtype) if dtype is not None else jnp.zeros(()).dtype
+    dtype = jnp.dtype(dtype) if dtype is not None else default_float()
     n = 3 * m
     mass = np.broadcast_to(np.asarray(mass, np.float64), (n,))
     return Mesh(
-        x=jnp.asarray(x, dtype),
-        v=jnp.zeros((n, 2), dtype),
-        mass=jnp.asarray(mass, dtype),
-        springs=jnp.asarray(springs),
-        rest=jnp.asarray(rest, dtype),
-        ks=jnp.asarray(_per_kind(ks, kind, "ks"), dtype),
-        kd=jnp.asarray(_per_kind(kd, kind, "kd"), dtype),
-        kind=jnp.asarray(kind),
-        medial=jnp.arange(0, m, dtype=jnp.int32),
-        left=jnp.arange(m, 2 * m, dtype=jnp.int32),
-        right=jnp.arange(2 * m, 3 * m, dtype=jnp.int32),
+        x=to_device(x, dtype),
+        v=to_device(np.zeros((n, 2)), dtype),
+        mass=to_device(mass, dtype),
+        springs=to_device(springs),
+        rest=to_device(rest, dtype),
+        ks=to_device(_per_kind(ks, kind, "ks"), dtype),
+        kd=to_device(_per_kind(kd, kind, "kd"), dtype),
+        kind=to_device(kind),
+        medial=to_device(np.arange(0, m), np.int32),
+        left=to_device(np.arange(m, 2 * m), np.int32),
+        right=to_device(np.arange(2 * m, 3 * m), np.int32),
         layout=layout,
     )
 

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .forces import center_of_mass
-from .geometry import rotation_matrix, transform_points
+from .geometry import concrete, rotation_matrix, to_device, transform_points
 from .mesh import Mesh
 
 __all__ = ["transform_mask", "transform_mesh"]
@@ -43,6 +43,16 @@ def transform_mesh(mesh: Mesh, *, angle=0.0, scale=1.0, translation=(0.0, 0.0), 
     if not isinstance(mesh, Mesh):
         raise ValueError(f"transform_mesh expects a jm.Mesh, got {type(mesh).__name__}")
     dtype = mesh.x.dtype
+    if concrete(mesh, angle, scale, translation, center):  # numpy (no compiled program per operation)
+        xn, mass = np.asarray(mesh.x, np.float64), np.asarray(mesh.mass, np.float64)
+        if center is None:
+            center = (mass @ xn) / np.sum(mass)
+        x = transform_points(mesh.x, angle=angle, scale=scale, translation=translation, center=center)
+        a, s = float(np.asarray(angle)), float(np.asarray(scale))
+        rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        v = s * np.asarray(mesh.v, np.float64) @ rot.T
+        return dataclasses.replace(mesh, x=x, v=to_device(v, dtype),
+                                   rest=to_device(abs(s) * np.asarray(mesh.rest, np.float64), dtype))
     if center is None:
         center = center_of_mass(mesh.x.T, mesh.mass)[:, 0]
     x = transform_points(mesh.x, angle=angle, scale=scale, translation=translation, center=center)

@@ -7,13 +7,14 @@ Images are drawn with ``imshow`` (row down, col right); points given in
 from __future__ import annotations
 
 import io as _io
+import sys
 
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402  (not pyplot: a command's import stays short)
 
 from .io import atomic_write  # noqa: E402
 from .mesh import SpringKind  # noqa: E402
@@ -87,7 +88,8 @@ def save_figure(fig, path, dpi=120):
     """Save ``fig`` as PNG to ``path`` atomically, then close it."""
     buf = _io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
-    plt.close(fig)
+    if "matplotlib.pyplot" in sys.modules:  # a figure made by pyplot is released there
+        sys.modules["matplotlib.pyplot"].close(fig)
     with atomic_write(path, "wb") as f:
         f.write(buf.getvalue())
     return path
@@ -101,7 +103,8 @@ def overlay_figure(image, mesh=None, *, init=None, reference=None, title=None, z
     Returns the matplotlib Figure.
     """
     img = np.asarray(image, float)
-    fig, ax = plt.subplots(figsize=(7, 5))
+    fig = Figure(figsize=(7, 5))
+    ax = fig.subplots()
     ax.imshow(img, cmap="gray", interpolation="nearest")
     boxes = []
     for m, color, style, label in ((reference, "#2ca02c", "-", "reference"), (init, "#ffcc00", "--", "init")):

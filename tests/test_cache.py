@@ -37,3 +37,120 @@ def test_a_command_fills_the_cache_unless_told_not_to(tmp_path, flag):
     else:
         assert len(entries) >= 3  # the scan and the stability bound at least
         assert oct(cache.stat().st_mode & 0o777) == "0o700"
+
+
+# --- traced programs kept on disk (jaxmesh.cache.Program) -----------------------------------------------------
+
+
+@pytest.fixture
+def program_dir(tmp_path, monkeypatch):
+    """Exported programs go to a fresh folder (XLA's own persistent cache stays as it is in this process)."""
+    from jaxmesh import cache
+
+    monkeypatch.setattr(cache, "_PROGRAM_DIR", tmp_path)
+    return tmp_path
+
+
+def _counting_program():
+    """A fresh Program of a small function whose Python body counts its traces."""
+    import jax.numpy as jnp
+
+    from jaxmesh.cache import Program
+
+    traces = []
+
+    def scaled_sum(x, w, *, power):
+        traces.append(x.shape)
+        return {"s": jnp.sum(w * x**power), "y": x * w}
+
+    return Program(scaled_sum, static_argnames=("power",)), traces
+
+
+def test_a_program_on_disk_is_called_without_tracing_and_gives_the_jit_values(program_dir):
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    x = jnp.linspace(0.0, 1.0, 7)
+    f, traces = _counting_program()
+    want = jax.jit(f._fun, static_argnames=("power",))(x, 0.5, power=3)
+    traces.clear()
+    got = f(x, 0.5, power=3)
+    assert len(traces) == 1 and len(list((program_dir / "programs").glob("scaled_sum-*.bin"))) == 1
+    np.testing.assert_array_equal(np.asarray(got["s"]), np.asarray(want["s"]))
+    np.testing.assert_array_equal(np.asarray(got["y"]), np.asarray(want["y"]))
+    f(x + 1.0, 2.0, power=3)  # same shapes: the program in memory
+    assert len(traces) == 1
+    again, traces2 = _counting_program()  # as a new process would: nothing in memory
+    res = again(x, 0.5, power=3)
+    assert traces2 == [] and isinstance(res, dict)
+    np.testing.assert_array_equal(np.asarray(res["y"]), np.asarray(want["y"]))
+    again(x, 0.5, power=2)  # another static argument: another program
+    again(jnp.ones(3), 0.5, power=2)  # another shape: another program
+    assert len(traces2) == 2 and len(list((program_dir / "programs").glob("scaled_sum-*.bin"))) == 3
+
+
+def test_a_program_falls_back_to_jit_inside_traces_and_when_its_file_is_corrupt(program_dir):
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    x = jnp.linspace(0.0, 1.0, 5)
+    f, traces = _counting_program()
+    g = jax.grad(lambda w: f(x, w, power=2)["s"])(0.5)  # a tracer argument: the plain jit, differentiable
+    np.testing.assert_allclose(float(g), float(np.sum(np.asarray(x) ** 2)), rtol=1e-6)
+    assert not (program_dir / "programs").exists()
+    f(x, 0.5, power=2)
+    (path,) = (program_dir / "programs").glob("scaled_sum-*.bin")
+    path.write_bytes(b"not a program")
+    again, traces2 = _counting_program()
+    np.testing.assert_allclose(float(again(x, 0.5, power=2)["s"]), 0.5 * float(np.sum(np.asarray(x) ** 2)), rtol=1e-6)
+    assert len(traces2) == 1 and path.read_bytes() != b"not a program"  # exported again, over the bad file
+
+
+def test_a_program_is_not_reused_by_changed_sources(program_dir, monkeypatch):
+    import jax.numpy as jnp
+
+    from jaxmesh import cache
+
+    f, _ = _counting_program()
+    f(jnp.ones(4), 1.0, power=1)
+    monkeypatch.setattr(cache, "_SOURCE_DIGEST", "another version of jaxmesh")
+    again, traces = _counting_program()
+    again(jnp.ones(4), 1.0, power=1)
+    assert len(traces) == 1 and len(list((program_dir / "programs").glob("*.bin"))) == 2
+
+
+def test_the_fit_through_programs_on_disk_equals_the_fit_without(program_dir):
+    """The dynamic fit's compiled stages (pose grid, pose dynamics, stability bound, settle) exported, then
+    loaded by a fresh process's view of them: the same mask and mesh as without the cache, to the bit."""
+    import numpy as np
+
+    import jaxmesh as jm
+    from jaxmesh import cache, data, stability
+    from jaxmesh.fitting import common, posing
+    from jaxmesh.simulate import _simulate_core
+
+    img, _, _ = data.load_mni_slice(0, resolution=2)
+    init = jm.transform_mask(data.load_mni_slice(6, resolution=2)[1], translation=(1.0, 1.0))
+    programs = (common.grid_energies, common.boundary_energy, posing.pose_dynamics, stability.dt_bound,
+                _simulate_core)
+
+    def fit():
+        mask, mesh, _ = jm.segment(img, init, n_medial=16)
+        return np.asarray(mask), np.asarray(mesh.x)
+
+    exported = fit()
+    assert {p.name.split("-")[0] for p in (program_dir / "programs").glob("*.bin")} >= {
+        "grid_energies", "boundary_energy", "pose_dynamics", "dt_bound", "_simulate_core"}
+    for p in programs:
+        p._loaded.clear()  # as a new process: every program comes from disk
+    loaded = fit()
+    cache_off = None
+    try:
+        cache._PROGRAM_DIR, cache_off = None, fit()
+    finally:
+        cache._PROGRAM_DIR = program_dir
+    for a, b in ((exported, loaded), (exported, cache_off)):
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])

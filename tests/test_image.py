@@ -201,6 +201,23 @@ def test_field_is_a_pytree_usable_under_jit_and_grad(blob):
     assert g.shape == pts.shape
 
 
+def test_bucket_ladder_holds_every_size_with_at_most_half_again_of_padding():
+    """The default buckets: the smallest of 32 * {1, 1.5, 2, 3, 4, 6, ...} that holds n, so 1 mm and 2 mm
+    slices of one head share a few programs; an integer bucket rounds up to its multiples."""
+    from jaxmesh.image.field import bucket_size
+
+    sizes = np.arange(1, 2000)
+    got = np.array([bucket_size(n) for n in sizes])
+    assert np.all(got >= sizes) and np.all(np.diff(got) >= 0)
+    assert np.all(got[31:] <= 1.5 * sizes[31:])  # above the smallest bucket, at most 50 % padding
+    ladder = sorted(set(got.tolist()))
+    assert ladder[:8] == [32, 48, 64, 96, 128, 192, 256, 384]
+    assert bucket_size(176) == bucket_size(189) == 192 and bucket_size(224) == bucket_size(233) == 256
+    assert [bucket_size(n, 1) for n in (1, 45, 70)] == [1, 45, 70] and bucket_size(45, 32) == 64
+    with pytest.raises(ValueError, match="bucket=0"):
+        bucket_size(10, 0)
+
+
 def test_bucketed_field_equals_the_unpadded_one():
     """Padding a field to its bucket size changes no value, gradient or stiffness bound, and two images of one
     bucket share the compiled sampler."""
@@ -212,7 +229,7 @@ def test_bucketed_field_equals_the_unpadded_one():
     img = rng.normal(size=(45, 70))
     exact = ImageField.from_arrays(img, bucket=1, dtype="float64")
     padded = ImageField.from_arrays(img, dtype="float64")
-    assert padded.data.shape == (1, 64 + 4, 96 + 4) and exact.data.shape == (1, 49, 74)
+    assert padded.data.shape == (1, 48 + 4, 96 + 4) and exact.data.shape == (1, 49, 74)
     assert padded.shape == exact.shape == (45, 70)
     pts = jnp.asarray(rng.uniform([-3.0, -3.0], [48.0, 73.0], size=(200, 2)))  # inside, on and past the border
     np.testing.assert_allclose(np.asarray(padded.value(pts)), np.asarray(exact.value(pts)), atol=1e-12)
@@ -221,7 +238,7 @@ def test_bucketed_field_equals_the_unpadded_one():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12)
     f = jax.jit(lambda field, p: field.value(p))
     f(padded, pts)
-    other = ImageField.from_arrays(rng.normal(size=(60, 90)), dtype="float64")  # the same 64 x 96 bucket
+    other = ImageField.from_arrays(rng.normal(size=(40, 81)), dtype="float64")  # the same 48 x 96 bucket
     n = f._cache_size()
     f(other, pts)
     assert f._cache_size() == n

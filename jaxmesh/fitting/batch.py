@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry import pose_transform
-from ..image import FIELD_BUCKET
+from ..image import bucket_size
 from ..meshing import rasterize
 from .gradient import (
     GradientConfig,
@@ -27,9 +27,9 @@ __all__ = ["BATCH_MODES", "bucket_of", "fit_batch"]
 BATCH_MODES = ("map", "vmap")
 
 
-def bucket_of(shape, bucket: int = FIELD_BUCKET) -> tuple:
-    """The padded field shape an image of ``shape`` (H, W) is fitted at (multiples of ``bucket`` px)."""
-    return tuple(-(-int(n) // bucket) * bucket for n in shape)
+def bucket_of(shape, bucket: int | None = None) -> tuple:
+    """The padded field shape an image of ``shape`` (H, W) is fitted at (:func:`jaxmesh.image.bucket_size`)."""
+    return tuple(bucket_size(n, bucket) for n in shape)
 
 
 def fit_batch(images, init_masks, *, model=None, config: GradientConfig | None = None, dtype=None, progress=None,
@@ -38,7 +38,7 @@ def fit_batch(images, init_masks, *, model=None, config: GradientConfig | None =
 
     The per-image preparation (meshing the init, pose grid, fields) runs in numpy first. Images
     of different sizes are grouped by the bucket their fields are padded to (:func:`bucket_of`,
-    multiples of :data:`jaxmesh.image.FIELD_BUCKET` px; the padding changes no value or
+    :func:`jaxmesh.image.bucket_size`; the padding changes no value or
     gradient), and each gradient stage is one compiled call over a whole group, in which every
     image stops on its own tolerance (its steps are masked once it has converged). The closing
     relaxation runs per image.

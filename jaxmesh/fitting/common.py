@@ -18,7 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import pose_transform
+from ..cache import program
+from ..geometry import pose_transform, to_device
 from ..image import (
     EdgeForce,
     PolarityEdgeForce,
@@ -497,13 +498,13 @@ def boundary_energy_fn(term):
     return lambda x: -term.k_ext * jnp.sum(term.field.value(x[term.nodes]))
 
 
-@jax.jit
+@program
 def boundary_energy(term, x):
     """The boundary energy of an image term at (N, 2) positions ``x`` (compiled; a scalar)."""
     return boundary_energy_fn(term)(x)
 
 
-@jax.jit
+@program
 def grid_energies(term, x0, c0, qs):
     """The boundary energy of ``x0`` moved by each pose ``q`` of ``qs`` (K, 4) about ``c0``, (K,)."""
     energy = boundary_energy_fn(term)
@@ -560,7 +561,8 @@ def grid_search(fields, sigma, mesh, c0, grid, polarities, per_edge) -> GridResu
     the energy (edge and region terms alike) is linear in the polarity, so ``E(-p) = -E(p)`` and
     the second polarity costs no second pass over the grid.
     """
-    grid = jnp.asarray(grid, mesh.x.dtype)
+    grid = np.asarray(grid, mesh.x.dtype)
+    grid_dev = to_device(grid)
     linear = fields.cfg.image_term == "polarity"
     seen, terms = {}, {}
     for pol in polarities:
@@ -568,7 +570,7 @@ def grid_search(fields, sigma, mesh, c0, grid, polarities, per_edge) -> GridResu
         if linear and -pol in seen:
             seen[pol] = -seen[-pol]
         else:
-            seen[pol] = np.asarray(grid_energies(terms[pol], mesh.x, c0, grid))
+            seen[pol] = np.asarray(grid_energies(terms[pol], mesh.x, c0, grid_dev))
     pol = choose_polarity({p: float(e.min()) for p, e in seen.items()}, list(polarities))
     k = int(np.argmin(seen[pol]))
     return GridResult(float(seen[pol][k]), pol, np.asarray(grid[k]), terms[pol], len(grid) * len(polarities))
@@ -591,10 +593,10 @@ def pose_search(fields, cfg, mesh, c0, candidates, *, per_edge, refine: bool) ->
     term, energy = best.term, best.energy
     if coarse != per_edge:  # the chosen pose's energy at the fits' own sampling
         term = fields.terms(cfg.sigmas[0], mesh, polarity=best.polarity, per_edge=per_edge)
-        energy = float(boundary_energy(term, pose_transform(mesh.x, c0, jnp.asarray(best.pose, mesh.x.dtype))))
+        energy = float(boundary_energy(term, pose_transform(mesh.x, c0, to_device(best.pose, mesh.x.dtype))))
     if not refine:
         return GridResult(energy, best.polarity, best.pose, term, best.evaluated)
     fine = cfg.fine_grid(best.pose)
-    energies = np.asarray(grid_energies(term, mesh.x, c0, jnp.asarray(fine, mesh.x.dtype)))
+    energies = np.asarray(grid_energies(term, mesh.x, c0, to_device(fine, mesh.x.dtype)))
     k = int(np.argmin(energies))
     return GridResult(float(energies[k]), best.polarity, fine[k], term, best.evaluated + len(fine))

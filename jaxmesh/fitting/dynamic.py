@@ -37,9 +37,9 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import jax.numpy as jnp
 import numpy as np
 
+from ..geometry import to_device
 from ..meshing import mesh_from_mask, rasterize
 from ..transforms import transform_mesh
 from .common import (
@@ -111,7 +111,7 @@ def segment_dynamic(image, init_mask, cfg: DynamicConfig, *, init_mesh=None, dty
     dt_ = mesh0.x.dtype
     fields = FieldCache(cfg, img, m, dt_)
     x0 = mesh0.x
-    c0 = jnp.mean(x0, axis=0)
+    c0 = to_device(np.mean(np.asarray(x0, np.float64), axis=0), dt_)
 
     # 2. pose search: a coarse grid (over both polarities unless given), then a fine one around the best,
     # 3. pose dynamics: translation and rotation forces plus global scale actuation
@@ -130,7 +130,7 @@ def segment_dynamic(image, init_mask, cfg: DynamicConfig, *, init_mesh=None, dty
     stages += more
     if more:
         energy = more[-1].energy
-    mesh = dataclasses.replace(mesh, v=jnp.zeros_like(mesh.v))
+    mesh = dataclasses.replace(mesh, v=to_device(np.zeros(mesh.v.shape), mesh.v.dtype))
     seconds = time.perf_counter() - t0
     info = SegmentInfo(method=method, polarity=best.polarity,
                        pose=dict(translation=(float(q[0]), float(q[1])), angle=float(q[2]), scale=float(np.exp(q[3]))),

@@ -113,7 +113,8 @@ def infer_anterior(mask, *, model=None, n_medial: int = 30, mesh: Mesh | None = 
     mesh = mesh if mesh is not None else mesh_from_mask(m, n_medial=n_medial, start="max_col")
     first, last = end_thickness(mesh)
     x = np.asarray(mesh.x)
-    first_is_right = x[int(mesh.medial[0]), 1] >= x[int(mesh.medial[-1]), 1]
+    medial = np.asarray(mesh.medial)
+    first_is_right = x[medial[0], 1] >= x[medial[-1], 1]
     ratio = max(first, last) / max(min(first, last), 1e-12)
     if ratio <= 1 + ANTERIOR_MARGIN:
         return Orientation("right", "tie (default right)", ratio)

@@ -14,13 +14,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import pose_transform
+from ..cache import program
+from ..geometry import pose_transform, to_device
 from .common import Stage, boundary_energy, boundary_energy_fn, pose_search
 
 __all__ = ["find_pose", "pose_dynamics"]
 
 
-@jax.jit
+@program
 def pose_dynamics(term, x0, c0, mass, q0, dt, gamma, steps_arr):
     """Rigid-body + scale dynamics of the mesh under its image forces (sec. 3.3), eq. 4 in ``q``.
 
@@ -69,9 +70,9 @@ def find_pose(fields, cfg, mesh, c0, candidates, *, per_edge):
     stages = [Stage(name="pose grid", sigma=cfg.sigmas[0], steps=best.evaluated, status="OK", energy=energy)]
     if cfg.pose_steps:
         dt_ = mesh.x.dtype
-        q_dyn = np.asarray(pose_dynamics(best.term, mesh.x, c0, mesh.mass, jnp.asarray(q, dt_), jnp.asarray(0.5, dt_),
-                                         jnp.asarray(0.5, dt_), jnp.zeros(cfg.pose_steps)), np.float64)
-        e = float(boundary_energy(best.term, pose_transform(mesh.x, c0, jnp.asarray(q_dyn, dt_))))
+        q_dyn = np.asarray(pose_dynamics(best.term, mesh.x, c0, mesh.mass, to_device(q, dt_), to_device(0.5, dt_),
+                                         to_device(0.5, dt_), to_device(np.zeros(cfg.pose_steps))), np.float64)
+        e = float(boundary_energy(best.term, pose_transform(mesh.x, c0, to_device(q_dyn, dt_))))
         ok = bool(np.all(np.isfinite(q_dyn))) and np.isfinite(e) and e <= energy
         if ok:
             q, energy = q_dyn, e

@@ -21,9 +21,9 @@ import dataclasses
 from collections.abc import Callable
 from typing import Any
 
-import jax.numpy as jnp
 import numpy as np
 
+from ..geometry import to_device
 from ..simulate import simulate
 from ..stability import NonFiniteError, Status, max_stable_dt
 from .common import FieldCache, Stage, boundary_energy
@@ -146,7 +146,10 @@ def relax(mesh, cfg, ctx: Any, *, name: str = "relax"):
     stages = []
     if cfg.relax_ks is None or not cfg.relax_rounds:
         return mesh, stages
-    ks0, rest0 = mesh.ks, mesh.rest
+    # numpy on the concrete mesh (the preparation of each round; the settle itself is compiled)
+    dtype = mesh.x.dtype
+    ks0, rest0 = mesh.ks, np.asarray(mesh.rest, np.float64)
+    ks_soft = to_device(np.asarray(ks0, np.float64) * cfg.relax_ks, dtype)
     sigma = cfg.sigmas[-1]
     if cfg.relax_bound is None:
         lo = hi = None
@@ -154,8 +157,9 @@ def relax(mesh, cfg, ctx: Any, *, name: str = "relax"):
         lo, hi = rest0 / (1.0 + cfg.relax_bound), rest0 * (1.0 + cfg.relax_bound)
     dt = None
     for _ in range(cfg.relax_rounds):
-        rest = mesh.lengths() if lo is None else jnp.clip(mesh.lengths(), lo, hi)
-        start = dataclasses.replace(mesh, rest=rest, ks=ks0 * cfg.relax_ks, v=jnp.zeros_like(mesh.v))
+        rest = np.asarray(mesh.lengths(), np.float64)
+        rest = to_device(rest if lo is None else np.clip(rest, lo, hi), dtype)
+        start = dataclasses.replace(mesh, rest=rest, ks=ks_soft, v=to_device(np.zeros(mesh.v.shape), dtype))
         term = ctx.term(sigma, start)
         dt = guard_dt(start, term, cfg) if dt is None else dt
         try:

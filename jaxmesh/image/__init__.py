@@ -45,6 +45,7 @@ C1 fields), :mod:`.terms` (the force terms).
 from .field import FIELD_BUCKET as FIELD_BUCKET
 from .field import STIFFNESS_REACH as STIFFNESS_REACH
 from .field import ImageField as ImageField
+from .field import bucket_size as bucket_size
 from .field import image_force as image_force
 from .field import image_potential as image_potential
 from .field import intensity_field as intensity_field

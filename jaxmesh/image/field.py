@@ -16,10 +16,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..geometry import default_float, to_device
 from .preprocess import as_image, dilate, normalize_image, smooth
 
-__all__ = ["FIELD_BUCKET", "STIFFNESS_REACH", "ImageField", "image_force", "image_potential", "intensity_field",
-           "region_field"]
+__all__ = ["FIELD_BUCKET", "STIFFNESS_REACH", "ImageField", "bucket_size", "image_force", "image_potential",
+           "intensity_field", "region_field"]
 
 
 def _grad(a):
@@ -48,9 +49,30 @@ def _keys_derivatives(t):
     return d1, d2
 
 
-#: Fields are padded to multiples of this many px (:meth:`ImageField.from_arrays`), so images of
-#: nearby sizes reuse compiled programs.
+#: Fields are padded up to a ladder of sizes built on this many px (:func:`bucket_size`: 32, 48, 64,
+#: 96, 128, 192, 256, 384, ...), so images of nearby sizes reuse compiled programs.
 FIELD_BUCKET = 32
+
+
+def bucket_size(n: int, bucket: int | None = None) -> int:
+    """The padded length of an image axis of ``n`` px.
+
+    With ``bucket=None`` (the default) the smallest size of the ladder ``FIELD_BUCKET * {1, 1.5, 2, 3,
+    4, 6, ...}`` (each step at most 1.5x the last) that holds ``n``: a few compiled programs cover every
+    image size, at most 50 % padding per axis (padding costs memory only: positions are clamped to
+    the image, and the work per step does not depend on the field's size). An integer ``bucket``
+    rounds up to a multiple of it instead (``bucket=1``: no padding).
+    """
+    n = int(n)
+    if bucket is not None:
+        q = int(bucket)
+        if q < 1:
+            raise ValueError(f"bucket={bucket!r} must be a positive number of pixels")
+        return -(-n // q) * q
+    size = FIELD_BUCKET
+    while size < n and size * 3 // 2 < n:
+        size *= 2
+    return size if size >= n else size * 3 // 2
 
 #: Sub-pixel lattice (per axis, in each cell) on which :meth:`ImageField.derivative_bounds` samples.
 _BOUND_LATTICE = 5
@@ -110,7 +132,7 @@ class ImageField:
     ----------
     data : (C, Hb + 4, Wb + 4) float
         The channels, edge-padded by 2 px on each side (for the 4 x 4 kernel) and, on the bottom and
-        right, up to a bucket size ``Hb >= H``, ``Wb >= W`` (multiples of :data:`FIELD_BUCKET` px), by
+        right, up to a bucket size ``Hb >= H``, ``Wb >= W`` (:func:`bucket_size`), by
         edge replication: images of nearby sizes share one compiled program (and its entry in the
         persistent compilation cache), and since positions are clamped to the image the padding
         changes no value, gradient or bound.
@@ -126,17 +148,13 @@ class ImageField:
 
     @classmethod
     def from_arrays(cls, *channels, dtype=None, scale=1.0, bucket: int | None = None) -> ImageField:
-        """Build a field from (H, W) numpy arrays (padded here; ``bucket`` px, default :data:`FIELD_BUCKET`)."""
+        """Build a field from (H, W) numpy arrays (padded here to :func:`bucket_size`; ``bucket`` as there)."""
         stack = np.stack([np.asarray(c, np.float64) for c in channels])
         h, w = stack.shape[-2:]
-        q = int(FIELD_BUCKET if bucket is None else bucket)
-        if q < 1:
-            raise ValueError(f"bucket={bucket!r} must be a positive number of pixels")
-        hb, wb = -(-h // q) * q, -(-w // q) * q
+        hb, wb = bucket_size(h, bucket), bucket_size(w, bucket)
         padded = np.pad(stack, ((0, 0), (2, 2 + hb - h), (2, 2 + wb - w)), mode="edge")
-        dtype = jnp.dtype(dtype) if dtype is not None else jnp.zeros(()).dtype
-        return cls(data=jnp.asarray(padded, dtype), scale=jnp.asarray(scale, dtype),
-                   extent=jnp.asarray([h, w], dtype))
+        dtype = jnp.dtype(dtype) if dtype is not None else default_float()
+        return cls(data=to_device(padded, dtype), scale=to_device(scale, dtype), extent=to_device([h, w], dtype))
 
     def _extent(self):
         if self.extent is None:

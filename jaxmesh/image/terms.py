@@ -16,7 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import perp
+from ..geometry import concrete as is_concrete
+from ..geometry import perp, to_device
 from .field import ImageField, image_force
 
 __all__ = ["EdgeForce", "MedialRidgeForce", "OutlineSamples", "PolarityEdgeForce", "PolygonEdgeForce", "RegionForce",
@@ -112,6 +113,8 @@ class OutlineSamples:
     def create(cls, mesh, *, spacing=1.0, per_edge=None):
         a, b, tau, w = polygon_samples(mesh, spacing=spacing, per_edge=per_edge)
         dt = mesh.x.dtype
+        if is_concrete(a, b, tau, w):
+            return cls(a=to_device(a), b=to_device(b), tau=to_device(tau, dt), w=to_device(w, dt))
         return cls(a=jnp.asarray(a), b=jnp.asarray(b), tau=jnp.asarray(tau, dt), w=jnp.asarray(w, dt))
 
     def points(self, x):
@@ -191,7 +194,8 @@ class PolarityEdgeForce:
     @classmethod
     def create(cls, field, mesh, *, polarity=1.0, k_ext=1.0, spacing=1.0, per_edge=None):
         dt = mesh.x.dtype
-        return cls(field=field, k_ext=jnp.asarray(k_ext, dt), polarity=jnp.asarray(polarity, dt),
+        xp = to_device if is_concrete(k_ext, polarity) else jnp.asarray
+        return cls(field=field, k_ext=xp(k_ext, dt), polarity=xp(polarity, dt),
                    samples=OutlineSamples.create(mesh, spacing=spacing, per_edge=per_edge))
 
     def energy(self, x):
@@ -275,7 +279,8 @@ class RegionForce:
 
     @classmethod
     def create(cls, field, mesh, *, k_reg=1.0, spacing=1.0, per_edge=None):
-        return cls(field=field, k_reg=jnp.asarray(k_reg, mesh.x.dtype),
+        xp = to_device if is_concrete(k_reg) else jnp.asarray
+        return cls(field=field, k_reg=xp(k_reg, mesh.x.dtype),
                    samples=OutlineSamples.create(mesh, spacing=spacing, per_edge=per_edge))
 
     def integral(self, x):

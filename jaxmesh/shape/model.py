@@ -16,7 +16,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import similarity_fit
+from ..geometry import default_float, similarity_fit
 from ..io import atomic_write
 from ..mesh import Mesh, ladder_table
 from .modes import ModeBasis, implied_positions, reference_angles
@@ -283,7 +283,7 @@ class ShapeModel:
             raise ValueError(f"active models {keys} contain duplicates")
         for k in keys:
             self[k]
-        dtype = jnp.dtype(dtype) if dtype is not None else jnp.zeros(()).dtype
+        dtype = jnp.dtype(dtype) if dtype is not None else default_float()
         m = self.n_medial
         n_mod = 4 * m - 3
         sl = def_slices(m)

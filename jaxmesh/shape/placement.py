@@ -14,7 +14,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import similarity_fit
+from ..geometry import default_float, similarity_fit
 from ..mesh import Ladder, Mesh, ladder_table
 from ..meshing import mesh_from_mask
 from .modes import medial_length_np
@@ -108,7 +108,7 @@ def place_mean_shape(model, target, *, at_rest: bool = False, dtype=None) -> Pla
 
 def ladder_mesh(template: dict, n_medial: int, x, rest, *, dtype=None) -> Mesh:
     """A full ladder mesh with a model's constants (``template``: ks, kd, mass) at ``x`` (3M, 2) with ``rest`` (S,)."""
-    dtype = jnp.dtype(dtype) if dtype is not None else jnp.zeros(()).dtype
+    dtype = jnp.dtype(dtype) if dtype is not None else default_float()
     m = int(n_medial)
     springs, kind = ladder_table(m, FULL_KINDS)
     return Mesh(
