@@ -477,8 +477,8 @@ def build_parser() -> argparse.ArgumentParser:
     bt = sub.add_parser("batch", help="gradient fits of a folder of images (one compiled program for all)",
                         description="Fit every image in --images from the init mask of the same file name in "
                                     "--init-masks (gradient method); writes OUT/<name>/mask.png, mesh.json, "
-                                    "overlay.png. Images of different sizes are grouped into size buckets (32, 48, 64, 96, "
-                                    "128, 192, 256, ... px), one compiled program per bucket.")
+                                    "overlay.png. Images of different sizes are grouped into size buckets (32, 48, "
+                                    "64, 96, 128, 192, 256, ... px), one compiled program per bucket.")
     bt.add_argument("--images", required=True, help="folder of images")
     bt.add_argument("--init-masks", required=True, help="folder of init masks, matched by file name")
     bt.add_argument("--out", required=True, help="output folder")
