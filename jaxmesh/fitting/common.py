@@ -558,13 +558,10 @@ def grid_search(fields, sigma, mesh, c0, grid, polarities, per_edge) -> GridResu
     """The lowest boundary energy over a pose grid, for the polarity :func:`choose_polarity` picks.
 
     ``polarities[0]`` is the estimate (the others are tried too). With ``image_term="polarity"``
-    the energy (edge and region terms alike) is linear in the polarity, so ``E(-p) = -E(p)`` and
-    the second polarity costs no second pass over the grid.
-    """
+    the energy (edge and region terms alike) is linear in the polarity, so ``E(-p) = -E(p)``: the
+    second polarity costs no second pass over the grid."""
     grid = np.asarray(grid, mesh.x.dtype)
-    grid_dev = to_device(grid)
-    linear = fields.cfg.image_term == "polarity"
-    seen, terms = {}, {}
+    grid_dev, linear, seen, terms = to_device(grid), fields.cfg.image_term == "polarity", {}, {}
     for pol in polarities:
         terms[pol] = fields.terms(sigma, mesh, polarity=pol, per_edge=per_edge)
         if linear and -pol in seen:
