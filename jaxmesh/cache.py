@@ -179,7 +179,7 @@ class Program:
         try:
             blob = pickle.loads(path.read_bytes())
             exported = jax.export.deserialize(bytearray(blob["exported"]))
-        except (OSError, EOFError, KeyError, ValueError, TypeError, pickle.UnpicklingError):
+        except Exception:  # noqa: BLE001 - missing, truncated or corrupt: export it again
             return None
         entry = (jax.jit(exported.call), blob["out_tree"])
         self._loaded[key] = entry

@@ -67,11 +67,6 @@ def to_device(x, dtype=None):
     return jax.device_put(a.astype(dtype, copy=False))
 
 
-def _np_safe_sqrt(h):
-    ok = h > TINY
-    return np.where(ok, np.sqrt(np.where(ok, h, 1.0)), 0.0)
-
-
 # ------------------------------------------------------------------------------------------
 # gradient-safe JAX geometry
 # ------------------------------------------------------------------------------------------

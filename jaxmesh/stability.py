@@ -189,7 +189,10 @@ def max_stable_dt(mesh: Mesh, *, integrator="euler", kv=None, forces=(), fixed=N
     dtype = mesh.x.dtype
     inv_mass = 1.0 / np.asarray(mesh.mass)
     if fixed is not None:
-        inv_mass[np.asarray(fixed, np.int64).reshape(-1)] = 0.0
+        idx = np.asarray(fixed, np.int64).reshape(-1)
+        if idx.size and (idx.min() < 0 or idx.max() >= inv_mass.shape[-1]):
+            raise ValueError(f"fixed node indices must be in [0, {inv_mass.shape[-1] - 1}]; got {idx}")
+        inv_mass[idx] = 0.0
     inv_mass = to_device(inv_mass, mesh.mass.dtype)
     kv_b = None if kv is None else to_device(kv, dtype)
     return float(dt_bound(integ, mesh, kv_b, inv_mass, tuple(forces))[0])
