@@ -116,9 +116,7 @@ def rotation_matrix(angle):
     """
     if concrete(angle):
         a = np.asarray(angle)
-        dtype = a.dtype if np.issubdtype(a.dtype, np.floating) else default_float()
-        c, s = np.cos(a.astype(np.float64)), np.sin(a.astype(np.float64))
-        return to_device(np.stack([np.stack([c, -s]), np.stack([s, c])]), dtype)
+        return to_device(_np_rotation(a), a.dtype if np.issubdtype(a.dtype, np.floating) else default_float())
     a = jnp.asarray(angle)
     c, s = jnp.cos(a), jnp.sin(a)
     return jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
@@ -175,6 +173,12 @@ def transform_points(points, *, angle=0.0, scale=1.0, translation=(0.0, 0.0), ce
 
 
 
+def _np_rotation(angle):
+    """:func:`rotation_matrix` in float64 numpy."""
+    c, s = np.cos(np.float64(angle)), np.sin(np.float64(angle))
+    return np.array([[c, -s], [s, c]])
+
+
 def _np_transform_points(points, angle, scale, translation, center):
     """:func:`transform_points` in numpy (float64 inside, the points' dtype out)."""
     p = np.asarray(points)
@@ -192,8 +196,7 @@ def _np_transform_points(points, angle, scale, translation, center):
         if c.shape != (2,):
             raise ValueError(f"transform_points: center has shape {c.shape}; expected (2,) (row, col)")
         c = np.reshape(c, (1,) * (p.ndim - 1) + (2,))
-    a = float(np.asarray(angle))
-    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    rot = _np_rotation(np.asarray(angle))
     s = float(np.asarray(scale))
     return (c + s * np.einsum("ij,...nj->...ni", rot, p - c) + np.reshape(t, c.shape[:-1] + (2,))).astype(dtype)
 

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .geometry import TINY, default_float, safe_norm, to_device
+from .geometry import TINY, concrete, default_float, safe_norm, to_device
 
 __all__ = ["Ladder", "Mesh", "SpringKind", "is_concrete", "ladder_groups", "ladder_springs", "make_mesh"]
 
@@ -140,9 +140,8 @@ def _is_array(a: Any) -> bool:
     return isinstance(a, (np.ndarray, jax.Array))
 
 
-def is_concrete(*trees) -> bool:
-    """True when no leaf of ``trees`` is a JAX tracer (value checks are allowed)."""
-    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(trees))
+#: True when no leaf of the trees given is a JAX tracer (value checks are allowed): :func:`jaxmesh.geometry.concrete`.
+is_concrete = concrete
 
 
 @jax.tree_util.register_dataclass

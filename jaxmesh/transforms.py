@@ -48,11 +48,9 @@ def transform_mesh(mesh: Mesh, *, angle=0.0, scale=1.0, translation=(0.0, 0.0), 
         if center is None:
             center = (mass @ xn) / np.sum(mass)
         x = transform_points(mesh.x, angle=angle, scale=scale, translation=translation, center=center)
-        a, s = float(np.asarray(angle)), float(np.asarray(scale))
-        rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
-        v = s * np.asarray(mesh.v, np.float64) @ rot.T
-        return dataclasses.replace(mesh, x=x, v=to_device(v, dtype),
-                                   rest=to_device(abs(s) * np.asarray(mesh.rest, np.float64), dtype))
+        v = transform_points(mesh.v, angle=angle, scale=scale, center=(0.0, 0.0))  # s R v
+        rest = to_device(abs(float(np.asarray(scale))) * np.asarray(mesh.rest, np.float64), dtype)
+        return dataclasses.replace(mesh, x=x, v=v, rest=rest)
     if center is None:
         center = center_of_mass(mesh.x.T, mesh.mass)[:, 0]
     x = transform_points(mesh.x, angle=angle, scale=scale, translation=translation, center=center)
