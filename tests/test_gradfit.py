@@ -171,9 +171,13 @@ def test_vmapped_dense_solves_run_one_example_at_a_time():
 def test_batch_vmap_equals_map_over_images_of_several_sizes():
     """Images of different sizes are grouped by field bucket; the vectorised run (whose dense solves run one
     example at a time, so that no two batched LAPACK calls wait on the same thread pool) gives the mapped
-    run's fits, in input order. Not to the bit: float32 reductions run in another order when vectorised,
-    and each image's tolerance stop can then fall one step apart; measured, the meshes differ by 0.01-0.2 px
-    on average (up to about 1 px at a node) and the masks agree to Dice >= 0.98."""
+    run's fits, in input order.
+
+    The gradient stages (what ``batch_mode`` changes) agree node by node: measured, within 1.1e-4 px in
+    float32 and 3e-14 px in float64. The closing relaxation, run per image in both modes, is not settled
+    after its 150 steps per round (node speed 0.2-0.9 px per time unit) and amplifies those differences:
+    measured, a 1e-13 px change of its start moves a node by 0.05 px, and the float32 meshes end up to
+    about 1 px apart at a node. So the relaxed fits are compared as masks."""
     from jaxmesh.fitting.batch import bucket_of
 
     img0, _, _ = data.load_mni_slice(0)
@@ -185,12 +189,15 @@ def test_batch_vmap_equals_map_over_images_of_several_sizes():
     inits = [init0, init_small, init0[3:, 5:]]
     assert len({bucket_of(i.shape) for i in imgs}) == 2 and imgs[0].shape != imgs[2].shape
     cfg = GradientConfig(stages=(("pose", 10), ("pose+ops", 10)))
+    staged = {mode: fit_batch(imgs, inits, config=cfg, batch_mode=mode, relax_rounds=0) for mode in ("map", "vmap")}
+    for (_, a), (_, b) in zip(staged["map"], staged["vmap"]):
+        np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), atol=1e-3)
     mapped = fit_batch(imgs, inits, config=cfg, batch_mode="map")
     vmapped = fit_batch(imgs, inits, config=cfg, batch_mode="vmap")
-    for (m1, a), (m2, b), img in zip(mapped, vmapped, imgs):
+    for (m1, a), (m2, b), (_, s), img in zip(mapped, vmapped, staged["map"], imgs):
         assert m1.shape == m2.shape == img.shape
+        assert np.abs(np.asarray(a.x) - np.asarray(s.x)).max() > 0.05  # the relaxation ran
         assert dice(m1, m2) >= 0.97
-        assert float(np.mean(np.abs(np.asarray(a.x) - np.asarray(b.x)))) <= 0.3
     with pytest.raises(ValueError, match="init mask"):
         fit_batch([img0], [init_small], config=cfg)
 
