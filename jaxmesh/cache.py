@@ -121,6 +121,7 @@ class Program:
         self._jit = jax.jit(fun, static_argnames=self._static)
         self._exportable = all(p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD) for p in self._sig.parameters.values())
         self._loaded: dict[str, Any] = {}
+        self._keys: dict[tuple, str | None] = {}
         self._refused = False
         functools.update_wrapper(self, fun)
 
@@ -139,7 +140,7 @@ class Program:
         leaves, tree = jax.tree_util.tree_flatten(dynamic)
         if any(isinstance(x, jax.core.Tracer) for x in leaves):
             return self._jit(*args, **kwargs)
-        key = self._key(statics, tree, leaves)
+        key = self._memo_key(statics, tree, leaves)
         if key is None:
             return self._jit(*args, **kwargs)
         entry = self._loaded.get(key) or self._load(key) or self._export(key, statics, tree, leaves)
@@ -153,6 +154,22 @@ class Program:
         leaves = [x if getattr(x, "committed", False) and not _weak(x) else jax.device_put(np.asarray(x), device)
                   for x in leaves]
         return jax.tree_util.tree_unflatten(out_tree, call(*leaves))
+
+    def _memo_key(self, statics, tree, leaves):
+        """:meth:`_key`, remembered per (statics, tree, leaf types, shapes and dtypes, x64, matmul precision):
+        the repr and hash of the full key cost about a millisecond a call."""
+        import jax
+
+        try:
+            fast = (tuple(sorted(statics.items())), tree,
+                    tuple((type(x), np.shape(x), str(getattr(x, "dtype", "")), _weak(x)) for x in leaves),
+                    jax.config.jax_enable_x64, jax.config.jax_default_matmul_precision)
+            hash(fast)
+        except TypeError:  # an unhashable static argument
+            return self._key(statics, tree, leaves)
+        if fast not in self._keys:
+            self._keys[fast] = self._key(statics, tree, leaves)
+        return self._keys[fast]
 
     def _key(self, statics, tree, leaves):
         import hashlib

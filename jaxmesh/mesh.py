@@ -144,7 +144,6 @@ def _is_array(a: Any) -> bool:
 is_concrete = concrete
 
 
-@jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Mesh:
     """A medial spring-mass mesh (paper sec. 2).
@@ -173,7 +172,8 @@ class Mesh:
     self-springs, duplicate springs, mass <= 0, or negative rest length,
     stiffness or damping raise a ValueError naming the field. Shape checks allow
     leading batch axes (a stacked batch for ``vmap``); value checks run only on
-    concrete arrays, never on tracers.
+    concrete arrays, never on tracers. JAX's own rebuilding of the pytree (the outputs of
+    ``jit``, ``tree_map``) does not check again (a check reads every value back from the device).
 
     Examples
     --------
@@ -358,6 +358,27 @@ class Mesh:
     def astype(self, dtype) -> Mesh:
         """The same mesh with every floating field cast to ``dtype``."""
         return dataclasses.replace(self, **{n: jnp.asarray(getattr(self, n), dtype) for n in _FLOAT_FIELDS})
+
+
+def _mesh_flatten_with_keys(mesh):
+    return tuple((jax.tree_util.GetAttrKey(n), getattr(mesh, n)) for n in _FIELDS), mesh.layout
+
+
+def _mesh_flatten(mesh):
+    return tuple(getattr(mesh, n) for n in _FIELDS), mesh.layout
+
+
+def _mesh_unflatten(layout, leaves):
+    """A Mesh from JAX's pytree machinery (jit outputs, tree_map, vmap): the leaves are set without the
+    constructor's checks, which would read back every array of every intermediate mesh (about 2 ms each)."""
+    mesh = object.__new__(Mesh)
+    for name, leaf in zip(_FIELDS, leaves, strict=True):
+        object.__setattr__(mesh, name, leaf)
+    object.__setattr__(mesh, "layout", layout)
+    return mesh
+
+
+jax.tree_util.register_pytree_with_keys(Mesh, _mesh_flatten_with_keys, _mesh_unflatten, _mesh_flatten)
 
 
 def make_mesh(

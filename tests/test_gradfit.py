@@ -194,7 +194,7 @@ def test_batch_vmap_equals_map_over_images_of_several_sizes():
         np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), atol=1e-3)
     mapped = fit_batch(imgs, inits, config=cfg, batch_mode="map")
     vmapped = fit_batch(imgs, inits, config=cfg, batch_mode="vmap")
-    for (m1, a), (m2, b), (_, s), img in zip(mapped, vmapped, staged["map"], imgs):
+    for (m1, a), (m2, _), (_, s), img in zip(mapped, vmapped, staged["map"], imgs):
         assert m1.shape == m2.shape == img.shape
         assert np.abs(np.asarray(a.x) - np.asarray(s.x)).max() > 0.05  # the relaxation ran
         assert dice(m1, m2) >= 0.97

@@ -43,7 +43,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ..geometry import pose_transform
+from ..cache import program
+from ..geometry import pose_transform, to_device
 from ..mesh import Mesh
 from ..meshing import mesh_from_mask, rasterize
 from .common import (
@@ -489,6 +490,17 @@ def stage_warnings(stages) -> list[str]:
 
 
 def fitted_mesh(theta, prep: Prepared, x, specs, cfg: GradientConfig):
-    """The fitted shape: the rest lengths ``theta`` implies at the equilibrium positions ``x``, at rest."""
-    mesh = dataclasses.replace(posed_shape(theta, make_problem(prep, cfg.stage_sigmas[-1]), specs), x=x)
-    return dataclasses.replace(mesh, v=jnp.zeros_like(mesh.x))
+    """The fitted shape: the rest lengths ``theta`` implies at the equilibrium positions ``x``, at rest.
+
+    One compiled program (:func:`_rest_shape`): applied op by op, the operators cost about 0.1 s a fit."""
+    dt_ = prep.base.x.dtype
+    sq = (to_device(np.sqrt(np.asarray(prep.shape.eigenvalues, np.float64)), dt_) if prep.shape is not None
+          else to_device(np.zeros((0,)), dt_))
+    return _rest_shape(theta, prep.base, prep.c0, prep.shape, sq, x, specs=specs)
+
+
+@program(static_argnames=("specs",))
+def _rest_shape(theta, base, c0, shape, sqrt_lam, x, specs):
+    """:func:`posed_shape` (the image term aside, which it does not read) moved to ``x``, at rest."""
+    mesh = posed_shape(theta, Problem(base=base, c0=c0, term=None, shape=shape, sqrt_lam=sqrt_lam), specs)
+    return dataclasses.replace(mesh, x=x, v=jnp.zeros_like(x))
