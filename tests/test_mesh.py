@@ -132,6 +132,25 @@ def test_pytree_roundtrip_and_batch():
     jax.tree_util.tree_map(lambda a: True, m)
 
 
+def test_jax_rebuilds_a_mesh_without_checks_but_construction_still_checks():
+    """A pytree rebuilt by JAX (jit outputs, tree_map) is not validated again (each check read every
+    array back from the device); the constructor and ``dataclasses.replace`` still validate, and the
+    key paths name the fields."""
+    m = jm.ribbon(n_medial=5)
+    paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(m)[0]]
+    assert paths[:3] == [".x", ".v", ".mass"] and len(paths) == 11
+    out = jax.jit(lambda mesh: dataclasses.replace(mesh, x=2.0 * mesh.x))(m)
+    assert isinstance(out, jm.Mesh) and out.layout == m.layout
+    np.testing.assert_allclose(np.asarray(out.x), 2.0 * np.asarray(m.x))
+    negative = jax.tree_util.tree_map(lambda a: -a if a.dtype.kind == "f" else a, m)  # no check on rebuild
+    assert float(negative.mass.min()) < 0
+    with pytest.raises(ValueError, match="'mass' must be > 0"):
+        dataclasses.replace(negative, x=negative.x)
+    with pytest.raises(ValueError, match="'mass' must be > 0"):
+        jm.Mesh(**{f: getattr(negative, f) for f in ("x", "v", "mass", "springs", "rest", "ks", "kd", "kind",
+                                                      "medial", "left", "right")})
+
+
 def test_mesh_json_roundtrip(tmp_path):
     m = jm.arch(n_medial=8, dtype="float64")
     p = jm.save_mesh(tmp_path / "mesh.json", m, meta={"source": "test"})
