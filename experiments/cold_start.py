@@ -64,17 +64,17 @@ def _run(args, env, cwd):
     return wall
 
 
-def _segment(case, out):
+def _segment(case, out, method="dynamic"):
     img, init, _ = case
-    return ["segment", "--image", str(img), "--init-mask", str(init), "--out", str(out)]
+    return ["segment", "--image", str(img), "--init-mask", str(init), "--out", str(out), "--method", method]
 
 
-def _in_process(case):
+def _in_process(case, method):
     """The second fit of a case inside one process (compiled programs in memory), seconds."""
     code = ("import time, sys; from jaxmesh.cli import main; a = sys.argv[1:]; main(a); t = time.perf_counter(); "
             "main(a); print(time.perf_counter() - t)")
     env = dict(os.environ, JAXMESH_CACHE_DIR="off")
-    res = subprocess.run([sys.executable, "-c", code, *_segment(case, tempfile.mkdtemp())], env=env,
+    res = subprocess.run([sys.executable, "-c", code, *_segment(case, tempfile.mkdtemp(), method)], env=env,
                          capture_output=True, text=True, cwd=ROOT)
     return float(res.stdout.strip().splitlines()[-1])
 
@@ -84,6 +84,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="one repeat")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", default=str(ROOT / "results" / "cold_start"))
+    ap.add_argument("--method", default="dynamic", choices=("dynamic", "gradient"),
+                    help="the fit `segment` runs (gradient: written to cold_start_gradient.md)")
     a = ap.parse_args(argv)
     reps = 1 if a.quick else a.repeats
     out = Path(a.out)
@@ -104,28 +106,31 @@ def main(argv=None) -> int:
         cache = work / "cache"
         shutil.rmtree(cache, ignore_errors=True)
         env = dict(base, JAXMESH_CACHE_DIR=str(cache))
-        cold.append(_run(_segment(cases["A"], work / "outA"), env, work))
-        warm.append(_run(_segment(cases["B"], work / "outB"), env, work))
-        warm_c.append(_run(_segment(cases["C"], work / "outC"), env, work))
-        nocache.append(_run(_segment(cases["B"], work / "outB") + ["--no-cache"], base, work))
+        cold.append(_run(_segment(cases["A"], work / "outA", a.method), env, work))
+        warm.append(_run(_segment(cases["B"], work / "outB", a.method), env, work))
+        warm_c.append(_run(_segment(cases["C"], work / "outC", a.method), env, work))
+        nocache.append(_run(_segment(cases["B"], work / "outB", a.method) + ["--no-cache"], base, work))
     sa, sb, sc = (f"{cases[k][2][0]} x {cases[k][2][1]}" for k in "ABC")
     row(f"`segment` A ({sa} px), empty cache (cold)", cold)
     row(f"`segment` B ({sb} px, same bucket), cache of A's run (warm)", warm)
     row(f"`segment` C ({sc} px, 2 mm, another bucket), cache of A and B", warm_c)
     row("`segment` B, `--no-cache`", nocache)
-    row("second `segment` of B in one process (compiled in memory)", [_in_process(cases["B"]) for _ in range(reps)])
+    row("second `segment` of B in one process (compiled in memory)",
+        [_in_process(cases["B"], a.method) for _ in range(reps)])
     help_s = rows[0]["seconds"]
     extra = rows[2]["seconds"] - help_s
     info = dict(python=platform.python_version(), machine=platform.machine(), cpus=os.cpu_count(), quick=a.quick)
-    lines = ["# Cold start of the jaxmesh command", "",
-             f"Command: `python experiments/cold_start.py{' --quick' if a.quick else ''}` ({info}). Wall time of "
+    flags = (" --quick" if a.quick else "") + (f" --method {a.method}" if a.method != "dynamic" else "")
+    lines = [f"# Cold start of the jaxmesh command (`segment --method {a.method}`)", "",
+             f"Command: `python experiments/cold_start.py{flags}` ({info}). Wall time of "
              f"fresh processes, median of {reps}; load = 1-minute load average after the row.", "",
              "| run | seconds | runs | load |", "|---|---:|---:|---:|"]
     lines += [f"| {r['run']} | {r['seconds']:.2f} | {r['runs']} | {r['load']} |" for r in rows]
     lines += ["", f"A second process on another image of another size (B) takes {extra:.2f} s more than `--help` "
                   f"(target: at most 2.5 s)."]
-    (out / "cold_start.md").write_text("\n".join(lines) + "\n")
-    (out / "cold_start.json").write_text(json.dumps(dict(info=info, rows=rows, extra_over_help=extra), indent=1))
+    stem = "cold_start" if a.method == "dynamic" else f"cold_start_{a.method}"
+    (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
+    (out / f"{stem}.json").write_text(json.dumps(dict(info=info, rows=rows, extra_over_help=extra), indent=1))
     print("\n".join(lines))
     shutil.rmtree(work, ignore_errors=True)
     return 0

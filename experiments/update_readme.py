@@ -221,6 +221,10 @@ def build() -> str:
               "process).", "",
               "\n".join(line for line in cs.splitlines() if line.startswith("Command")), "", _tables(cs)[0], "",
               "\n".join(line for line in cs.splitlines() if line.startswith("A second process")), ""]
+    cg = _read("results/cold_start/cold_start_gradient.md")
+    parts += ["The same for `segment --method gradient` (results/cold_start/cold_start_gradient.md):", "",
+              "\n".join(line for line in cg.splitlines() if line.startswith("Command")), "", _tables(cg)[0], "",
+              "\n".join(line for line in cg.splitlines() if line.startswith("A second process")), ""]
     bt = _read("results/batch/batch.md")
     parts += ["### Batches", "",
               "`python experiments/batch_throughput.py` (results/batch/batch.md): `jm.fit_batch` mapped "

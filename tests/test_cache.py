@@ -121,28 +121,33 @@ def test_a_program_is_not_reused_by_changed_sources(program_dir, monkeypatch):
     assert len(traces) == 1 and len(list((program_dir / "programs").glob("*.bin"))) == 2
 
 
-def test_the_fit_through_programs_on_disk_equals_the_fit_without(program_dir):
-    """The dynamic fit's compiled stages (pose grid, pose dynamics, stability bound, settle) exported, then
-    loaded by a fresh process's view of them: the same mask and mesh as without the cache, to the bit."""
+@pytest.mark.parametrize("method", ["dynamic", "gradient"])
+def test_the_fit_through_programs_on_disk_equals_the_fit_without(program_dir, method):
+    """The fit's compiled stages (pose grid, pose dynamics, stability bound, settle; the gradient stages and
+    the closing shape) exported, then loaded by a fresh process's view of them: the same mask and mesh as
+    without the cache, to the bit."""
     import numpy as np
 
     import jaxmesh as jm
     from jaxmesh import cache, data, stability
-    from jaxmesh.fitting import common, posing
+    from jaxmesh.fitting import common, gradient, posing
     from jaxmesh.simulate import _simulate_core
 
     img, _, _ = data.load_mni_slice(0, resolution=2)
     init = jm.transform_mask(data.load_mni_slice(6, resolution=2)[1], translation=(1.0, 1.0))
     programs = (common.grid_energies, common.boundary_energy, posing.pose_dynamics, stability.dt_bound,
-                _simulate_core)
+                _simulate_core, gradient._stage_program, gradient._rest_shape)
+    names = {"grid_energies", "boundary_energy", "pose_dynamics", "dt_bound", "_simulate_core"}
+    names |= {"_stage_program", "_rest_shape"} if method == "gradient" else set()
 
     def fit():
-        mask, mesh, _ = jm.segment(img, init, n_medial=16)
+        mask, mesh, _ = jm.segment(img, init, n_medial=16, method=method)
         return np.asarray(mask), np.asarray(mesh.x)
 
+    for p in programs:
+        p._loaded.clear()  # programs loaded by an earlier test live in another folder
     exported = fit()
-    assert {p.name.split("-")[0] for p in (program_dir / "programs").glob("*.bin")} >= {
-        "grid_energies", "boundary_energy", "pose_dynamics", "dt_bound", "_simulate_core"}
+    assert {p.name.split("-")[0] for p in (program_dir / "programs").glob("*.bin")} >= names
     for p in programs:
         p._loaded.clear()  # as a new process: every program comes from disk
     loaded = fit()

@@ -35,7 +35,9 @@ shear springs and the bound keep it a CC). Many images at once:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
+import types
 from typing import Any
 
 import jax
@@ -287,12 +289,21 @@ RUNNER_FIELDS = ("equilibrium", "eps", "newton_iters", "newton_tol", "bptt_steps
 
 
 def runner(cfg, specs, batched=False):
-    """The jitted :func:`stage_runner` for a configuration (cached: one compiled program per distinct
-    :data:`RUNNER_FIELDS`, operators and batch mode, so configurations differing elsewhere share it)."""
-    key = (tuple(getattr(cfg, f) for f in RUNNER_FIELDS), specs, batched)
+    """The compiled :func:`stage_runner` for a configuration: one program per distinct :data:`RUNNER_FIELDS`,
+    operators and batch mode (configurations differing elsewhere share it), kept on disk by
+    :class:`jaxmesh.cache.Program` so that a later process neither traces nor compiles it again."""
+    settings = tuple((f, getattr(cfg, f)) for f in RUNNER_FIELDS)
+    key = (settings, tuple(specs), batched)
     if key not in _RUNNERS:
-        _RUNNERS[key] = jax.jit(stage_runner(cfg, specs, batched=batched))
+        _RUNNERS[key] = functools.partial(_stage_program, settings=settings, specs=tuple(specs), batched=batched)
     return _RUNNERS[key]
+
+
+@program(static_argnames=("settings", "specs", "batched"))
+def _stage_program(theta, x_warm, prob, lr, iters, settings, specs, batched):
+    """:func:`stage_runner` for the configuration ``settings`` (its :data:`RUNNER_FIELDS`, as pairs)."""
+    return stage_runner(types.SimpleNamespace(**dict(settings)), specs, batched=batched)(theta, x_warm, prob, lr,
+                                                                                        iters)
 
 
 def lbfgs_stage(cfg, specs, iters, theta, x_warm, prob, group):
