@@ -507,7 +507,8 @@ def fitted_mesh(theta, prep: Prepared, x, specs, cfg: GradientConfig):
     dt_ = prep.base.x.dtype
     sq = (to_device(np.sqrt(np.asarray(prep.shape.eigenvalues, np.float64)), dt_) if prep.shape is not None
           else to_device(np.zeros((0,)), dt_))
-    return _rest_shape(theta, prep.base, prep.c0, prep.shape, sq, x, specs=specs)
+    mesh = _rest_shape(theta, prep.base, prep.c0, prep.shape, sq, x, specs=specs)
+    return dataclasses.replace(mesh)  # the constructor's checks, once (finite, non-negative rest lengths)
 
 
 @program(static_argnames=("specs",))
