@@ -29,7 +29,10 @@ Subject functions:
   make M subjects).
 
 The scheduler's overhead per task is measured with no-op tasks (``client.map`` of M tiny tasks,
-waited for with ``as_completed``), on the same clusters.
+waited for with ``distributed.wait``), on the same clusters.
+
+Every wait on Dask has a limit (:data:`TIMEOUT_S`; 120 s with ``--quick``): a run that hangs stops
+with an error naming the step, instead of waiting on a lock for ever.
 
 Writes ``cohort_scale.md`` and ``cohort_scale.json`` to ``--out``.
 """
@@ -63,6 +66,10 @@ PROJECT_WORKERS = (1, 2, 8, 32, 128, 512, 2048, 8192)
 
 
 # ----------------------------------------------------------------- proxy subject functions (sent to workers)
+
+#: The limit of every wait on Dask, s (set by :func:`main`: 120 with ``--quick``, else 1800).
+TIMEOUT_S = 1800
+
 
 def _save_nifti(path: Path, img) -> None:
     with atomic_write(path, "wb") as f:
@@ -179,8 +186,20 @@ def warm(clients, fn, vol: Path, scratch: Path, *, one_at_a_time: bool = True) -
             futures.append(c.submit(_timed, fn, str(vol), str(d), workers=[addr], allow_other_workers=False,
                                     pure=False))
             if one_at_a_time:
-                futures[-1].result(timeout=900)
-    return [f.result(timeout=900) for f in futures]
+                futures[-1].result(timeout=TIMEOUT_S)
+    _wait(futures, "the warm-up fits")
+    return [f.result(timeout=TIMEOUT_S) for f in futures]
+
+
+def _wait(futures, what: str) -> None:
+    """``distributed.wait`` with the script's limit, failing with the step's name."""
+    from distributed import wait
+
+    try:
+        wait(futures, timeout=TIMEOUT_S)
+    except TimeoutError as e:
+        raise TimeoutError(f"cohort_scale: {what} did not finish in {TIMEOUT_S} s (a hung Dask client or "
+                           "worker); rerun, and report it if it repeats") from e
 
 
 def _timed(fn, *args):
@@ -190,19 +209,17 @@ def _timed(fn, *args):
 
 
 def noop_overhead(client, n: int) -> dict:
-    """Scheduler overhead per task: n no-op tasks mapped and collected with as_completed; and the
+    """Scheduler overhead per task: n no-op tasks mapped and collected with ``distributed.wait``; and the
     round trip of one tiny task (median of 30, one at a time)."""
-    from distributed import as_completed
-
     t = time.perf_counter()
     futures = client.map(_noop, range(n), pure=False)
-    for f in as_completed(futures, timeout=600):
-        f.release()
+    _wait(futures, f"{n} no-op tasks")
     wall = time.perf_counter() - t
+    del futures
     rt = []
     for i in range(30):
         t = time.perf_counter()
-        client.submit(_noop, i, pure=False).result(timeout=60)
+        client.submit(_noop, i, pure=False).result(timeout=min(60, TIMEOUT_S))
         rt.append(time.perf_counter() - t)
     return {"tasks": n, "wall_s": wall, "per_task_ms": 1000 * wall / n, "tasks_per_s": n / wall,
             "round_trip_ms": 1000 * statistics.median(rt)}
@@ -210,7 +227,7 @@ def noop_overhead(client, n: int) -> dict:
 
 def timed_run(client, inputs, out: Path, fn) -> dict:
     t = time.perf_counter()
-    res = run_cohort(inputs, out, subject_fn=fn, client=client, force=True, progress=False, timeout=1800)
+    res = run_cohort(inputs, out, subject_fn=fn, client=client, force=True, progress=False, timeout=TIMEOUT_S)
     wall = time.perf_counter() - t
     if res.n_failed:
         raise RuntimeError(f"{res.n_failed} subjects failed: {res.records[0].error}")
@@ -238,7 +255,7 @@ def warm_here(fn, vol: Path, scratch: Path) -> float:
 def resume_scan(client, inputs, out: Path, fn) -> dict:
     """A rerun of a finished batch: every subject resumed (marker checks + the CSVs), no task sent."""
     t = time.perf_counter()
-    res = run_cohort(inputs, out, subject_fn=fn, client=client, progress=False, timeout=600)
+    res = run_cohort(inputs, out, subject_fn=fn, client=client, progress=False, timeout=TIMEOUT_S)
     wall = time.perf_counter() - t
     assert res.n_resumed == len(inputs) and res.n_fitted == 0
     return {"wall_s": wall, "per_subject_ms": 1000 * wall / len(inputs)}
@@ -308,7 +325,7 @@ def markdown(r: dict) -> str:
         f"| resume check of a finished subject (rerun of the batch, CSVs included), ms | "
         f"{r['resume']['per_subject_ms']:.1f} |",
         "",
-        "Scheduler overhead, no-op tasks (`client.map` + `as_completed`):",
+        "Scheduler overhead, no-op tasks (`client.map` + `wait`):",
         "",
         "| cluster | tasks | per task, ms | tasks/s | one task's round trip, ms |",
         "|---|---|---|---|---|",
@@ -363,6 +380,8 @@ def main(argv=None) -> int:
     if __name__ != "__main__" and __name__ in sys.modules:
         cloudpickle.register_pickle_by_value(sys.modules[__name__])
 
+    global TIMEOUT_S
+    TIMEOUT_S = 120 if args.quick else 1800
     which = args.subject_fn or ("io" if args.quick else "fit")
     m = args.subjects or (3 if args.quick else 6)
     rounds = args.rounds or (1 if args.quick else 3)

@@ -416,8 +416,12 @@ def test_local_cluster_in_process(tmp_path, backend):
     assert res.in_process and res.workers == 1 and res.n_ok == 1 and "in process" in res.summary()
 
 
+@pytest.mark.timeout(600)
 def test_scale_benchmark_quick(tmp_path):
-    """experiments/cohort_scale.py --quick: its tables and the projection's shape."""
+    """experiments/cohort_scale.py --quick: its tables and the projection's shape.
+
+    Each of its waits on Dask stops at 120 s with the step's name (``TIMEOUT_S``), well inside this
+    test's limit, so a hung client fails here with a message instead of pytest-timeout's stack dump."""
     import importlib.util
 
     path = Path(__file__).resolve().parents[1] / "experiments" / "cohort_scale.py"

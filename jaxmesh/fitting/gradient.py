@@ -46,7 +46,7 @@ import numpy as np
 import optax
 
 from ..cache import program
-from ..geometry import pose_transform, to_device
+from ..geometry import pose_transform
 from ..mesh import Mesh
 from ..meshing import mesh_from_mask, rasterize
 from .common import (
@@ -416,10 +416,15 @@ def make_problem(prep: Prepared, sigma) -> Problem:
     """The :class:`Problem` of a prepared image at smoothing ``sigma``."""
     base = prep.base
     term = prep.fields.terms(sigma, base, polarity=prep.polarity, per_edge=prep.per_edge)
-    shape = prep.shape
-    sq = (jnp.sqrt(jnp.asarray(shape.eigenvalues, base.x.dtype)) if shape is not None
-          else jnp.zeros((0,), base.x.dtype))
-    return Problem(base=base, c0=prep.c0, term=term, shape=shape, sqrt_lam=sq)
+    return Problem(base=base, c0=prep.c0, term=term, shape=prep.shape, sqrt_lam=mode_scales(prep))
+
+
+def mode_scales(prep: Prepared):
+    """The active modes' standard deviations ``sqrt(lambda)`` (the unit of the mode weights); (0,) without a model."""
+    dt_ = prep.base.x.dtype
+    if prep.shape is None:
+        return jnp.zeros((0,), dt_)
+    return jnp.sqrt(jnp.asarray(prep.shape.eigenvalues, dt_))
 
 
 def fit_gradient(image, init_mask, *, model=None, config: GradientConfig | None = None, init_mesh=None, dtype=None,
@@ -504,10 +509,7 @@ def fitted_mesh(theta, prep: Prepared, x, specs, cfg: GradientConfig):
     """The fitted shape: the rest lengths ``theta`` implies at the equilibrium positions ``x``, at rest.
 
     One compiled program (:func:`_rest_shape`): applied op by op, the operators cost about 0.1 s a fit."""
-    dt_ = prep.base.x.dtype
-    sq = (to_device(np.sqrt(np.asarray(prep.shape.eigenvalues, np.float64)), dt_) if prep.shape is not None
-          else to_device(np.zeros((0,)), dt_))
-    mesh = _rest_shape(theta, prep.base, prep.c0, prep.shape, sq, x, specs=specs)
+    mesh = _rest_shape(theta, prep.base, prep.c0, prep.shape, mode_scales(prep), x, specs=specs)
     return dataclasses.replace(mesh)  # the constructor's checks, once (finite, non-negative rest lengths)
 
 
