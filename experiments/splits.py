@@ -85,10 +85,10 @@ TUNED = {
     "GRID_PER_EDGE = 1 (fitting/common.py)": "every dev case and start: the same grid pose as at 2 per edge on "
                                              "114 of 116",
     "ImageEnergyConfig.k_reg = 0.2 (was 0.05)": "dev small: dynamic mean Dice 0.933 -> 0.954 (0.1, 0.2, 0.3, 0.5 "
-                                                "tried on the hard cases); the gradient fit's default",
-    "DynamicConfig.k_reg = 0.35 (was 0.2)": "every dev case and start: dynamic mean Dice 0.9519 / 0.9540 / 0.9540, "
-                                            "worst 0.822 / 0.843 / 0.845 at 0.2 / 0.35 / 0.5 (MNI mean 0.9388 / "
-                                            "0.9385 / 0.9356); with a model 0.9566 -> 0.9584, worst 0.878 -> 0.921",
+                                                "tried on the hard cases); 0.35 for the dynamic fit, on every "
+                                                "dev case and start: mean Dice 0.9519 -> 0.9540, worst 0.822 -> "
+                                                "0.843, but the MNI x = 0, 3, 6 area bias +10.8 / +9.6 / +6.2 % "
+                                                "-> +12.0 / +13.8 / +9.2 %, so not taken",
     "ImageEnergyConfig.spacing = 2.0 (was 1.0)": "dev small: the same Dice (dynamic 0.9535 / 0.9538, gradient "
                                                  "0.9194 / 0.9193), fewer samples",
     "ImageEnergyConfig sigmas, k_ext": "MNI x = 0..6 (issues 4-5, before this split)",

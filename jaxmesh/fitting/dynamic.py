@@ -73,19 +73,8 @@ class DynamicConfig(FitConfig, DynamicsConfig):
         The closing relaxation (:func:`jaxmesh.fitting.relax.relax`; ``relax_ks=None`` turns it off).
     tol : float or None
         Deprecated name of ``speed_tol``.
-
-    Notes
-    -----
-    ``k_reg`` defaults to 0.35 here (0.2 in :class:`jaxmesh.fitting.common.ImageEnergyConfig`, the
-    gradient fit's): the stronger region term lets the tips of a start that is too short creep out
-    along the CC, where the edge force is zero (inside the bright band). Tuned on the dev split of
-    ``experiments/splits.py`` (116 fits): mean Dice 0.9519 / 0.9540 / 0.9540 and worst 0.822 / 0.843 /
-    0.845 at 0.2 / 0.35 / 0.5, the MNI slices' mean 0.9388 / 0.9385 / 0.9356; with a shape model
-    0.9566 / 0.9584 (worst 0.878 / 0.921) at 0.2 / 0.35. The gradient fit lost its worst dev case at
-    0.35 (0.824 -> 0.768), so it keeps 0.2.
     """
 
-    k_reg: float = 0.35
     tol: float | None = None
 
     def __post_init__(self):
