@@ -409,6 +409,39 @@ def test_cli_default_pipeline_missing_is_a_clear_error(tmp_path, backend, capsys
         assert callable(default_subject_fn())
 
 
+class _FlakyFuture:
+    """A finished future whose fetch fails ``fails`` times in the comm (as tornado's write assertion does)."""
+
+    key = "jaxmesh-cc-s1-x"
+
+    def __init__(self, fails, status="finished"):
+        self.fails, self.status, self.calls = fails, status, 0
+
+    def result(self, timeout=None):
+        self.calls += 1
+        if self.calls <= self.fails:
+            raise AssertionError
+        return "the record"
+
+    def exception(self, timeout=None):
+        self.calls += 1
+        return ValueError("bad input")
+
+
+def test_a_failed_fetch_is_retried_in_the_callers_thread_and_then_raised(monkeypatch):
+    """The runner fetches each result itself: a comm failure is retried, a persistent one raised, never hung."""
+    from jaxmesh.cohort import runner
+
+    monkeypatch.setattr(runner.time, "sleep", lambda s: None)
+    fut = _FlakyFuture(fails=runner.FETCH_ATTEMPTS - 1)
+    assert runner._fetch(fut) == "the record" and fut.calls == runner.FETCH_ATTEMPTS
+    with pytest.raises(RuntimeError, match=f"jaxmesh-cc-s1-x failed {runner.FETCH_ATTEMPTS} times"):
+        runner._fetch(_FlakyFuture(fails=runner.FETCH_ATTEMPTS))
+    err = runner._fetch(_FlakyFuture(fails=0, status="error"))  # a task's own error is its result, once
+    assert isinstance(err, ValueError) and str(err) == "bad input"
+    assert isinstance(runner._fetch(_FlakyFuture(fails=0, status="cancelled")), RuntimeError)
+
+
 def test_local_cluster_in_process(tmp_path, backend):
     """workers=0 (the default for a single input): the same path on one in-process worker thread."""
     paths = make_inputs(tmp_path / "in", backend, ["solo"])

@@ -209,7 +209,15 @@ def _count_workers(client) -> int:
 
 
 def _run_tasks(client, tasks, pending, records, subject_fn, retries, timeout, bar):
-    """``client.map`` the pending tasks and fill ``records`` as they complete (any order)."""
+    """``client.map`` the pending tasks and fill ``records`` as they complete (any order).
+
+    ``as_completed`` only waits for the tasks' states; each result is then fetched here, in the
+    calling thread (:func:`_fetch`). With ``with_results=True`` distributed fetches inside its own
+    tracking coroutine, and an exception there other than a cancellation (e.g. tornado's
+    ``AssertionError`` in a comm write, dask/distributed#4742) ends that coroutine without
+    queueing the future, so the loop below would wait for ever. Fetched here, such a failure is
+    retried (:data:`FETCH_ATTEMPTS`) and, if it persists, raised.
+    """
     from distributed import as_completed
 
     token = uuid.uuid4().hex[:8]
@@ -218,21 +226,42 @@ def _run_tasks(client, tasks, pending, records, subject_fn, retries, timeout, ba
                          retries=retries)
     where = dict(zip(keys, pending))
     try:
-        # with_results: the records come back as the tasks finish, not one round trip per result
-        for fut, res in as_completed(futures, with_results=True, raise_errors=False, timeout=timeout):
+        for fut in as_completed(futures, timeout=timeout):
             i = where[fut.key]
             task = tasks[i]
-            if isinstance(res, SubjectRecord):
-                rec = res
-            else:  # an error (res is then an exc_info tuple) or a cancellation: one more round trip
-                exc = res if isinstance(res, BaseException) else fut.exception(timeout=60)
-                rec = error_record(task.subject, task.input, _task_error(exc, retries))
+            res = _fetch(fut)
+            rec = res if isinstance(res, SubjectRecord) else error_record(task.subject, task.input,
+                                                                          _task_error(res, retries))
             fut.release()
             records[i] = rec
             bar.update(rec.ok)
     except BaseException:
         client.cancel(futures)
         raise
+
+
+#: How often :func:`_fetch` tries to bring back a finished task's result before it raises.
+FETCH_ATTEMPTS = 3
+
+
+def _fetch(fut):
+    """A completed future's result, or its exception (a task error or a cancellation), fetched in this thread.
+
+    A failure of the fetch itself (the comm, not the task) is retried up to :data:`FETCH_ATTEMPTS`
+    times, with a short pause; the task is not rerun.
+    """
+    from distributed.comm import CommClosedError
+
+    last = None
+    for attempt in range(FETCH_ATTEMPTS):
+        if fut.status == "cancelled":
+            return RuntimeError("the task was cancelled (its worker left, or the scheduler cancelled it)")
+        try:
+            return fut.result(timeout=60) if fut.status == "finished" else fut.exception(timeout=60)
+        except (AssertionError, OSError, CommClosedError) as e:  # the fetch failed, not the task
+            last = e
+            time.sleep(0.2 * (attempt + 1))
+    raise RuntimeError(f"fetching the result of {fut.key} failed {FETCH_ATTEMPTS} times: {one_line(last)}") from last
 
 
 def _task_error(exc, retries) -> str:
