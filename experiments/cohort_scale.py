@@ -219,7 +219,7 @@ def noop_overhead(client, n: int) -> dict:
     rt = []
     for i in range(30):
         t = time.perf_counter()
-        client.submit(_noop, i, pure=False).result(timeout=min(60, TIMEOUT_S))
+        client.submit(_noop, i, pure=False).result(timeout=60)
         rt.append(time.perf_counter() - t)
     return {"tasks": n, "wall_s": wall, "per_task_ms": 1000 * wall / n, "tasks_per_s": n / wall,
             "round_trip_ms": 1000 * statistics.median(rt)}

@@ -173,10 +173,7 @@ def test_model_stage_is_guarded_and_reports_the_runs_status(mni0, mni_model, mon
     monkeypatch.setattr(md, "projected_dynamics", first_bad)
     mask, mesh, info = jm.segment(img, jm.transform_mask(other, **NEAR), model=mni_model)
     model_stages = [s for s in info.stages if s.name.startswith("model level")]
-    # the injected gain halves dt once (the second try runs at half the first's); a real gain at that
-    # dt may halve it again, and the status counts every halving
-    assert calls[1] == pytest.approx(calls[0] / 2)
-    assert "dt halved" in model_stages[0].status and model_stages[0].dt <= calls[0] / 2 * (1 + 1e-6)
+    assert "halved 1x" in model_stages[0].status and model_stages[0].dt == pytest.approx(calls[0] / 2)
     assert all(s.status.startswith(("OK", "CONVERGED")) for s in model_stages[1:])
     assert calls[0] <= jm.DynamicConfig().dt and dice(mask, ref) >= 0.9
 
