@@ -13,6 +13,7 @@ of date (the test suite runs it).
 from __future__ import annotations
 
 import argparse
+import json
 import re
 import sys
 from pathlib import Path
@@ -231,6 +232,22 @@ def build() -> str:
               "(`lax.map`, the default) and vectorised (`vmap`) against `jm.segment(..., method=\"gradient\")` one "
               "slice after another, side by side in one run.", "",
               "\n".join(line for line in bt.splitlines() if line.startswith("Command")), "", _tables(bt)[0], ""]
+    ce = _read("results/batch/ceiling.md")
+    cj = json.loads(_read("results/batch/ceiling.json"))
+    best = max(cj["summary"], key=lambda r: r["ceiling_r"])
+    parts += ["**The ceiling of any batch on this CPU.** `python experiments/batch_ceiling.py` "
+              "(results/batch/ceiling.md) measures, on the same slices one by one, the per-image numpy work "
+              "(meshing, fields, rasterising), a lower bound on the compiled work, and what `jax.vmap` over 64 "
+              "images does to the compiled dynamics' cost per image: each image still costs "
+              f"r = {cj['vmap'][0]['ratio']:.2f} of its one-by-one compiled time ({cj['vmap'][1]['ratio']:.2f} with "
+              "the fields cropped to a small window, so the fields' size is not the cause). "
+              "With today's per-image numpy work no batch can beat one by one by "
+              f"more than {best['ceiling_r']:.2f}x ({best['method']}), below the 3x target at B = 64. If the fields "
+              "and the rasterising also ran inside the batch's compiled program at no cost, leaving only the "
+              f"meshing in numpy, the bound would be {best['ceiling_meshing']:.2f}x: the target needs that, and "
+              "a batched fit whose Python orchestration costs almost nothing.", "",
+              "\n".join(line for line in ce.splitlines() if line.startswith("Command")), "", _tables(ce)[0], "",
+              _tables(ce)[1], ""]
 
     # cohorts on Dask ---------------------------------------------------------------------------
     c = _read("results/cohort/cohort_scale.md")

@@ -149,6 +149,19 @@ class FlakyOnce:
         return self.fn(input_path, subject_dir, **kw)
 
 
+class SlowFor:
+    """A subject function that sleeps ``delay`` s before fitting the subjects named in ``slow`` (the
+    time-limit test), and behaves as ``fn`` for the others."""
+
+    def __init__(self, fn, slow, delay: float):
+        self.fn, self.slow, self.delay = fn, frozenset(slow), float(delay)
+
+    def __call__(self, input_path, subject_dir, **kw):
+        if Path(subject_dir).name in self.slow:
+            time.sleep(self.delay)
+        return self.fn(input_path, subject_dir, **kw)
+
+
 @dataclasses.dataclass(frozen=True)
 class Backend:
     """A subject function and the volumes it fits: the tests run once per backend.

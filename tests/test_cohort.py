@@ -314,6 +314,38 @@ def test_unexpected_errors_are_retried_by_the_scheduler(tmp_path, client, backen
     assert res.records[0].error == "RuntimeError: transient fault injected by the test (after 0 retries)"
 
 
+def test_time_limit_turns_unfinished_subjects_into_error_rows_and_a_rerun_resumes_them(tmp_path, client, backend):
+    """Past ``time_limit`` the unfinished subjects are error rows, both tables are written, the finished
+    subjects keep their markers, and a rerun fits only the unfinished ones."""
+    warm = make_inputs(tmp_path / "warm", backend, ["w1", "w2"])
+    assert run(client, warm, tmp_path / "warm_out", backend.fn).n_ok == 2  # both workers have imported the fit
+    # the quick ones first: each worker runs its tasks in submission order, so none waits behind a slow one
+    paths = make_inputs(tmp_path / "in", backend, ["q1", "q2", "slow1", "slow2"])
+    out = tmp_path / "out"
+    t0 = time.perf_counter()
+    res = run(client, paths, out, helpers.SlowFor(backend.fn, {"slow1", "slow2"}, delay=12.0), time_limit=4.0)
+    assert time.perf_counter() - t0 < 11.0  # it did not wait for the slow ones
+    assert [r.status for r in res.records] == ["ok", "ok", "error", "error"]
+    assert "not finished within the time limit of 4 s" in res.records[2].error
+    rows = read_csv(out / "measures.csv")
+    assert [(r["subject"], r["status"]) for r in rows] == [("q1", "ok"), ("q2", "ok"), ("slow1", "error"),
+                                                           ("slow2", "error")]
+    assert [r["subject"] for r in read_csv(out / "thickness.csv")] == ["q1", "q2", "slow1", "slow2"]
+    assert (out / "q1" / MARKER).exists() and not (out / "slow1" / MARKER).exists()
+    log = tmp_path / "log"
+    log.mkdir()
+    res = run(client, paths, out, helpers.Counted(backend.fn, log))
+    assert helpers.calls(log) == {"slow1": 1, "slow2": 1}
+    assert res.n_ok == 4 and res.n_resumed == 2
+    time.sleep(max(0.0, 12.5 - (time.perf_counter() - t0)))  # the cancelled sleeps end before the next test
+
+
+@pytest.mark.parametrize("limit", [0, -1.0, float("nan"), float("inf"), "60", True])
+def test_bad_time_limit_is_a_one_line_error(tmp_path, limit):
+    with pytest.raises(ValueError, match=r"time_limit \(--time-limit\) .* must be a positive number of seconds"):
+        run_cohort([tmp_path], tmp_path / "out", time_limit=limit)
+
+
 def test_studio_correction_is_reported_and_kept(tmp_path, client, backend):
     paths = make_inputs(tmp_path / "in", backend, ["a", "b", "c"])
     out = tmp_path / "out"
@@ -360,6 +392,14 @@ def test_cli_exit_codes(tmp_path, client, backend, monkeypatch, capsys):
     lst.write_text("\n".join(str(p) for p in good) + "\n")
     assert cli.main(["cc", "--list", str(lst), "--out", str(out), *sched]) == 0
     assert "0 fitted, 2 resumed" in capsys.readouterr().out
+    # --time-limit: a subject still running then is an error row, and the run exits 0
+    monkeypatch.setattr("jaxmesh.cohort.runner.default_subject_fn", lambda: helpers.SlowFor(backend.fn, {"g2"}, 6.0))
+    t0 = time.perf_counter()
+    assert cli.main(["cc", "--list", str(lst), "--out", str(out), "--force", "--time-limit", "2", *sched]) == 0
+    o = capsys.readouterr()
+    assert "1 of 2 subjects ok; 1 failed" in o.out and "g2: not finished within the time limit of 2 s" in o.err
+    time.sleep(max(0.0, 6.5 - (time.perf_counter() - t0)))  # the cancelled sleep ends on its worker
+    monkeypatch.setattr("jaxmesh.cohort.runner.default_subject_fn", lambda: backend.fn)
 
     # a single bad volume alone: 2, with its one-line error
     assert cli.main(["cc", str(bad), "--out", str(tmp_path / "o1"), *sched]) == 2
@@ -384,6 +424,7 @@ def test_cli_exit_codes(tmp_path, client, backend, monkeypatch, capsys):
         ([str(good[0]), "--out", o3, "--preset", "fast", *sched], "add --method gradient or drop --preset"),
         ([str(good[0]), "--out", o3, "--model", str(tmp_path / "no.npz"), *sched], "--model .* is not a file"),
         ([str(good[0]), "--out", o3, "--pixel-mm", "0", *sched], "--pixel-mm 0.0 must be a positive number"),
+        ([str(good[0]), "--out", o3, "--time-limit", "-5", *sched], r"\(--time-limit\) -5.0 must be a positive"),
         ([str(tmp_path / "in"), "--out", str(tmp_path / "in"), *sched], "is also the output folder"),
         ([str(backend.write_volume(tmp_path / "o4" / "x" / "x.nii.gz")), "--out", str(tmp_path / "o4"), *sched],
          "lies inside the output folder .*o4/x' of subject 'x'; choose another --out"),

@@ -23,6 +23,8 @@ single input runs in this process), or on an existing cluster with --scheduler (
 dask worker, or dask-jobqueue on SLURM/PBS). A rerun skips subjects whose outputs are complete
 and valid for the same input and options, and redoes half-written ones; --force redoes all.
 Studio corrections (*_corrected with an edit record) are kept and their measures reported.
+With --time-limit SECONDS the subjects still unfinished then are cancelled and reported as error
+rows, the tables are written, and a rerun resumes them.
 
 Exit status: 0 when the run finished (error rows are counted in the summary line); 2 when the
 arguments are bad or every input failed."""
@@ -49,6 +51,9 @@ def add_cc_parser(sub, *, presets=("default",)) -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="refit every subject, even complete ones")
     p.add_argument("--retries", type=int, default=2,
                    help="scheduler retries of a task that raised an unexpected error (default 2)")
+    p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                   help="stop after this long: unfinished subjects become error rows, the tables are written, and a "
+                        "rerun resumes them (default: no limit)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.set_defaults(func=cmd_cc)
     return p
@@ -66,7 +71,7 @@ def cmd_cc(args) -> int:
     result = run_cohort(args.inputs, args.out, list_file=args.list_file, model=args.model, method=args.method,
                         preset=args.preset, pixel_mm=args.pixel_mm, init_mask=args.init_mask, workers=args.workers,
                         scheduler=args.scheduler, force=args.force, retries=args.retries,
-                        progress=not args.no_progress)
+                        progress=not args.no_progress, time_limit=args.time_limit)
     if result.n_ok == 0:
         first = next(r for r in result.records if not r.ok)
         if len(result.records) == 1:

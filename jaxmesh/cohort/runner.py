@@ -105,7 +105,7 @@ def _check_options(method, preset, pixel_mm, model, init_mask, out):
 
 def run_cohort(inputs=(), out="cc-out", *, list_file=None, subject_fn=None, model=None, method="dynamic",
                preset="default", pixel_mm=1.0, init_mask=None, workers=None, scheduler=None, client=None,
-               force=False, retries=2, progress=True, timeout=None) -> CohortResult:
+               force=False, retries=2, progress=True, timeout=None, time_limit=None) -> CohortResult:
     """Fit every input (one Dask task a subject), resume finished ones, write the two CSVs.
 
     Parameters
@@ -138,7 +138,12 @@ def run_cohort(inputs=(), out="cc-out", *, list_file=None, subject_fn=None, mode
         Draw the progress bar on stderr.
     timeout : float or None
         Seconds to wait for all tasks; past it the remaining tasks are cancelled and TimeoutError
-        is raised (a guard for tests and scripts; the CLI waits).
+        is raised (a guard for tests and scripts) and no table is written.
+    time_limit : float or None
+        Seconds the run may take for its pending subjects (``jaxmesh cc --time-limit``); past it the
+        unfinished ones are cancelled and become error rows that say so, and both tables are
+        written. Subjects that finished keep their outputs, and a rerun resumes the rest. None: no
+        limit.
 
     Returns
     -------
@@ -152,6 +157,10 @@ def run_cohort(inputs=(), out="cc-out", *, list_file=None, subject_fn=None, mode
     t0 = time.perf_counter()
     out = Path(os.path.abspath(out))
     _check_options(method, preset, pixel_mm, model, init_mask, out)
+    if time_limit is not None and (isinstance(time_limit, bool) or not isinstance(time_limit, (int, float))
+                                   or not math.isfinite(time_limit) or time_limit <= 0):
+        raise ValueError(f"time_limit (--time-limit) {time_limit!r} must be a positive number of seconds; "
+                         "give e.g. 3600, or leave it out for no limit")
     if subject_fn is None:  # imported now, so a missing pipeline fails here, not once per subject on the workers
         subject_fn = default_subject_fn()
     paths = discover_inputs(inputs, list_file, exclude=out)
@@ -186,14 +195,14 @@ def run_cohort(inputs=(), out="cc-out", *, list_file=None, subject_fn=None, mode
     if pending:
         if client is not None:
             n_workers = _count_workers(client)
-            _run_tasks(client, tasks, pending, records, subject_fn, retries, timeout, bar)
+            _run_tasks(client, tasks, pending, records, subject_fn, retries, timeout, bar, time_limit)
         else:
             from .cluster import default_workers, open_client
 
             in_process = scheduler is None and (default_workers(len(pending)) if workers is None else workers) == 0
             with open_client(workers=workers, scheduler=scheduler, n_tasks=len(pending)) as own:
                 n_workers = _count_workers(own)
-                _run_tasks(own, tasks, pending, records, subject_fn, retries, timeout, bar)
+                _run_tasks(own, tasks, pending, records, subject_fn, retries, timeout, bar, time_limit)
     final = []
     for task, rec in zip(tasks, records):
         corr = find_correction(task.subject_dir) if rec.ok else None
@@ -208,7 +217,7 @@ def _count_workers(client) -> int:
     return len(client.scheduler_info(n_workers=-1).get("workers", {}))
 
 
-def _run_tasks(client, tasks, pending, records, subject_fn, retries, timeout, bar):
+def _run_tasks(client, tasks, pending, records, subject_fn, retries, timeout, bar, time_limit):
     """``client.map`` the pending tasks and fill ``records`` as they complete (any order).
 
     ``as_completed`` only waits for the tasks' states; each result is then fetched here, in the
@@ -217,6 +226,9 @@ def _run_tasks(client, tasks, pending, records, subject_fn, retries, timeout, ba
     ``AssertionError`` in a comm write, dask/distributed#4742) ends that coroutine without
     queueing the future, so the loop below would wait for ever. Fetched here, such a failure is
     retried (:data:`FETCH_ATTEMPTS`) and, if it persists, raised.
+
+    Past ``time_limit`` (if it comes before ``timeout``) the unfinished tasks are cancelled and
+    their records are error rows; past ``timeout`` TimeoutError is raised.
     """
     from distributed import as_completed
 
@@ -225,8 +237,9 @@ def _run_tasks(client, tasks, pending, records, subject_fn, retries, timeout, ba
     futures = client.map(fit_subject, [tasks[i] for i in pending], subject_fn=subject_fn, key=keys,
                          retries=retries)
     where = dict(zip(keys, pending))
+    limited = time_limit is not None and (timeout is None or time_limit <= timeout)
     try:
-        for fut in as_completed(futures, timeout=timeout):
+        for fut in as_completed(futures, timeout=time_limit if limited else timeout):
             i = where[fut.key]
             task = tasks[i]
             res = _fetch(fut)
@@ -235,6 +248,16 @@ def _run_tasks(client, tasks, pending, records, subject_fn, retries, timeout, ba
             fut.release()
             records[i] = rec
             bar.update(rec.ok)
+    except TimeoutError:
+        client.cancel(futures)
+        if not limited:
+            raise
+        for i in pending:
+            if records[i] is None:
+                records[i] = error_record(tasks[i].subject, tasks[i].input,
+                                          f"not finished within the time limit of {time_limit:g} s (cancelled); "
+                                          "rerun to resume it, or allow more time")
+                bar.update(False)
     except BaseException:
         client.cancel(futures)
         raise
