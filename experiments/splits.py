@@ -87,8 +87,10 @@ TUNED = {
     "ImageEnergyConfig.k_reg = 0.2 (was 0.05)": "dev small: dynamic mean Dice 0.933 -> 0.954 (0.1, 0.2, 0.3, 0.5 "
                                                 "tried on the hard cases); 0.35 for the dynamic fit, on every "
                                                 "dev case and start: mean Dice 0.9519 -> 0.9540, worst 0.822 -> "
-                                                "0.843, but the MNI x = 0, 3, 6 area bias +10.8 / +9.6 / +6.2 % "
-                                                "-> +12.0 / +13.8 / +9.2 %, so not taken",
+                                                "0.843, but the MNI x = 0, 3, 6 area bias (near starts, "
+                                                "experiments/measure_accuracy.py) +11.5 / +11.8 / +7.9 % -> "
+                                                "+12.0 / +13.8 / +9.2 %, so not taken (the trial compared with "
+                                                "+10.8 / +9.6 / +6.2 %, a table left from older code)",
     "ImageEnergyConfig.spacing = 2.0 (was 1.0)": "dev small: the same Dice (dynamic 0.9535 / 0.9538, gradient "
                                                  "0.9194 / 0.9193), fewer samples",
     "ImageEnergyConfig sigmas, k_ext": "MNI x = 0..6 (issues 4-5, before this split)",
@@ -96,6 +98,11 @@ TUNED = {
                                               "at every dt",
     "PoseGridConfig shift, shift_step, angles, scales, pose_steps": "MNI x = 0, 3, 6 (earlier issues); pose_steps "
                                                                     "= 0 lowered dev small 0.9535 -> 0.9488",
+    "PoseGridConfig.grid_sigma = 4.0 (coarse pose grid; was sigmas[0] = 3)": "every dev case and start, mean / "
+        "worst Dice: dynamic 0.9519 / 0.822 -> 0.9538 / 0.850, + model 0.9566 / 0.878 -> 0.9578 / 0.919, gradient "
+        "0.9475 / 0.824 -> 0.9491 / 0.838, + model 0.9545 / 0.798 -> 0.9566 / 0.877; the MNI Dice and area bias "
+        "unchanged (+6.78 -> +6.79 %); 5 and 6 px lost MNI x = 3 at 2 mm (0.28); the whole pose at 4 px (sigmas "
+        "(4, 2, 1)) lowered the MNI mean 0.9388 -> 0.9364 and lost MNI x = 6 at 4.5 px (0.66)",
     "DynamicsConfig steps = 150, relax_bound = 0.3, relax_ks, relax_rounds": "dev small (steps 150 / 250 / 400: "
                                                                              "0.9538 / 0.9539 / 0.9540; bound 0.2 / "
                                                                              "0.3 / none; 2 or 3 rounds)",

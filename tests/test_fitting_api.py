@@ -126,3 +126,43 @@ def test_pose_search_refines_the_grid(small_ribbon):
     coarse = pose_search(fields, cfg, small_ribbon, c0, [1.0], per_edge=2, refine=False)
     fine = pose_search(fields, cfg, small_ribbon, c0, [1.0], per_edge=2, refine=True)
     assert fine.energy <= coarse.energy + 1e-12 and fine.evaluated > coarse.evaluated
+
+
+def test_pose_search_coarse_grid_at_grid_sigma_fine_grid_at_sigmas0(small_ribbon, monkeypatch):
+    """The coarse grid reads the fields at ``grid_sigma``; the fine grid, the result's term and its energy are at
+    ``sigmas[0]``; ``grid_sigma=None`` runs the coarse grid at ``sigmas[0]`` too."""
+    from jaxmesh.fitting import common
+    from jaxmesh.fitting.common import FieldCache, boundary_energy
+
+    img = np.zeros((100, 100))
+    img[np.asarray(jm.rasterize(small_ribbon, (100, 100)))] = 1.0
+    mask = jm.transform_mask(img > 0, translation=(3.0, 2.0))
+    c0 = jnp.mean(small_ribbon.x, axis=0)
+    seen = []
+    orig = common.grid_search
+
+    def spy(fields, sigma, *a, **k):
+        seen.append(sigma)
+        return orig(fields, sigma, *a, **k)
+
+    monkeypatch.setattr(common, "grid_search", spy)
+    for grid_sigma, coarse_sigma in ((4.0, 4.0), (None, 3.0)):
+        cfg = jm.DynamicConfig(shift=4.0, angles=(0.0,), scales=(1.0,), k_reg=0.0, sigmas=(3.0, 1.0),
+                               grid_sigma=grid_sigma)
+        fields = FieldCache(cfg, img, mask, small_ribbon.x.dtype)
+        res = pose_search(fields, cfg, small_ribbon, c0, [1.0], per_edge=2, refine=True)
+        assert seen.pop() == coarse_sigma
+        at3 = fields.terms(3.0, small_ribbon, polarity=1.0, per_edge=2)
+        posed = pose_transform(small_ribbon.x, c0, jnp.asarray(res.pose, small_ribbon.x.dtype))
+        assert abs(float(boundary_energy(at3, posed)) - res.energy) <= 1e-5 * abs(res.energy)
+        assert ("intensity", 4.0) in fields._cache if grid_sigma else ("intensity", 4.0) not in fields._cache
+
+
+def test_grid_sigma_is_converted_with_pixel_mm_and_checked():
+    cfg = jm.DynamicConfig(pixel_mm=2.0).in_pixels()
+    assert cfg.grid_sigma == 2.0 and cfg.sigmas == (1.5, 1.0, 1.0)
+    assert jm.DynamicConfig(pixel_mm=8.0).in_pixels().grid_sigma == 1.0  # at least MIN_SIGMA
+    assert jm.DynamicConfig(grid_sigma=None, pixel_mm=2.0).in_pixels().grid_sigma is None
+    for bad in (0.0, -1.0, float("nan"), "4"):
+        with pytest.raises(ValueError, match="grid_sigma=.* must be a positive px value"):
+            jm.DynamicConfig(grid_sigma=bad)

@@ -5,7 +5,7 @@ A fit sees the image only through a boundary energy ``E(x)`` of the mesh's node 
 polarity-aware edge term (or paper eq. 3 along the polygon, or eq. 3 at the nodes) plus an optional
 region term, at a smoothing ``sigma`` that runs coarse to fine (:class:`FieldCache` computes each
 field once). Every method starts the same way (:func:`pose_search`): a grid over translation,
-rotation and scale of the starting mesh at the coarsest sigma, for the polarity :func:`choose_polarity` picks.
+rotation and scale of the starting mesh at a wide sigma, for the polarity :func:`choose_polarity` picks.
 """
 
 from __future__ import annotations
@@ -33,32 +33,10 @@ from ..image import (
     region_field,
 )
 
-__all__ = [
-    "GRID_PER_EDGE",
-    "IMAGE_TERMS",
-    "MIN_SIGMA",
-    "POLARITY_MARGIN",
-    "DynamicsConfig",
-    "FieldCache",
-    "FitConfig",
-    "GridResult",
-    "ImageEnergyConfig",
-    "Options",
-    "PoseGridConfig",
-    "SegmentInfo",
-    "Stage",
-    "TermSum",
-    "boundary_energy",
-    "boundary_energy_fn",
-    "check_inputs",
-    "choose_polarity",
-    "grid_energies",
-    "grid_search",
-    "polarity_candidates",
-    "pose_search",
-    "samples_per_edge",
-    "warn_renamed",
-]
+__all__ = ["GRID_PER_EDGE", "IMAGE_TERMS", "MIN_SIGMA", "POLARITY_MARGIN", "DynamicsConfig", "FieldCache",
+           "FitConfig", "GridResult", "ImageEnergyConfig", "Options", "PoseGridConfig", "SegmentInfo", "Stage",
+           "TermSum", "boundary_energy", "boundary_energy_fn", "check_inputs", "choose_polarity", "grid_energies",
+           "grid_search", "polarity_candidates", "pose_search", "samples_per_edge", "warn_renamed"]
 
 IMAGE_TERMS = ("polarity", "potential", "nodes")
 
@@ -156,6 +134,10 @@ class PoseGridConfig(Options):
         Scale factors.
     pose_steps : int
         Steps of pose dynamics after the grid (:func:`jaxmesh.fitting.posing.find_pose`; 0: none).
+    grid_sigma : float or None
+        Smoothing of the coarse grid, px (mm with ``pixel_mm``, as ``sigmas``): a wider capture range
+        than ``sigmas[0]``, at which the finer grid around its best pose and the pose dynamics run.
+        None: ``sigmas[0]``.
     """
 
     shift: float = 16.0
@@ -163,9 +145,13 @@ class PoseGridConfig(Options):
     angles: tuple[float, ...] = (-10.0, -5.0, 0.0, 5.0, 10.0)
     scales: tuple[float, ...] = (0.9, 1.0, 1.1, 1.25)
     pose_steps: int = 300
+    grid_sigma: float | None = 4.0
 
     def __post_init__(self):
         self.check_positive("shift_step")
+        if self.grid_sigma is not None and not (isinstance(self.grid_sigma, (int, float, np.number))
+                                                and np.isfinite(self.grid_sigma) and self.grid_sigma > 0):
+            raise ValueError(f"grid_sigma={self.grid_sigma!r} must be a positive px value, or None for sigmas[0]")
         if not (np.isfinite(self.shift) and self.shift >= 0):
             raise ValueError(f"shift={self.shift!r} must be a finite number >= 0 (px)")
         if not self.angles or not self.scales or any(not s > 0 for s in self.scales):
@@ -230,16 +216,17 @@ class FitConfig(ImageEnergyConfig, PoseGridConfig):
     def in_pixels(self):
         """This configuration with its mm lengths in px of a ``pixel_mm`` image (and ``pixel_mm=None``).
 
-        ``sigmas`` (at least :data:`MIN_SIGMA` px), ``shift`` and ``shift_step`` are divided by
-        ``pixel_mm``; idempotent, and the identity for ``pixel_mm`` None or 1.
+        ``sigmas`` and ``grid_sigma`` (at least :data:`MIN_SIGMA` px), ``shift`` and ``shift_step`` are
+        divided by ``pixel_mm``; idempotent, and the identity for ``pixel_mm`` None or 1.
         """
         p = self.pixel_mm
         if p is None:
             return self
         if p == 1.0:
             return dataclasses.replace(self, pixel_mm=None)
+        grid_sigma = None if self.grid_sigma is None else max(self.grid_sigma / p, MIN_SIGMA)
         return dataclasses.replace(self, pixel_mm=None, sigmas=tuple(max(s / p, MIN_SIGMA) for s in self.sigmas),
-                                   shift=self.shift / p, shift_step=self.shift_step / p)
+                                   grid_sigma=grid_sigma, shift=self.shift / p, shift_step=self.shift_step / p)
 
     def alias(self, old: str, new: str):
         """Map a deprecated field onto its new name (warns), then clear it (so ``replace`` keeps the new one)."""
@@ -573,23 +560,27 @@ def grid_search(fields, sigma, mesh, c0, grid, polarities, per_edge) -> GridResu
     return GridResult(float(seen[pol][k]), pol, np.asarray(grid[k]), terms[pol], len(grid) * len(polarities))
 
 
-#: Boundary samples per polygon edge of the coarse pose grid. At the coarsest sigma (3 px) one
-#: sample per edge (edges of 3-4 px) resolves the field at half the cost of the fits' two; the grid
-#: is most of a fit's time. Tuned on dev (every case and start of ``experiments/splits.py``): the
-#: same best pose as at two samples per edge on 114 of 116, the other two one angle step apart
-#: (MNI x = 6, noise and blur, near start), which the fine grid and the pose dynamics then refine.
+#: Boundary samples per polygon edge of the coarse pose grid. At its wide sigma (``grid_sigma``,
+#: 4 px; 3 px when tuned) one sample per edge (edges of 3-4 px) resolves the field at half the cost
+#: of the fits' two; the grid is most of a fit's time. Tuned on dev at 3 px (every case and start of
+#: ``experiments/splits.py``): the same best pose as at two samples per edge on 114 of 116, the other
+#: two one angle step apart (MNI x = 6, noise and blur, near start), which the fine grid and the pose
+#: dynamics then refine.
 GRID_PER_EDGE = 1
 
 
 def pose_search(fields, cfg, mesh, c0, candidates, *, per_edge, refine: bool) -> GridResult:
-    """The first stage of every fit: the pose grid at ``cfg.sigmas[0]`` over the polarity candidates,
-    sampled at :data:`GRID_PER_EDGE` per edge, then (``refine``) a finer grid around the best pose
-    for the chosen polarity, at ``per_edge``. The result's term is at ``per_edge``."""
+    """The first stage of every fit: the coarse pose grid at ``cfg.grid_sigma`` (``sigmas[0]`` if None)
+    over the polarity candidates, sampled at :data:`GRID_PER_EDGE` per edge, then (``refine``) a finer
+    grid around the best pose (which it includes) for the chosen polarity, at ``sigmas[0]`` and
+    ``per_edge``. The result's term and energy are at ``sigmas[0]`` and ``per_edge``."""
     coarse = min(int(per_edge), GRID_PER_EDGE)
-    best = grid_search(fields, cfg.sigmas[0], mesh, c0, cfg.coarse_grid(), candidates, coarse)
+    sigma = cfg.sigmas[0]
+    grid_sigma = sigma if cfg.grid_sigma is None else float(cfg.grid_sigma)
+    best = grid_search(fields, grid_sigma, mesh, c0, cfg.coarse_grid(), candidates, coarse)
     term, energy = best.term, best.energy
-    if coarse != per_edge:  # the chosen pose's energy at the fits' own sampling
-        term = fields.terms(cfg.sigmas[0], mesh, polarity=best.polarity, per_edge=per_edge)
+    if coarse != per_edge or grid_sigma != sigma:  # the chosen pose's energy at the fits' own sigma and sampling
+        term = fields.terms(sigma, mesh, polarity=best.polarity, per_edge=per_edge)
         energy = float(boundary_energy(term, pose_transform(mesh.x, c0, to_device(best.pose, mesh.x.dtype))))
     if not refine:
         return GridResult(energy, best.polarity, best.pose, term, best.evaluated)

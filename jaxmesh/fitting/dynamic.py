@@ -6,7 +6,8 @@ The paper's physics end to end:
    as a rough location, size and shape only.
 2. **Pose search** (:func:`jaxmesh.fitting.common.pose_search`). A coarse grid over
    translation, rotation and scale of the starting mesh keeps the pose with the lowest
-   boundary energy at the coarsest smoothing (``sigmas[0]``), then a finer grid around it.
+   boundary energy at a wide smoothing (``grid_sigma``, 4 px at 1 mm/px), then a finer grid
+   around it at the coarsest smoothing of the fit (``sigmas[0]``).
    This gives the capture range for starts that are several px off, rotated or 10% too
    small; image forces alone reach only a few sigma.
 3. **Pose dynamics** (sec. 3.3). The mesh moves as a rigid body under the net

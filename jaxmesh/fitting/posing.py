@@ -1,7 +1,7 @@
 """The pose stage every fit starts with: the pose grid, then pose dynamics (paper sec. 3.3).
 
 :func:`find_pose` runs :func:`jaxmesh.fitting.common.pose_search` (a coarse grid over translation,
-rotation and scale at the coarsest sigma, for the polarity :func:`~jaxmesh.fitting.common.choose_polarity`
+rotation and scale at the grid's own, wider sigma, for the polarity :func:`~jaxmesh.fitting.common.choose_polarity`
 picks, then a finer grid around the best pose) and then :func:`pose_dynamics`: the mesh moves as a
 rigid body with scale under the net translation force, torque and dilation of its image forces (the
 rotation and translation forces of Fig. 10 and global rest-length actuation, ``r = S r_old``), in the
@@ -51,7 +51,8 @@ def pose_dynamics(term, x0, c0, mass, q0, dt, gamma, steps_arr):
 
 
 def find_pose(fields, cfg, mesh, c0, candidates, *, per_edge):
-    """The pose grid (coarse, then fine) and ``cfg.pose_steps`` steps of :func:`pose_dynamics`, at ``sigmas[0]``.
+    """The pose grid (coarse at ``grid_sigma``, then fine) and ``cfg.pose_steps`` steps of :func:`pose_dynamics`,
+    at ``sigmas[0]``.
 
     Returns
     -------
@@ -67,7 +68,8 @@ def find_pose(fields, cfg, mesh, c0, candidates, *, per_edge):
     """
     best = pose_search(fields, cfg, mesh, c0, candidates, per_edge=per_edge, refine=True)
     q, energy = np.asarray(best.pose, np.float64), best.energy
-    stages = [Stage(name="pose grid", sigma=cfg.sigmas[0], steps=best.evaluated, status="OK", energy=energy)]
+    stages = [Stage(name="pose grid", sigma=cfg.sigmas[0], steps=best.evaluated, status="OK", energy=energy,
+                    details=dict(grid_sigma=cfg.sigmas[0] if cfg.grid_sigma is None else float(cfg.grid_sigma)))]
     if cfg.pose_steps:
         dt_ = mesh.x.dtype
         q_dyn = np.asarray(pose_dynamics(best.term, mesh.x, c0, mesh.mass, to_device(q, dt_), to_device(0.5, dt_),
