@@ -47,6 +47,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import splits  # noqa: E402
 
 import jaxmesh as jm  # noqa: E402
+from jaxmesh.bench import median_time  # noqa: E402
 from jaxmesh.fitting import common  # noqa: E402
 from jaxmesh.io import atomic_write  # noqa: E402
 from jaxmesh.meshing import mesh_from_mask, rasterize  # noqa: E402
@@ -90,15 +91,6 @@ def blocked_seconds(run):
     return sum(v[2] for (file, _, name), v in st.stats.items() if name == "_value" and file.endswith("array.py"))
 
 
-def median_time(run, repeats):
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        run()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
-
-
 def per_slice(items, method, repeats):
     """One row per slice: total, numpy and blocked (compiled lower bound) seconds."""
     rows = []
@@ -116,7 +108,7 @@ def per_slice(items, method, repeats):
         finally:
             common.FieldCache.get = orig_get
         keys = sorted(set(keys))
-        total = median_time(lambda: fit(img, init, method), repeats)
+        total = median_time(lambda: fit(img, init, method), repeats, warmup=False)
         blocked = float(np.median([blocked_seconds(lambda: fit(img, init, method)) for _ in range(repeats)]))
         parts = np.median([numpy_part(img, init, keys, mesh) for _ in range(repeats)], axis=0)
         rows.append(dict(slice=name, method=method, total=total, numpy=float(parts.sum()), meshing=float(parts[0]),
@@ -160,8 +152,8 @@ def vmap_ratio(item, batch=64, crop=None):
     jax.block_until_ready(many(*stack))
     singles, batched = [], []
     for _ in range(ROUNDS):  # alternated, so that a change in the machine's load hits both alike
-        singles.append(median_time(lambda: jax.block_until_ready(one(mesh, (term,))), 1))
-        batched.append(median_time(lambda: jax.block_until_ready(many(*stack)), 1) / batch)
+        singles.append(median_time(lambda: jax.block_until_ready(one(mesh, (term,))), 1, warmup=False))
+        batched.append(median_time(lambda: jax.block_until_ready(many(*stack)), 1, warmup=False) / batch)
     single, per_image = float(np.median(singles)), float(np.median(batched))
     return dict(field=f"{image.shape[0]} x {image.shape[1]} px", single_ms=1e3 * single, vmap_ms=1e3 * per_image,
                 ratio=per_image / single)

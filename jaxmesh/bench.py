@@ -37,11 +37,13 @@ import numpy as np
 
 from .simulate import LADDER_MIN_MEDIAL
 
-__all__ = ["main"]
+__all__ = ["main", "median_time"]
 
 
-def _median_time(fn, repeats):
-    fn()  # compile / warm up
+def median_time(fn, repeats, *, warmup=True):
+    """Median wall seconds of ``repeats`` calls of ``fn()`` (after one untimed call if ``warmup``)."""
+    if warmup:
+        fn()  # compile / warm up
     ts = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -131,16 +133,16 @@ def bench_sizes(sizes, quick):
         steps = int(max(200 if quick else 1000, (2e5 if quick else 2e7) / s))
         reps = 3 if quick else 7
         dt, kv = 0.02, 0.1
-        t_lad = _median_time(
+        t_lad = median_time(
             lambda: jm.simulate(mesh, dt=dt, steps=steps, kv=kv, structured=True).x.block_until_ready(), reps)
-        t_gen = _median_time(
+        t_gen = median_time(
             lambda: jm.simulate(mesh, dt=dt, steps=steps, kv=kv, structured=False).x.block_until_ready(), reps)
         t_def = t_lad if m >= LADDER_MIN_MEDIAL else t_gen
         args = _np_args(mesh)
         np_steps = max(20, steps // 20)
-        t_np = _median_time(lambda: numpy_loop(*args, kv, dt, np_steps), max(1, reps // 2)) * steps / np_steps
+        t_np = median_time(lambda: numpy_loop(*args, kv, dt, np_steps), max(1, reps // 2)) * steps / np_steps
         if numba_loop is not None:
-            t_nb = _median_time(lambda: numba_loop(*args, np.float32(kv), np.float32(dt), steps), reps)
+            t_nb = median_time(lambda: numba_loop(*args, np.float32(kv), np.float32(dt), steps), reps)
         else:
             t_nb = float("nan")
         per = 1e9 / (steps * s)
@@ -164,7 +166,7 @@ def bench_batch(batches, quick, m=25):
         batch = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (b,) + a.shape), base)
         batch = dataclasses.replace(batch, x=x)
         run = jax.jit(jax.vmap(lambda mm: jm.simulate(mm, dt=0.02, steps=steps, kv=0.1).x))
-        t = _median_time(lambda: run(batch).block_until_ready(), 3 if quick else 5)
+        t = median_time(lambda: run(batch).block_until_ready(), 3 if quick else 5)
         rows.append(dict(B=b, M=m, steps=steps, seconds=t, mesh_steps_per_s=b * steps / t,
                          ns_per_spring_update=t * 1e9 / (b * steps * base.n_springs)))
     return rows
@@ -183,8 +185,8 @@ def bench_grad(quick, m=100):
 
         fwd = jax.jit(loss)
         grd = jax.jit(jax.grad(loss))
-        t_f = _median_time(lambda: fwd(mesh.rest).block_until_ready(), 3 if quick else 5)
-        t_g = _median_time(lambda: grd(mesh.rest).block_until_ready(), 3 if quick else 5)
+        t_f = median_time(lambda: fwd(mesh.rest).block_until_ready(), 3 if quick else 5)
+        t_g = median_time(lambda: grd(mesh.rest).block_until_ready(), 3 if quick else 5)
         mem_f = fwd.lower(mesh.rest).compile().memory_analysis().temp_size_in_bytes
         mem_g = grd.lower(mesh.rest).compile().memory_analysis().temp_size_in_bytes
         rows.append(dict(M=m, steps=steps, checkpoint=ckpt, forward_s=t_f, grad_s=t_g, ratio=t_g / t_f,
@@ -233,7 +235,7 @@ def bench_scene_terms(quick):
     ]
     rows = []
     for name, kw in scenes:
-        t = _median_time(lambda kw=kw: jm.simulate(mesh, dt=0.05, steps=steps, **kw).x.block_until_ready(),
+        t = median_time(lambda kw=kw: jm.simulate(mesh, dt=0.05, steps=steps, **kw).x.block_until_ready(),
                          3 if quick else 9)
         rows.append(dict(scene=name, steps=steps, us_per_step=1e6 * t / steps))
     base = rows[0]["us_per_step"]
@@ -277,7 +279,7 @@ def bench_regional_subsets(quick):
         theta = initial_theta(prep, ())
         prob = make_problem(prep, 1.0)
         vg = jax.jit(jax.value_and_grad(lambda th, prob=prob: energy(th, prob, prep.base.x)[0]))
-        t = _median_time(lambda: vg(theta)[0].block_until_ready(), 5 if quick else 21)
+        t = median_time(lambda: vg(theta)[0].block_until_ready(), 5 if quick else 21)
         row = dict(active=name, models=len(prep.shape.basis.keys), modes=prep.shape.n_modes,
                    ms_per_value_and_grad=1e3 * t)
         if levels is not None:  # the whole fit (pose and modes), with its early stop
@@ -345,7 +347,7 @@ def _bench_accuracy(quick, T, grid, ref_dt):
                     def run(dt=dt, steps=steps, integ=integ):
                         return jm.simulate(mesh, dt=dt, steps=steps, integrator=integ, kv=kv, actuation=ramp)
 
-                    t = _median_time(lambda run=run: run().x.block_until_ready(), 3 if quick else 5)
+                    t = median_time(lambda run=run: run().x.block_until_ready(), 3 if quick else 5)
                     err = float(np.sqrt(np.mean(np.sum((np.asarray(run().x, np.float64) - ref_x) ** 2, axis=1))))
                     status = "ok"
                 except (ValueError, FloatingPointError) as e:
