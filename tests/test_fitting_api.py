@@ -151,7 +151,7 @@ def test_pose_search_coarse_grid_at_grid_sigma_fine_grid_at_sigmas0(small_ribbon
                                grid_sigma=grid_sigma)
         fields = FieldCache(cfg, img, mask, small_ribbon.x.dtype)
         res = pose_search(fields, cfg, small_ribbon, c0, [1.0], per_edge=2, refine=True)
-        assert seen.pop() == coarse_sigma
+        assert seen.pop() == coarse_sigma == cfg.coarse_grid_sigma
         at3 = fields.terms(3.0, small_ribbon, polarity=1.0, per_edge=2)
         posed = pose_transform(small_ribbon.x, c0, jnp.asarray(res.pose, small_ribbon.x.dtype))
         assert abs(float(boundary_energy(at3, posed)) - res.energy) <= 1e-5 * abs(res.energy)

@@ -213,6 +213,11 @@ class FitConfig(ImageEnergyConfig, PoseGridConfig):
         if self.pixel_mm is not None and not (np.isfinite(self.pixel_mm) and self.pixel_mm > 0):
             raise ValueError(f"pixel_mm={self.pixel_mm!r} must be a positive pixel size in mm, or None")
 
+    @property
+    def coarse_grid_sigma(self) -> float:
+        """The sigma the coarse pose grid runs at: ``grid_sigma``, or ``sigmas[0]`` if None."""
+        return float(self.sigmas[0] if self.grid_sigma is None else self.grid_sigma)
+
     def in_pixels(self):
         """This configuration with its mm lengths in px of a ``pixel_mm`` image (and ``pixel_mm=None``).
 
@@ -575,8 +580,7 @@ def pose_search(fields, cfg, mesh, c0, candidates, *, per_edge, refine: bool) ->
     grid around the best pose (which it includes) for the chosen polarity, at ``sigmas[0]`` and
     ``per_edge``. The result's term and energy are at ``sigmas[0]`` and ``per_edge``."""
     coarse = min(int(per_edge), GRID_PER_EDGE)
-    sigma = cfg.sigmas[0]
-    grid_sigma = sigma if cfg.grid_sigma is None else float(cfg.grid_sigma)
+    sigma, grid_sigma = cfg.sigmas[0], cfg.coarse_grid_sigma
     best = grid_search(fields, grid_sigma, mesh, c0, cfg.coarse_grid(), candidates, coarse)
     term, energy = best.term, best.energy
     if coarse != per_edge or grid_sigma != sigma:  # the chosen pose's energy at the fits' own sigma and sampling

@@ -69,7 +69,7 @@ def find_pose(fields, cfg, mesh, c0, candidates, *, per_edge):
     best = pose_search(fields, cfg, mesh, c0, candidates, per_edge=per_edge, refine=True)
     q, energy = np.asarray(best.pose, np.float64), best.energy
     stages = [Stage(name="pose grid", sigma=cfg.sigmas[0], steps=best.evaluated, status="OK", energy=energy,
-                    details=dict(grid_sigma=cfg.sigmas[0] if cfg.grid_sigma is None else float(cfg.grid_sigma)))]
+                    details=dict(grid_sigma=cfg.coarse_grid_sigma))]
     if cfg.pose_steps:
         dt_ = mesh.x.dtype
         q_dyn = np.asarray(pose_dynamics(best.term, mesh.x, c0, mesh.mass, to_device(q, dt_), to_device(0.5, dt_),
