@@ -103,6 +103,13 @@ TUNED = {
         "0.9475 / 0.824 -> 0.9491 / 0.838, + model 0.9545 / 0.798 -> 0.9566 / 0.877; the MNI Dice and area bias "
         "unchanged (+6.78 -> +6.79 %); 5 and 6 px lost MNI x = 3 at 2 mm (0.28); the whole pose at 4 px (sigmas "
         "(4, 2, 1)) lowered the MNI mean 0.9388 -> 0.9364 and lost MNI x = 6 at 4.5 px (0.66)",
+    "PoseGridConfig.stretches = (1.0, 1.3) (axial stretches of the start the pose grid tries)": "every dev case "
+        "and start, mean / worst Dice: dynamic 0.9538 / 0.850 -> 0.9576 / 0.909, gradient 0.9491 / 0.838 -> 0.9559 "
+        "/ 0.895 (the phantoms' genu hooks, longer than the start's); picked from full fits of every dev case at "
+        "stretches 1.0, 1.1, 1.2 and 1.3 (the grid's energy choosing among (1.0, 1.1, 1.2, 1.3): 0.9580 / 0.907, "
+        "(1.0, 1.2): 0.9575 / 0.907, (1.0, 1.3): 0.9581 / 0.909), one more grid per fit (about +0.03 s); more "
+        "relaxation rounds (5, 8) or a first relaxation round at 2 px instead gained the phantoms 0.003-0.005 and "
+        "lost the MNI slices up to 0.004",
     "DynamicsConfig steps = 150, relax_bound = 0.3, relax_ks, relax_rounds": "dev small (steps 150 / 250 / 400: "
                                                                              "0.9538 / 0.9539 / 0.9540; bound 0.2 / "
                                                                              "0.3 / none; 2 or 3 rounds)",

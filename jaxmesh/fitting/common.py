@@ -20,18 +20,8 @@ import numpy as np
 
 from ..cache import program
 from ..geometry import pose_transform, to_device
-from ..image import (
-    EdgeForce,
-    PolarityEdgeForce,
-    PolygonEdgeForce,
-    RegionForce,
-    as_image,
-    binarize,
-    estimate_polarity,
-    image_potential,
-    intensity_field,
-    region_field,
-)
+from ..image import as_image, binarize, estimate_polarity
+from .fields import FieldCache, TermSum
 
 __all__ = ["GRID_PER_EDGE", "IMAGE_TERMS", "MIN_SIGMA", "POLARITY_MARGIN", "DynamicsConfig", "FieldCache",
            "FitConfig", "GridResult", "ImageEnergyConfig", "Options", "PoseGridConfig", "SegmentInfo", "Stage",
@@ -138,6 +128,11 @@ class PoseGridConfig(Options):
         Smoothing of the coarse grid, px (mm with ``pixel_mm``, as ``sigmas``): a wider capture range
         than ``sigmas[0]``, at which the finer grid around its best pose and the pose dynamics run.
         None: ``sigmas[0]``.
+    stretches : tuple of float
+        Axial stretches of the starting mesh the grid tries, each with its own grid
+        (:func:`jaxmesh.fitting.posing.stretched`: the rest lengths of its springs along the medial
+        axis times the factor, by spring actuation); the fit keeps the stretch and pose of lowest
+        energy. Fits with a shape model use the mesh as given. ``(1.0,)``: no stretch.
     """
 
     shift: float = 16.0
@@ -146,6 +141,7 @@ class PoseGridConfig(Options):
     scales: tuple[float, ...] = (0.9, 1.0, 1.1, 1.25)
     pose_steps: int = 300
     grid_sigma: float | None = 4.0
+    stretches: tuple[float, ...] = (1.0, 1.3)
 
     def __post_init__(self):
         self.check_positive("shift_step")
@@ -156,6 +152,12 @@ class PoseGridConfig(Options):
             raise ValueError(f"shift={self.shift!r} must be a finite number >= 0 (px)")
         if not self.angles or not self.scales or any(not s > 0 for s in self.scales):
             raise ValueError(f"angles={self.angles!r} and scales={self.scales!r} must be non-empty, scales > 0")
+        try:
+            bad = not len(self.stretches) or any(not (np.isfinite(f) and f > 0) for f in map(float, self.stretches))
+        except (TypeError, ValueError):
+            bad = True
+        if bad:
+            raise ValueError(f"stretches={self.stretches!r} must be a non-empty tuple of factors > 0 (1.0: no stretch)")
 
     def coarse_grid(self) -> np.ndarray:
         """Every pose of the grid, (K, 4): ``(t_row, t_col, angle rad, log scale)``."""
@@ -401,83 +403,6 @@ def samples_per_edge(mesh, spacing):
         if q >= per:
             return q
     return 16
-
-
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class TermSum:
-    """A sum of force terms that all have energies (the edge term plus the region term)."""
-
-    terms: tuple
-
-    def energy(self, x):
-        return sum(t.energy(x) for t in self.terms)
-
-    def __call__(self, x, v, t, mesh):
-        return sum(term(x, v, t, mesh) for term in self.terms)
-
-
-class FieldCache:
-    """The image fields of one fit, computed once per (kind, sigma) in numpy, outside jit.
-
-    Parameters
-    ----------
-    cfg : ImageEnergyConfig
-    image : (H, W) float
-    init_mask : (H, W) bool
-        For the region term's local threshold.
-    dtype : floating dtype of the fields
-    """
-
-    def __init__(self, cfg, image, init_mask, dtype):
-        self.cfg, self.image, self.init_mask, self.dtype = cfg, image, init_mask, dtype
-        self._cache = {}
-
-    def get(self, kind, sigma):
-        """The ``"intensity"``, ``"potential"`` or ``"region"`` field at ``sigma``."""
-        key = (kind, float(sigma))
-        if key not in self._cache:
-            if kind == "intensity":
-                f = intensity_field(self.image, sigma, dtype=self.dtype)
-            elif kind == "potential":
-                f = image_potential(self.image, sigma, dtype=self.dtype)
-            else:
-                f = region_field(self.image, sigma, self.init_mask, polarity=1.0, dtype=self.dtype)
-            self._cache[key] = f
-        return self._cache[key]
-
-    def terms(self, sigma, mesh, *, polarity, per_edge):
-        """The scene's image term at ``sigma``: the edge term, plus the region term if ``k_reg > 0``.
-
-        With a fixed ``per_edge`` a term depends on the mesh's topology only (its outline), so it is
-        built once per (sigma, polarity, sampling, outline) and reused by every stage of the fit.
-        """
-        key = None
-        if per_edge is not None:
-            key = ("term", float(sigma), float(polarity), int(per_edge),
-                   np.asarray(mesh.outline_index()).astype(np.int64).tobytes())
-            if key in self._cache:
-                return self._cache[key]
-        term = self._build_terms(sigma, mesh, polarity=polarity, per_edge=per_edge)
-        if key is not None:
-            self._cache[key] = term
-        return term
-
-    def _build_terms(self, sigma, mesh, *, polarity, per_edge):
-        cfg = self.cfg
-        if cfg.image_term == "polarity":
-            edge = PolarityEdgeForce.create(self.get("intensity", sigma), mesh, polarity=polarity, k_ext=cfg.k_ext,
-                                            spacing=cfg.spacing, per_edge=per_edge)
-        elif cfg.image_term == "potential":
-            edge = PolygonEdgeForce.create(self.get("potential", sigma), mesh, k_ext=cfg.k_ext, spacing=cfg.spacing,
-                                           per_edge=per_edge)
-        else:
-            edge = EdgeForce.create(self.get("potential", sigma), mesh, k_ext=cfg.k_ext)
-        if not cfg.k_reg:
-            return edge
-        region = RegionForce.create(self.get("region", sigma), mesh, k_reg=cfg.k_reg * polarity,
-                                    spacing=cfg.spacing, per_edge=per_edge)
-        return TermSum((edge, region))
 
 
 def boundary_energy_fn(term):

@@ -4,10 +4,12 @@ The paper's physics end to end:
 
 1. **Start.** The init mask is meshed (:func:`jaxmesh.mesh_from_mask`) and used
    as a rough location, size and shape only.
-2. **Pose search** (:func:`jaxmesh.fitting.common.pose_search`). A coarse grid over
+2. **Pose search** (:func:`jaxmesh.fitting.posing.find_pose`). A coarse grid over
    translation, rotation and scale of the starting mesh keeps the pose with the lowest
    boundary energy at a wide smoothing (``grid_sigma``, 4 px at 1 mm/px), then a finer grid
-   around it at the coarsest smoothing of the fit (``sigmas[0]``).
+   around it at the coarsest smoothing of the fit (``sigmas[0]``). Without a model the grid
+   runs for each axial stretch of the starting mesh (``stretches``: its springs along the
+   medial axis actuated, :func:`jaxmesh.fitting.posing.stretched`) and keeps the lowest energy.
    This gives the capture range for starts that are several px off, rotated or 10% too
    small; image forces alone reach only a few sigma.
 3. **Pose dynamics** (sec. 3.3). The mesh moves as a rigid body under the net
@@ -116,8 +118,11 @@ def segment_dynamic(image, init_mask, cfg: DynamicConfig, *, init_mesh=None, dty
 
     # 2. pose search: a coarse grid (over both polarities unless given), then a fine one around the best,
     # 3. pose dynamics: translation and rotation forces plus global scale actuation
-    best, q, energy, stages = find_pose(fields, cfg, mesh0, c0, polarity_candidates(cfg, img, m), per_edge=per_edge)
-    mesh = transform_mesh(mesh0, angle=float(q[2]), scale=float(np.exp(q[3])), translation=tuple(q[:2]),
+    # (axial stretches of the start only without a model: a model's stage fits its own rest lengths)
+    best, q, energy, stages, start, c0 = find_pose(fields, cfg, mesh0, c0, polarity_candidates(cfg, img, m),
+                                                   per_edge=per_edge,
+                                                   stretches=cfg.stretches if deform is None else (1.0,))
+    mesh = transform_mesh(start, angle=float(q[2]), scale=float(np.exp(q[3])), translation=tuple(q[:2]),
                           center=tuple(np.asarray(c0)))
 
     # 4. deformation, coarse to fine (or the replacement stage), 5. relaxation

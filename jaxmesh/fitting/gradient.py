@@ -174,10 +174,11 @@ class GradientConfig(FitConfig, DynamicsConfig):
     def fast(cls, **overrides) -> GradientConfig:
         """The documented fast preset, for inits within about 10 px and 6 degrees (e.g. a fit carried
         over from the neighbouring slice): a local pose grid (+-8 px, 3 angles, 2 scales instead of
-        +-16 px, 5 angles, 4 scales), half the iterations and a looser tolerance. The pose grid is
-        most of the default's time. ``experiments/speed_accuracy.py`` measures it beside the default."""
+        +-16 px, 5 angles, 4 scales) without axial stretches, half the iterations and a looser
+        tolerance. The pose grid is most of the default's time. ``experiments/speed_accuracy.py``
+        measures it beside the default."""
         return cls(**{**dict(shift=8.0, angles=(-5.0, 0.0, 5.0), scales=(0.95, 1.05),
-                             stages=(("shape", 15),), energy_rtol=3e-3), **overrides})
+                             stages=(("shape", 15),), energy_rtol=3e-3, stretches=(1.0,)), **overrides})
 
     @classmethod
     def with_operators(cls, **overrides) -> GradientConfig:
@@ -399,7 +400,9 @@ def prepare(image, init_mask, cfg, *, model=None, init_mesh=None, dtype=None, pe
     per_edge = per_edge or samples_per_edge(base, cfg.spacing)
     fields = FieldCache(cfg, img, m, base.x.dtype)
     c0 = jnp.mean(base.x, axis=0)
-    best, q, energy, stages = find_pose(fields, cfg, base, c0, polarity_candidates(cfg, img, m), per_edge=per_edge)
+    best, q, energy, stages, base, c0 = find_pose(fields, cfg, base, c0, polarity_candidates(cfg, img, m),
+                                                  per_edge=per_edge,
+                                                  stretches=cfg.stretches if shape is None else (1.0,))
     return Prepared(image=img, mask=m, base=base, shape=shape, fields=fields, c0=c0, polarity=best.polarity,
                     pose0=q, per_edge=per_edge, grid_energy=energy, grid_poses=best.evaluated, pose_stages=stages)
 

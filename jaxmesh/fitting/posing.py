@@ -6,19 +6,56 @@ picks, then a finer grid around the best pose) and then :func:`pose_dynamics`: t
 rigid body with scale under the net translation force, torque and dilation of its image forces (the
 rotation and translation forces of Fig. 10 and global rest-length actuation, ``r = S r_old``), in the
 generalised coordinates ``q = (t_row, t_col, angle, log S)``, integrated with paper eq. 4 and drag.
+
+The grid also tries axial stretches of the starting mesh (``stretches``, :func:`stretched`): a
+similarity transform cannot make a short template as long as a long subject without making it too
+thick, and its ends then sit inside the subject's (a genu hook inside a larger genu).
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..cache import program
+from ..equilibrium import equilibrium
 from ..geometry import pose_transform, to_device
+from ..mesh import SpringKind
 from .common import Stage, boundary_energy, boundary_energy_fn, pose_search
 
-__all__ = ["find_pose", "pose_dynamics"]
+__all__ = ["AXIAL_KINDS", "find_pose", "pose_dynamics", "stretched"]
+
+#: The springs an axial stretch actuates: those along the medial axis (stretch, bend hinges, boundary).
+AXIAL_KINDS = (SpringKind.STRETCH, SpringKind.BEND, SpringKind.BOUNDARY)
+
+
+@program
+def _settled(mesh, rest):
+    return equilibrium(mesh, rest=rest, iters=30, tol=1e-4)
+
+
+def stretched(mesh, factor: float):
+    """``mesh`` stretched along its medial axis by ``factor``, by spring actuation (paper sec. 3.2).
+
+    The rest lengths of the springs along the axis (:data:`AXIAL_KINDS`) are multiplied by ``factor``
+    (thickness and shear springs keep theirs), the mesh is moved to the static equilibrium of its
+    springs (:func:`jaxmesh.equilibrium`, tethered to where it was), and its rest lengths are then set
+    to its new lengths, so it is at rest as the shape a fit starts from. ``factor == 1``: ``mesh``.
+    Returns None when the equilibrium is not finite.
+    """
+    if float(factor) == 1.0:
+        return mesh
+    dt_ = mesh.x.dtype
+    axial = np.isin(np.asarray(mesh.kind), np.asarray(AXIAL_KINDS, np.int32))
+    rest = to_device(np.asarray(mesh.rest, np.float64) * np.where(axial, float(factor), 1.0), dt_)
+    x = _settled(mesh, rest)
+    if not bool(jnp.all(jnp.isfinite(x))):
+        return None
+    out = dataclasses.replace(mesh, x=x, v=jnp.zeros_like(x), rest=rest)
+    return dataclasses.replace(out, rest=out.lengths())
 
 
 @program
@@ -50,26 +87,43 @@ def pose_dynamics(term, x0, c0, mass, q0, dt, gamma, steps_arr):
     return q
 
 
-def find_pose(fields, cfg, mesh, c0, candidates, *, per_edge):
-    """The pose grid (coarse at ``grid_sigma``, then fine) and ``cfg.pose_steps`` steps of :func:`pose_dynamics`,
-    at ``sigmas[0]``.
+def find_pose(fields, cfg, mesh, c0, candidates, *, per_edge, stretches=(1.0,)):
+    """The pose grid (coarse at ``grid_sigma``, then fine) for each axial stretch of ``mesh``, and
+    ``cfg.pose_steps`` steps of :func:`pose_dynamics` for the best, at ``sigmas[0]``.
+
+    Each factor of ``stretches`` gives a starting mesh (:func:`stretched`, about its own centroid;
+    1.0: ``mesh`` about ``c0``) and its own grid; the stretch and pose of lowest boundary energy at
+    ``sigmas[0]`` are kept (the same energy, sampling and sigma for every stretch).
 
     Returns
     -------
     best : GridResult
         The grid's result (its polarity and its image term at ``per_edge``).
     q : (4,) float64
-        The pose ``(t_row, t_col, angle, log S)`` about ``c0``.
+        The pose ``(t_row, t_col, angle, log S)`` about the returned centre.
     energy : float
         The boundary energy at ``q``.
     stages : list of Stage
-        ``"pose grid"`` and ``"pose dynamics"`` (reverted to the grid's pose, and said so, when the
-        dynamics end non-finite or higher: very strong image forces make the rigid body unstable).
+        ``"pose grid"`` (its ``details``: the chosen ``stretch`` and each stretch's energy) and
+        ``"pose dynamics"`` (reverted to the grid's pose, and said so, when the dynamics end non-finite
+        or higher: very strong image forces make the rigid body unstable).
+    mesh, c0
+        The starting mesh of the chosen stretch and its pose centre.
     """
-    best = pose_search(fields, cfg, mesh, c0, candidates, per_edge=per_edge, refine=True)
+    tried = []
+    for factor in stretches:
+        m = stretched(mesh, factor)
+        if m is None:
+            continue
+        c = c0 if m is mesh else to_device(np.mean(np.asarray(m.x, np.float64), axis=0), mesh.x.dtype)
+        tried.append((float(factor), m, c, pose_search(fields, cfg, m, c, candidates, per_edge=per_edge, refine=True)))
+    if not tried:  # no stretch settled: the mesh as given
+        tried.append((1.0, mesh, c0, pose_search(fields, cfg, mesh, c0, candidates, per_edge=per_edge, refine=True)))
+    factor, mesh, c0, best = min(tried, key=lambda t: t[3].energy)
     q, energy = np.asarray(best.pose, np.float64), best.energy
-    stages = [Stage(name="pose grid", sigma=cfg.sigmas[0], steps=best.evaluated, status="OK", energy=energy,
-                    details=dict(grid_sigma=cfg.coarse_grid_sigma))]
+    stages = [Stage(name="pose grid", sigma=cfg.sigmas[0], steps=sum(t[3].evaluated for t in tried), status="OK",
+                    energy=energy, details=dict(grid_sigma=cfg.coarse_grid_sigma, stretch=factor,
+                                                stretch_energies=[(t[0], t[3].energy) for t in tried]))]
     if cfg.pose_steps:
         dt_ = mesh.x.dtype
         q_dyn = np.asarray(pose_dynamics(best.term, mesh.x, c0, mesh.mass, to_device(q, dt_), to_device(0.5, dt_),
@@ -80,4 +134,4 @@ def find_pose(fields, cfg, mesh, c0, candidates, *, per_edge):
             q, energy = q_dyn, e
         stages.append(Stage(name="pose dynamics", sigma=cfg.sigmas[0], steps=cfg.pose_steps,
                             status="OK" if ok else "REVERTED to the grid pose", energy=energy))
-    return best, q, energy, stages
+    return best, q, energy, stages, mesh, c0

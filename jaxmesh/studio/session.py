@@ -58,7 +58,8 @@ def local_fit_options() -> dict:
     The grid keeps its shape (as many shifts, angles and scales as the default,
     so the compiled grid search of the first fit is reused: a new grid shape
     compiles for 20-40 s on 2 cores) but spans +-0.4 px, +-1 degree and scales
-    0.99-1.02; the pose dynamics and the deformation stages are the default fit's.
+    0.99-1.02, and the current shape is not stretched (``stretches=(1.0,)``: a correction stays
+    the shape it is); the pose dynamics and the deformation stages are the default fit's.
     """
     import jaxmesh as jm
 
@@ -66,7 +67,7 @@ def local_fit_options() -> dict:
     n_shift = len(np.arange(-cfg.shift, cfg.shift + 1e-9, cfg.shift_step))
     return dict(shift=0.4, shift_step=0.8 / max(n_shift - 1, 1),
                 angles=tuple(float(a) for a in np.linspace(-1.0, 1.0, len(cfg.angles))),
-                scales=tuple(float(s) for s in np.linspace(0.99, 1.02, len(cfg.scales))))
+                scales=tuple(float(s) for s in np.linspace(0.99, 1.02, len(cfg.scales))), stretches=(1.0,))
 
 #: Operators of the page: name -> (jaxmesh function name, uses a region).
 OPERATORS = {"bulge": ("bulge", True), "stretch": ("stretch", True), "local_scale": ("local_scale", True),

@@ -1,0 +1,99 @@
+"""The image fields and terms of one fit: :class:`FieldCache` computes each field once per (kind,
+sigma) in numpy, outside jit, and builds the scene's image term (the edge term plus the region term,
+:class:`TermSum`)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+
+from ..image import (
+    EdgeForce,
+    PolarityEdgeForce,
+    PolygonEdgeForce,
+    RegionForce,
+    image_potential,
+    intensity_field,
+    region_field,
+)
+
+__all__ = ["FieldCache", "TermSum"]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class TermSum:
+    """A sum of force terms that all have energies (the edge term plus the region term)."""
+
+    terms: tuple
+
+    def energy(self, x):
+        return sum(t.energy(x) for t in self.terms)
+
+    def __call__(self, x, v, t, mesh):
+        return sum(term(x, v, t, mesh) for term in self.terms)
+
+
+class FieldCache:
+    """The image fields of one fit, computed once per (kind, sigma) in numpy, outside jit.
+
+    Parameters
+    ----------
+    cfg : ImageEnergyConfig
+    image : (H, W) float
+    init_mask : (H, W) bool
+        For the region term's local threshold.
+    dtype : floating dtype of the fields
+    """
+
+    def __init__(self, cfg, image, init_mask, dtype):
+        self.cfg, self.image, self.init_mask, self.dtype = cfg, image, init_mask, dtype
+        self._cache = {}
+
+    def get(self, kind, sigma):
+        """The ``"intensity"``, ``"potential"`` or ``"region"`` field at ``sigma``."""
+        key = (kind, float(sigma))
+        if key not in self._cache:
+            if kind == "intensity":
+                f = intensity_field(self.image, sigma, dtype=self.dtype)
+            elif kind == "potential":
+                f = image_potential(self.image, sigma, dtype=self.dtype)
+            else:
+                f = region_field(self.image, sigma, self.init_mask, polarity=1.0, dtype=self.dtype)
+            self._cache[key] = f
+        return self._cache[key]
+
+    def terms(self, sigma, mesh, *, polarity, per_edge):
+        """The scene's image term at ``sigma``: the edge term, plus the region term if ``k_reg > 0``.
+
+        With a fixed ``per_edge`` a term depends on the mesh's topology only (its outline), so it is
+        built once per (sigma, polarity, sampling, outline) and reused by every stage of the fit.
+        """
+        key = None
+        if per_edge is not None:
+            key = ("term", float(sigma), float(polarity), int(per_edge),
+                   np.asarray(mesh.outline_index()).astype(np.int64).tobytes())
+            if key in self._cache:
+                return self._cache[key]
+        term = self._build_terms(sigma, mesh, polarity=polarity, per_edge=per_edge)
+        if key is not None:
+            self._cache[key] = term
+        return term
+
+    def _build_terms(self, sigma, mesh, *, polarity, per_edge):
+        cfg = self.cfg
+        if cfg.image_term == "polarity":
+            edge = PolarityEdgeForce.create(self.get("intensity", sigma), mesh, polarity=polarity, k_ext=cfg.k_ext,
+                                            spacing=cfg.spacing, per_edge=per_edge)
+        elif cfg.image_term == "potential":
+            edge = PolygonEdgeForce.create(self.get("potential", sigma), mesh, k_ext=cfg.k_ext, spacing=cfg.spacing,
+                                           per_edge=per_edge)
+        else:
+            edge = EdgeForce.create(self.get("potential", sigma), mesh, k_ext=cfg.k_ext)
+        if not cfg.k_reg:
+            return edge
+        region = RegionForce.create(self.get("region", sigma), mesh, k_reg=cfg.k_reg * polarity,
+                                    spacing=cfg.spacing, per_edge=per_edge)
+        return TermSum((edge, region))
