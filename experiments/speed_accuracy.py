@@ -2,14 +2,16 @@
 
 Usage::
 
-    python experiments/speed_accuracy.py [--split test|dev] [--quick] [--out results/speed_accuracy]
+    python experiments/speed_accuracy.py [--split test|dev] [--quick] [--config NAME]... [--in-process]
+                                         [--out results/speed_accuracy]
 
 Cases: the unperturbed images of a split of ``experiments/splits.py`` (test by default: MNI x = 1, 2,
 4, 5 at 1 mm, x = 2, 5 at 2 mm, phantoms 1000..1011), from its near and far starts (never built from
 the reference), each with the shape model of its dev training set where a configuration uses one.
 Every configuration runs every case; times are medians of :data:`REPEATS` fits per case after a
-compiling fit per image shape and model, measured side by side in this process; the row's time is
-the median over the cases. ``residual``: for the gradient fits the largest final force residual of
+compiling fit per image shape and model, measured side by side in one run (each configuration in its
+own fresh worker process, one at a time; ``--in-process``: all in this one); the row's time is the
+median over the cases. ``residual``: for the gradient fits the largest final force residual of
 the equilibrium (Newton, or eq. 4 for BPTT; :func:`jaxmesh.equilibrium.force_residual`, ks x px) over
 the cases' gradient stages, for the dynamic fits the largest final node speed of their last stage
 (px per time unit).
@@ -25,8 +27,10 @@ Writes ``speed_accuracy.md``, ``speed_accuracy.json`` and ``pareto.png``.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import dataclasses
 import json
+import multiprocessing
 import sys
 import time
 from pathlib import Path
@@ -102,54 +106,68 @@ def residual(info):
     return (float(speed[-1]), "speed") if speed else (float("nan"), "")
 
 
-def run(split, quick, out: Path, names=None):
+def run_config(name, split, quick):
+    """One configuration's row: every case of the split from both starts (see the module docstring)."""
+    method, n_medial, dtype, use_model, opts = CONFIGS[name]
+    results, warm, skipped = [], set(), []
+    for case in cases(split, quick):
+        model = splits.model_for(case, n_medial) if use_model else None
+        try:  # a mesh of n_medial nodes needs a medial axis of n_medial - 1 px (a 2 mm slice is too short for 45)
+            jm.mesh_from_mask(splits.start_mask(case, "near"), n_medial=n_medial)
+        except ValueError:
+            skipped.append(case.name)
+            continue
+        for start in splits.STARTS:
+            init = splits.start_mask(case, start)
+            kw = dict(method=method, model=model, dtype=dtype, pixel_mm=case.pixel_mm, **opts)
+            if model is None:
+                kw["n_medial"] = n_medial
+            key = (case.image.shape, case.model_key if use_model else None)
+            if key not in warm:  # compile: each image shape and model has its own compiled shapes
+                jm.segment(case.image, init, **kw)
+                warm.add(key)
+            times = []
+            for _ in range(REPEATS):
+                t0 = time.perf_counter()
+                mask, mesh, info = jm.segment(case.image, init, **kw)
+                times.append(time.perf_counter() - t0)
+            s = summary(mask, case.reference, pixel_mm=case.pixel_mm)
+            res, kind = residual(info)
+            results.append(dict(case=case.name, start=start, seconds=float(np.median(times)), residual=res,
+                                residual_kind=kind, warnings=list(info.warnings), **s))
+    d = np.array([r["dice"] for r in results])
+    row = dict(config=name, method=method, n_medial=n_medial, dtype=dtype, model=use_model, options=opts,
+               mean_dice=float(d.mean()), min_dice=float(d.min()),
+               far_dice=float(np.mean([r["dice"] for r in results if r["start"] == "far"])),
+               near_dice=float(np.mean([r["dice"] for r in results if r["start"] == "near"])),
+               hd95_px=float(np.median([r["hd95_px"] for r in results])),
+               seconds=float(np.median([r["seconds"] for r in results])),
+               residual=float(np.nanmax([r["residual"] for r in results])),
+               residual_kind=results[0]["residual_kind"],
+               unconverged=int(sum(bool(r["warnings"]) for r in results)), skipped=skipped, cases=results)
+    print(f"{name:42s} Dice mean {row['mean_dice']:.3f} (near {row['near_dice']:.3f}, far {row['far_dice']:.3f},"
+          f" min {row['min_dice']:.3f}), HD95 {row['hd95_px']:.2f} px, {row['seconds']:.3f} s, residual "
+          f"{row['residual']:.2g} ({row['residual_kind']})", flush=True)
+    return row
+
+
+def run(split, quick, out: Path, names=None, isolate=True):
+    """Every configuration of ``names`` (default: all; ``quick``: :data:`QUICK`), one after the other.
+
+    ``isolate``: each configuration in a fresh worker process, one at a time, so the timings stay side by
+    side while no process holds every configuration's compiled programs (all 22 in one process ran out
+    of LLVM memory on a 24 GiB machine). The compile cache on disk is shared, so a worker pays only its
+    own configuration's compilation, which the timings exclude.
+    """
     given = tuple(names or ())
     names = given or (QUICK if quick else tuple(CONFIGS))
-    cs = cases(split, quick)
-    rows = []
-    for name in names:
-        method, n_medial, dtype, use_model, opts = CONFIGS[name]
-        results, warm, skipped = [], set(), []
-        for case in cs:
-            model = splits.model_for(case, n_medial) if use_model else None
-            try:  # a mesh of n_medial nodes needs a medial axis of n_medial - 1 px (a 2 mm slice is too short for 45)
-                jm.mesh_from_mask(splits.start_mask(case, "near"), n_medial=n_medial)
-            except ValueError:
-                skipped.append(case.name)
-                continue
-            for start in splits.STARTS:
-                init = splits.start_mask(case, start)
-                kw = dict(method=method, model=model, dtype=dtype, pixel_mm=case.pixel_mm, **opts)
-                if model is None:
-                    kw["n_medial"] = n_medial
-                key = (case.image.shape, case.model_key if use_model else None)
-                if key not in warm:  # compile: each image shape and model has its own compiled shapes
-                    jm.segment(case.image, init, **kw)
-                    warm.add(key)
-                times = []
-                for _ in range(REPEATS):
-                    t0 = time.perf_counter()
-                    mask, mesh, info = jm.segment(case.image, init, **kw)
-                    times.append(time.perf_counter() - t0)
-                s = summary(mask, case.reference, pixel_mm=case.pixel_mm)
-                res, kind = residual(info)
-                results.append(dict(case=case.name, start=start, seconds=float(np.median(times)), residual=res,
-                                    residual_kind=kind, warnings=list(info.warnings), **s))
-        d = np.array([r["dice"] for r in results])
-        row = dict(config=name, method=method, n_medial=n_medial, dtype=dtype, model=use_model, options=opts,
-                   mean_dice=float(d.mean()), min_dice=float(d.min()),
-                   far_dice=float(np.mean([r["dice"] for r in results if r["start"] == "far"])),
-                   near_dice=float(np.mean([r["dice"] for r in results if r["start"] == "near"])),
-                   hd95_px=float(np.median([r["hd95_px"] for r in results])),
-                   seconds=float(np.median([r["seconds"] for r in results])),
-                   residual=float(np.nanmax([r["residual"] for r in results])),
-                   residual_kind=results[0]["residual_kind"],
-                   unconverged=int(sum(bool(r["warnings"]) for r in results)), skipped=skipped, cases=results)
-        rows.append(row)
-        print(f"{name:42s} Dice mean {row['mean_dice']:.3f} (near {row['near_dice']:.3f}, far {row['far_dice']:.3f},"
-              f" min {row['min_dice']:.3f}), HD95 {row['hd95_px']:.2f} px, {row['seconds']:.3f} s, residual "
-              f"{row['residual']:.2g} ({row['residual_kind']})", flush=True)
-    report(rows, out, split, quick, len(cs), given)
+    if isolate:
+        ctx = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(max_workers=1, mp_context=ctx, max_tasks_per_child=1) as pool:
+            rows = list(pool.map(run_config, names, [split] * len(names), [quick] * len(names)))
+    else:
+        rows = [run_config(name, split, quick) for name in names]
+    report(rows, out, split, quick, len(cases(split, quick)), given)
     return rows
 
 
@@ -217,9 +235,11 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help="three configurations on two images (for the tests)")
     p.add_argument("--config", action="append", choices=list(CONFIGS), default=None,
                    help="run only this configuration (repeatable; default: all of them)")
+    p.add_argument("--in-process", action="store_true",
+                   help="run every configuration in this process (default: a fresh process for each)")
     p.add_argument("--out", default="results/speed_accuracy")
     a = p.parse_args(argv)
-    run(a.split, a.quick, Path(a.out), a.config)
+    run(a.split, a.quick, Path(a.out), a.config, isolate=not a.in_process)
 
 
 if __name__ == "__main__":

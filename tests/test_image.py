@@ -62,6 +62,18 @@ def test_interpolation_exact_on_grid_and_for_quadratics():
     np.testing.assert_allclose(np.asarray(field.value(pts)), exact, atol=1e-9)  # Keys reproduces quadratics
 
 
+def test_sampling_a_channel_slice_interpolates_each_channel_on_its_own():
+    rng = np.random.default_rng(3)
+    chans = [rng.normal(size=(18, 21)) for _ in range(3)]
+    field = ImageField.from_arrays(*chans, dtype="float64")
+    pts = rng.uniform(1.5, 15.5, size=(30, 2))  # interior: the numpy interpolant reads a 4 x 4 patch
+    every = np.asarray(field.sample(pts))
+    for sl in (slice(1, 3), slice(0, 1), slice(2, 3)):
+        np.testing.assert_allclose(np.asarray(field.sample(pts, sl)), every[sl], rtol=1e-12, atol=1e-12)
+    for k in range(3):  # against the plain-numpy Keys interpolant of that channel alone
+        ref = np.array([_np_interp_grad(chans[k], p)[0] for p in pts])
+        np.testing.assert_allclose(np.asarray(field.value(pts, k)), ref, rtol=1e-9, atol=1e-9)
+
 def test_interpolant_is_c1_and_autodiff_matches_fd(blob):
     field = image_potential(blob, sigma=1.5, dtype="float64")
     for k in (20.0, 33.0):

@@ -167,17 +167,22 @@ class ImageField:
         e = np.asarray(self._extent())
         return (int(e[0]), int(e[1]))
 
-    def sample(self, pts):
-        """Values of every channel at ``pts``.
+    def sample(self, pts, channels: slice | None = None):
+        """Values of every channel (or of the ``channels`` slice) at ``pts``.
 
         Parameters
         ----------
         pts : (..., 2) float, (row, col) pixels
+        channels : slice or None
+            Only these channels (a static slice): the interpolation gathers a 4 x 4 patch a channel,
+            so a term that reads two of three channels costs two thirds. None: all.
 
         Returns
         -------
         (C, ...) float
+            ``C`` channels (those of ``channels``).
         """
+        data = self.data if channels is None else self.data[channels]
         pts = jnp.asarray(pts, self.data.dtype)
         ext = self._extent()
         flat = pts.reshape(-1, 2)
@@ -187,13 +192,13 @@ class ImageField:
         wr, wc = _keys_weights(r - r0), _keys_weights(c - c0)
         ri = r0.astype(jnp.int32)[:, None] + jnp.arange(-1, 3)[None, :] + 2
         ci = c0.astype(jnp.int32)[:, None] + jnp.arange(-1, 3)[None, :] + 2
-        patch = self.data[:, ri[:, :, None], ci[:, None, :]]  # (C, P, 4, 4)
+        patch = data[:, ri[:, :, None], ci[:, None, :]]  # (C, P, 4, 4)
         vals = jnp.einsum("cpab,pa,pb->cp", patch, wr, wc)
-        return vals.reshape((self.data.shape[0],) + pts.shape[:-1])
+        return vals.reshape((data.shape[0],) + pts.shape[:-1])
 
     def value(self, pts, channel: int = 0):
         """One channel at ``pts`` (..., 2) -> (...)."""
-        return self.sample(pts)[channel]
+        return self.sample(pts, slice(channel, channel + 1))[0]
 
     def derivative_bounds(self, box=None):
         """Largest gradient norm and Hessian norm of every interpolated channel.
@@ -235,7 +240,7 @@ class ImageField:
         """
         pts = jnp.asarray(pts, self.data.dtype)
         flat = pts.reshape(-1, 2)
-        g = jax.vmap(jax.grad(lambda p: self.sample(p)[channel]))(flat)
+        g = jax.vmap(jax.grad(lambda p: self.value(p, channel)))(flat)
         return g.reshape(pts.shape)
 
 

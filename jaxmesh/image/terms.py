@@ -199,7 +199,7 @@ class PolarityEdgeForce:
                    samples=OutlineSamples.create(mesh, spacing=spacing, per_edge=per_edge))
 
     def energy(self, x):
-        g = self.field.sample(self.samples.points(x))[1:]  # (2, P)
+        g = self.field.sample(self.samples.points(x), slice(1, 3))  # (2, P): the gradient channels
         e = self.samples.edges(x)
         sq = jnp.sum(e * e, axis=0)
         ok = sq > 1e-20
@@ -250,7 +250,7 @@ class MedialRidgeForce:
                    nodes=jnp.asarray(nodes.astype(np.int32)))
 
     def __call__(self, x, v, t, mesh):
-        g = self.field.sample(x[:, self.nodes].T)[1:]  # (2, K)
+        g = self.field.sample(x[:, self.nodes].T, slice(1, 3))  # (2, K): the gradient channels
         return jnp.zeros_like(x).at[:, self.nodes].add((self.k_med * self.polarity * g).astype(x.dtype))
 
     def max_stiffness(self, mesh):
