@@ -61,6 +61,35 @@ def test_a_mirrored_slice_fits_as_well_as_the_original(mni, method):
     assert float(mmesh.x[int(mmesh.medial[0]), 1]) < float(mmesh.x[int(mmesh.medial[-1]), 1])
 
 
+@pytest.mark.parametrize("flip", [False, True])
+def test_a_model_fit_reuses_the_orientations_mesh(mni, monkeypatch, flip):
+    """With a model and no side given, the init is meshed once per orientation, and the fit places the model on
+    the mesh of the side it fits: the same fit as with that side given (which meshes the init itself)."""
+    import importlib
+
+    seg, orientation, md, placement = (importlib.import_module(f"jaxmesh.{m}") for m in (
+        "fitting.segment", "fitting.orientation", "fitting.model_dynamic", "shape.placement"))
+
+    img, ref, init = mni
+    if flip:
+        img, init = img[:, ::-1], init[:, ::-1]
+    model = jm.ShapeModel.fit([jm.mesh_from_mask(data.load_mni_slice(x)[1], n_medial=30) for x in (1, 3, 5)])
+    calls = []
+
+    def counted(mask, **kw):
+        calls.append(kw)
+        return jm.mesh_from_mask(mask, **kw)
+
+    for mod in (seg, orientation, md, placement):
+        monkeypatch.setattr(mod, "mesh_from_mask", counted)
+    mask, mesh, info = jm.segment(img, init, model=model, steps=20)
+    assert info.orientation.rule == "model placement"
+    assert info.orientation.anterior == ("left" if flip else "right")
+    assert len(calls) == 2 and all(kw["n_medial"] == model.n_medial for kw in calls)
+    given, _, _ = jm.segment(img, init, model=model, steps=20, anterior=info.orientation.anterior)
+    np.testing.assert_array_equal(mask, given)
+    assert model.mesh_options() == dict(n_medial=30, sampling="uniform", start="max_col")
+
 def test_a_given_side_is_used_and_reported(mni):
     img, ref, init = mni
     _, _, info = jm.segment(img, init, anterior="right")

@@ -250,9 +250,7 @@ def segment_with_model(image, init_mask, model, config=None, *, schedule: ModelS
         cfg = dataclasses.replace(cfg, n_medial=model.n_medial)
     _, m = check_inputs(image, init_mask)
     if init_mesh is None:
-        meshing = model.template.get("meshing", {})
-        init_mesh = mesh_from_mask(m, n_medial=model.n_medial, sampling=meshing.get("sampling", "uniform"),
-                                   start=meshing.get("start", "max_col"), dtype=dtype)
+        init_mesh = mesh_from_mask(m, **model.mesh_options(), dtype=dtype)
     if schedule.relax == "settle":
         cfg = dataclasses.replace(cfg, relax_ks=None)
     pixel_mm, cfg = cfg.pixel_mm, cfg.in_pixels()

@@ -86,7 +86,8 @@ def _placement_residual(model, mesh) -> float:
     return p.rms / max(p.scale, 1e-12)
 
 
-def infer_anterior(mask, *, model=None, n_medial: int = 30, mesh: Mesh | None = None) -> Orientation:
+def infer_anterior(mask, *, model=None, n_medial: int = 30, mesh: Mesh | None = None,
+                   mirrored_mesh: Mesh | None = None) -> Orientation:
     """The anterior side of the CC outlined by ``mask`` (see the module docstring).
 
     Parameters
@@ -99,14 +100,15 @@ def infer_anterior(mask, *, model=None, n_medial: int = 30, mesh: Mesh | None = 
         Medial nodes of the mesh built from the mask (the model's with a model).
     mesh : Mesh or None
         The mask's mesh with ``start="max_col"``, if already built.
+    mirrored_mesh : Mesh or None
+        With a model: the mirrored mask's mesh (``model.mesh_options()``, ``start="max_col"``), if already built.
     """
     m = np.asarray(mask, bool)
     if model is not None:
-        meshing = model.template.get("meshing", {})
-        kw = dict(n_medial=model.n_medial, sampling=meshing.get("sampling", "uniform"), start="max_col")
-        right = _placement_residual(model, mesh if mesh is not None and mesh.n_nodes == 3 * model.n_medial
-                                    else mesh_from_mask(m, **kw))
-        left = _placement_residual(model, mesh_from_mask(m[:, ::-1], **kw))
+        kw = {**model.mesh_options(), "start": "max_col"}
+        ok = lambda g: g is not None and g.n_nodes == 3 * model.n_medial  # noqa: E731
+        right = _placement_residual(model, mesh if ok(mesh) else mesh_from_mask(m, **kw))
+        left = _placement_residual(model, mirrored_mesh if ok(mirrored_mesh) else mesh_from_mask(m[:, ::-1], **kw))
         ratio = max(right, left) / max(min(right, left), 1e-12)
         if ratio > 1 + ANTERIOR_MARGIN:
             return Orientation("right" if right < left else "left", "model placement", ratio)

@@ -70,17 +70,20 @@ def segment(image, init_mask, *, method: str = "dynamic", model=None, config=Non
     img, m = check_inputs(image, init_mask)
     n_medial = model.n_medial if model is not None else int(options.get(
         "n_medial", config.n_medial if config is not None else DynamicConfig.n_medial))
-    mesh0 = None
+    mesh0 = mesh1 = None  # the init's mesh and (with a model) its mirror's: the fit reuses the one it fits
     if anterior is not None:
         orient = Orientation(anterior, "given")
     else:
-        if model is None and init_mesh is None:  # the init's mesh, reused by the fit when it is not mirrored
+        if init_mesh is None and model is None:
             mesh0 = mesh_from_mask(m, n_medial=n_medial, start="max_col", dtype=dtype)
-        orient = infer_anterior(m, model=model, n_medial=n_medial, mesh=mesh0 if mesh0 is not None else init_mesh)
+        elif init_mesh is None and model.mesh_options()["start"] == "max_col":  # as the model's placement meshes
+            mesh0, mesh1 = (mesh_from_mask(a, **model.mesh_options(), dtype=dtype) for a in (m, m[:, ::-1]))
+        orient = infer_anterior(m, model=model, n_medial=n_medial, mesh=mesh0 if mesh0 is not None else init_mesh,
+                                mirrored_mesh=mesh1)
     width = img.shape[1]
     if orient.mirrored:
         img, m = img[:, ::-1].copy(), m[:, ::-1].copy()
-        init_mesh = mirror_mesh(init_mesh, width) if init_mesh is not None else None
+        init_mesh = mirror_mesh(init_mesh, width) if init_mesh is not None else mesh1
     elif init_mesh is None:
         init_mesh = mesh0
     mask, mesh, info = _run(img, m, method, model, config, init_mesh, dtype, options)

@@ -380,6 +380,13 @@ class ShapeModel:
         """
         return place_mean_shape(self, target, at_rest=at_rest, dtype=dtype)
 
+    def mesh_options(self) -> dict:
+        """The :func:`jaxmesh.mesh_from_mask` options that mesh a mask as this model's training shapes were:
+        ``n_medial``, ``sampling`` and ``start`` (from the template's ``"meshing"``)."""
+        meshing = self.template.get("meshing", {})
+        return dict(n_medial=self.n_medial, sampling=meshing.get("sampling", "uniform"),
+                    start=meshing.get("start", "max_col"))
+
     def template_mesh(self, x, rest, *, dtype=None) -> Mesh:
         """A mesh with this model's topology and constants at positions ``x`` (3M, 2) with ``rest`` (S,)."""
         return ladder_mesh(self.template, self.n_medial, x, rest, dtype=dtype)

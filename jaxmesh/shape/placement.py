@@ -90,9 +90,7 @@ def procrustes_mean(positions, n_medial: int) -> np.ndarray:
 def place_mean_shape(model, target, *, at_rest: bool = False, dtype=None) -> Placement:
     """The model's mean shape on ``target`` (a mesh of its template, or a mask); see :meth:`ShapeModel.place`."""
     if not isinstance(target, Mesh):
-        meshing = model.template.get("meshing", {})
-        target = mesh_from_mask(target, n_medial=model.n_medial, sampling=meshing.get("sampling", "uniform"),
-                                start=meshing.get("start", "max_col"), dtype=dtype)
+        target = mesh_from_mask(target, **model.mesh_options(), dtype=dtype)
     model.check_mesh(target)
     dtype = jnp.dtype(dtype) if dtype is not None else target.x.dtype
     tx = np.asarray(target.x, np.float64)
