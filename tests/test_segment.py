@@ -3,6 +3,7 @@
 import dataclasses
 import hashlib
 import json
+import re
 import subprocess
 import sys
 
@@ -173,7 +174,11 @@ def test_model_stage_is_guarded_and_reports_the_runs_status(mni0, mni_model, mon
     monkeypatch.setattr(md, "projected_dynamics", first_bad)
     mask, mesh, info = jm.segment(img, jm.transform_mask(other, **NEAR), model=mni_model)
     model_stages = [s for s in info.stages if s.name.startswith("model level")]
-    assert "halved 1x" in model_stages[0].status and model_stages[0].dt == pytest.approx(calls[0] / 2)
+    # the injected gain halves dt for the retry; the run may catch further steps of its own at the smaller dt
+    # (the projections change the rest lengths, so a round can gain energy at any dt), and the status counts them
+    halvings = re.search(r"dt halved (\d+)x", model_stages[0].status)
+    assert halvings and calls[1] == pytest.approx(calls[0] / 2)
+    assert model_stages[0].dt == pytest.approx(calls[0] / 2 ** int(halvings.group(1)))
     assert all(s.status.startswith(("OK", "CONVERGED")) for s in model_stages[1:])
     assert calls[0] <= jm.DynamicConfig().dt and dice(mask, ref) >= 0.9
 
