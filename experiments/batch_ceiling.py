@@ -59,7 +59,8 @@ ROUNDS = 15  # alternated timing rounds of the vmap comparison
 
 def slices(n):
     """The first ``n`` (image, near-start init) of the test split, as experiments/batch_throughput.py."""
-    out = [(c.image, splits.start_mask(c, "near"), c.name) for c in splits.cases("test") if c.dataset != "ITK subject"]
+    out = [(c.image, splits.start_mask(c, "near"), c.name) for c in splits.cases("test")
+           if c.dataset != "ITK subject" and c.pixel_mm == 1.0]
     return out[:n]
 
 

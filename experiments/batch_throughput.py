@@ -46,6 +46,8 @@ def slices(n):
     for case in splits.cases("test"):
         if case.dataset == "ITK subject":
             continue  # a 270 x 206 slice of a whole head: its own bucket, and one case only
+        if case.pixel_mm != 1.0:
+            continue  # a batch has one configuration, so one pixel size: the 1 mm slices (not 2 mm or scaled)
         for start in ("near", "far"):
             out.append((case.image, splits.start_mask(case, start), case.reference, f"{case.name} {start}"))
     return [out[k % len(out)] for k in range(n)]
