@@ -155,7 +155,7 @@ def run(split, quick, out: Path, names=None, isolate=True):
     """Every configuration of ``names`` (default: all; ``quick``: :data:`QUICK`), one after the other.
 
     ``isolate``: each configuration in a fresh worker process, one at a time, so the timings stay side by
-    side while no process holds every configuration's compiled programs (all 22 in one process ran out
+    side while no process holds every configuration's compiled programs (all 23 in one process ran out
     of LLVM memory on a 24 GiB machine). The compile cache on disk is shared, so a worker pays only its
     own configuration's compilation, which the timings exclude.
     """

@@ -12,6 +12,7 @@ import json
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -72,7 +73,10 @@ def _cmd_segment(args) -> int:
     if args.method == "gradient":
         options["config"] = _preset(args.preset)
     t0 = time.perf_counter()
-    mask, mesh, info = jm.segment(image, init, method=args.method, model=model, anterior=args.anterior, **options)
+    with warnings.catch_warnings():  # the size check's warning is in info.warnings, printed once below
+        warnings.filterwarnings("ignore", message=r"init mask is \d+ px long", category=UserWarning)
+        mask, mesh, info = jm.segment(image, init, method=args.method, model=model, anterior=args.anterior,
+                                      **options)
     elapsed = time.perf_counter() - t0
     side = info.orientation
     line = (f"jaxmesh segment: {info.method} fit in {elapsed:.2f} s ({info.seconds:.2f} s fitting), "

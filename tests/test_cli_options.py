@@ -94,13 +94,17 @@ def test_segment_options(inputs, tmp_path, capsys):
     d, img, ref, init = inputs
     base = ["segment", "--image", d / "img.png", "--init-mask", d / "init.png", "--pixel-mm", 2]
     # --image, --init-mask, --out, --pixel-mm: the fit ran in mm (its lengths converted), and wrote its files
-    code, out, _ = _run(capsys, *base, "--out", tmp_path / "a")
+    code, out, err = _run(capsys, *base, "--out", tmp_path / "a")
+    assert "warning" not in err, err
     files = ["mask.png", "measures.json", "mesh.json", "overlay.png"]
     assert code == 0 and sorted(p.name for p in (tmp_path / "a").iterdir()) == files
     meta = _meta(tmp_path / "a")
     assert meta["pixel_mm"] == 2.0 and meta["method"] == "dynamic" and "Dice" not in out
-    code, _, _ = _run(capsys, "segment", "--image", d / "img.png", "--init-mask", d / "init.png",
-                      "--out", tmp_path / "p1")
+    code, _, err = _run(capsys, "segment", "--image", d / "img.png", "--init-mask", d / "init.png",
+                        "--out", tmp_path / "p1")
+    # without --pixel-mm the slice's CC is half a CC's length at 1 mm: one warning line, naming the fix
+    assert err.count("warning: init mask is") == 1 and "--pixel-mm" in err and len(err.strip().splitlines()) == 1, err
+    assert _meta(tmp_path / "p1")["warnings"][0].startswith("init mask is")
     assert not np.allclose(_x(tmp_path / "a"), _x(tmp_path / "p1"))  # 1 mm lengths on a 2 mm slice: another fit
     # --reference: Dice and HD95, with HD95 in mm at the pixel size
     code, out, _ = _run(capsys, *base, "--out", tmp_path / "r", "--reference", d / "ref.png")

@@ -425,3 +425,35 @@ def test_demo_mni_slice_runs(tmp_path):
     d = float(r.stdout.split("->")[1].split(",")[0])
     assert d >= 0.93
     assert (tmp_path / "demo" / "overlay.png").exists()
+
+
+def test_a_slice_fitted_at_the_wrong_pixel_size_warns(monkeypatch):
+    """A 2 mm slice's CC is half as long in px: without pixel_mm=2 the fit assumes 1 mm and says so."""
+    import importlib
+    import warnings
+
+    from jaxmesh.fitting import common
+
+    seg = importlib.import_module("jaxmesh.fitting.segment")  # the module (the package's `segment` is the function)
+
+    img1, ref1, _ = data.load_mni_slice(0)
+    img2, ref2, _ = data.load_mni_slice(0, resolution=2)
+    assert common.check_size(ref1, None) is None  # 1 mm slice, 1 mm assumed
+    assert common.check_size(ref2, 2.0) is None  # 2 mm slice, its pixel size given
+    msg = common.check_size(ref2, None)
+    assert re.search(r"mm with pixel_mm not given.*pass the slice's pixel size", msg), msg
+    length = float(re.search(r"is (\d+) px long", msg).group(1))
+    rows, cols = np.nonzero(ref2)
+    assert 0.9 * np.ptp(cols) <= length <= 1.2 * np.hypot(np.ptp(rows), np.ptp(cols)) + 1  # the mask's extent
+    assert "pixel_mm=0.5" in common.check_size(ref1, 0.5)  # a 1 mm slice claimed to be 0.5 mm
+
+    # jm.segment checks before it fits (the fit itself is replaced: only the check is under test)
+    monkeypatch.setattr(seg, "_run", lambda image, mask, *a: (mask, None, jm.SegmentInfo(
+        method="dynamic", polarity=1.0, pose={}, stages=[], seconds=0.0, energy=0.0, warnings=["from the fit"])))
+    with pytest.warns(UserWarning, match="pass the slice's pixel size"):
+        info = jm.segment(img2, ref2, anterior="right")[2]
+    assert info.warnings == [msg, "from the fit"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        jm.segment(img2, ref2, anterior="right", pixel_mm=2.0)
+        jm.segment(img2, ref2, anterior="right", config=jm.DynamicConfig(pixel_mm=2.0))

@@ -25,13 +25,18 @@ from .fields import FieldCache, TermSum
 
 __all__ = ["GRID_PER_EDGE", "IMAGE_TERMS", "MIN_SIGMA", "POLARITY_MARGIN", "DynamicsConfig", "FieldCache",
            "FitConfig", "GridResult", "ImageEnergyConfig", "Options", "PoseGridConfig", "SegmentInfo", "Stage",
-           "TermSum", "boundary_energy", "boundary_energy_fn", "check_inputs", "choose_polarity", "grid_energies",
-           "grid_search", "polarity_candidates", "pose_search", "samples_per_edge", "warn_renamed"]
+           "TermSum", "boundary_energy", "boundary_energy_fn", "check_inputs", "check_size", "choose_polarity",
+           "grid_energies", "grid_search", "polarity_candidates", "pose_search", "samples_per_edge", "warn_renamed"]
 
 IMAGE_TERMS = ("polarity", "potential", "nodes")
 
 #: The smallest smoothing :meth:`FitConfig.in_pixels` converts a sigma to, px.
 MIN_SIGMA = 1.0
+
+#: The init-mask lengths, mm, outside which :func:`check_size` warns. An adult corpus callosum is about
+#: 65-80 mm long from genu to splenium (a child's or an atrophied one shorter); the bounds are wide so that
+#: only a wrong pixel size (e.g. a 2 mm slice fitted as 1 mm, half the length) trips them.
+CC_LENGTH_MM = (40.0, 130.0)
 
 
 def warn_renamed(owner: str, old: str, new: str):
@@ -361,7 +366,8 @@ class SegmentInfo:
     pixel_mm : float or None
         The pixel size the fit's lengths were converted with.
     warnings : list of str
-        What the fit could not do as asked (e.g. an equilibrium that did not converge).
+        What the fit could not do as asked (e.g. an equilibrium that did not converge), and inputs it
+        doubts (an init mask whose length at the assumed pixel size is not a CC's, :func:`check_size`).
     """
 
     method: str
@@ -393,6 +399,31 @@ def check_inputs(image, init_mask):
     if m.all():
         raise ValueError("init mask covers the whole image; draw a rough outline of the object")
     return img, m
+
+
+def check_size(mask, pixel_mm) -> str | None:
+    """The warning when the init mask's length is far from a corpus callosum's at the pixel size the fit assumes.
+
+    The fits' lengths (smoothing, pose shifts, spacing) are in mm and assume 1 mm pixels unless
+    ``pixel_mm`` is given, so a 2 mm slice fitted without its pixel size fails (its CC looks half as
+    long as it is). The length is the extent of the mask along its principal axis, times ``pixel_mm``
+    (1 when None). Returns, outside :data:`CC_LENGTH_MM`, a one-line text that names the length and the
+    fix (:func:`jaxmesh.segment` warns with it and adds it to ``info.warnings``), else None.
+    """
+    rc = np.argwhere(np.asarray(mask, bool)).astype(np.float64)
+    if len(rc) < 3:
+        return None
+    rc -= rc.mean(axis=0)
+    axis = np.linalg.eigh(rc.T @ rc)[1][:, -1]
+    along = rc @ axis
+    length_px = float(along.max() - along.min() + 1.0)
+    mm = 1.0 if pixel_mm is None else float(pixel_mm)
+    lo, hi = CC_LENGTH_MM
+    if lo <= length_px * mm <= hi:
+        return None
+    assumed = "pixel_mm not given, so 1 mm pixels" if pixel_mm is None else f"pixel_mm={mm:g}"
+    return (f"init mask is {length_px:.0f} px long, {length_px * mm:.0f} mm with {assumed}; a corpus callosum is "
+            f"{lo:.0f}-{hi:.0f} mm long: pass the slice's pixel size (pixel_mm=..., --pixel-mm MM)")
 
 
 def samples_per_edge(mesh, spacing):

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from ..mesh import Mesh
 from ..meshing import mesh_from_mask
-from .common import check_inputs
+from .common import check_inputs, check_size
 from .dynamic import DynamicConfig, segment_dynamic
 from .gradient import fit_gradient
 from .model_dynamic import as_model, segment_with_model
@@ -61,6 +63,13 @@ def segment(image, init_mask, *, method: str = "dynamic", model=None, config=Non
     ValueError
         For bad images (NaN pixels, wrong dimensions), masks of another shape,
         empty masks, or bad options.
+
+    Warns
+    -----
+    UserWarning
+        When the init mask's length at the pixel size the fit assumes (``pixel_mm``, 1 mm when not
+        given) is far from a corpus callosum's (:func:`jaxmesh.fitting.common.check_size`): most
+        often a 2 mm slice fitted without ``pixel_mm=2``. The text is also in ``info.warnings``.
     """
     if method not in METHODS:
         raise ValueError(f"method={method!r} is unknown; use method='dynamic' or 'gradient'")
@@ -68,6 +77,9 @@ def segment(image, init_mask, *, method: str = "dynamic", model=None, config=Non
     if model is not None:
         model = as_model(model)
     img, m = check_inputs(image, init_mask)
+    size_warning = check_size(m, options.get("pixel_mm", config.pixel_mm if config is not None else None))
+    if size_warning:
+        warnings.warn(size_warning, UserWarning, stacklevel=2)
     n_medial = model.n_medial if model is not None else int(options.get(
         "n_medial", config.n_medial if config is not None else DynamicConfig.n_medial))
     mesh0 = mesh1 = None  # the init's mesh and (with a model) its mirror's: the fit reuses the one it fits
@@ -93,6 +105,8 @@ def segment(image, init_mask, *, method: str = "dynamic", model=None, config=Non
         if info.init_mesh is not None:
             info.init_mesh = mirror_mesh(info.init_mesh, width)
     info.orientation = orient
+    if size_warning:
+        info.warnings = [size_warning, *info.warnings]
     return mask, mesh, info
 
 
