@@ -10,7 +10,8 @@ the test split has been looked at while choosing a default.
 
 **Dev** (may tune a default): the MNI152 slices x = 0, 3, 6 mm (the slices the defaults of
 earlier issues were measured on), phantom seeds 100..107 (seed 101 tuned the polarity margin)
-and the phantom population of seed 300 (training shapes), with perturbations of them.
+and the phantom population of seed 300 (training shapes), with perturbations of them; and the warp
+probe (:func:`warp_probe`): phantom seeds 108..171, warped.
 
 **Test** (reported only): the MNI152 slices x = 1, 2, 4, 5 mm at 1 mm and x = 2, 5 at 2 mm,
 phantom seeds 1000..1011 (never used before this split), and perturbations of them: noise,
@@ -58,6 +59,9 @@ TEST_MNI = (1, 2, 4, 5)
 DEV_MNI_2MM = (0, 3)
 TEST_MNI_2MM = (2, 5)
 DEV_PHANTOMS = tuple(range(100, 108))
+#: Dev phantoms of the warp probe (:func:`warp_probe`): seeds in no other split, warped, near and far starts;
+#: a wider look at thin and curled subjects than the dev split's eight seeds (``relax_shear_ks`` was chosen on it).
+PROBE_PHANTOMS = tuple(range(108, 172))
 TEST_PHANTOMS = tuple(range(1000, 1012))
 #: Training shapes of the phantom shape model (dev): ``phantom_population(N_TRAIN_PHANTOMS, seed=300)``.
 TRAIN_PHANTOM_SEED, N_TRAIN_PHANTOMS = 300, 40
@@ -113,6 +117,13 @@ TUNED = {
     "DynamicsConfig steps = 150, relax_bound = 0.3, relax_ks, relax_rounds": "dev small (steps 150 / 250 / 400: "
                                                                              "0.9538 / 0.9539 / 0.9540; bound 0.2 / "
                                                                              "0.3 / none; 2 or 3 rounds)",
+    "DynamicsConfig.relax_shear_ks = 0.1 (the dynamic fit's; None for the gradient fit)": "the warp probe "
+        "(phantoms 108..171 warped, near and far, 128 fits), mean / worst Dice: relax_ks 0.3 for every spring "
+        "0.9505 / 0.829; shear 0.1 0.9567 / 0.836, shear 0.03 0.9580 / 0.822, every spring 0.15 0.9568 / 0.832, "
+        "thickness 0.15 0.9521 / 0.832, axial springs 0.15 0.9505 / 0.828, 5 rounds 0.9539 / 0.836; every dev "
+        "case and start (116 fits): dynamic 0.9576 / 0.910 -> 0.9582 / 0.904 (MNI 0.9382 -> 0.9354, MNI area "
+        "+8.2 -> +8.5 %, phantoms 0.9694 -> 0.9721), + model 0.9579 / 0.921 -> 0.9581 / 0.922, gradient 0.9558 / "
+        "0.897 -> 0.9545 / 0.897 (so not for the gradient fit)",
     "GradientConfig.stages = (('shape', 30),)": "dev small: pose from the grid and pose dynamics, then the shape "
                                                 "(0.953 with a model, 0.950 without; re-fitting the pose at finer "
                                                 "sigma: 0.928 / 0.919)",
@@ -284,6 +295,11 @@ def dev_split(quick: bool = False) -> list[Case]:
             + _mni_cases("dev", DEV_MNI_2MM, 2, lambda x: ("none",))
             + _phantom_cases("dev", DEV_PHANTOMS, lambda s: ("none", "mirror", "warp")
                              + (("invert", "rotate", "noise") if s < 104 else ())))
+
+
+def warp_probe() -> list[Case]:
+    """The dev warp probe: :data:`PROBE_PHANTOMS`, each warped (dev; not in :func:`dev_split`'s tables)."""
+    return _phantom_cases("dev", PROBE_PHANTOMS, lambda s: ("warp",))
 
 
 def test_split(quick: bool = False) -> list[Case]:

@@ -457,3 +457,32 @@ def test_a_slice_fitted_at_the_wrong_pixel_size_warns(monkeypatch):
         warnings.simplefilter("error")
         jm.segment(img2, ref2, anterior="right", pixel_mm=2.0)
         jm.segment(img2, ref2, anterior="right", config=jm.DynamicConfig(pixel_mm=2.0))
+
+
+@pytest.mark.parametrize("shear_ks", [0.1, None])
+def test_relaxation_softens_the_shear_springs_by_their_own_factor(monkeypatch, shear_ks):
+    """relax_shear_ks softens the shear springs, relax_ks every other spring; the fit keeps its own ks."""
+    from jaxmesh.fitting import relax as rx
+    from jaxmesh.fitting.common import Stage
+
+    mesh = jm.mesh_from_mask(data.cc_phantom(100).mask, n_medial=12)
+    seen = []
+
+    def fake_settle(start, term, cfg, **kw):
+        seen.append(np.asarray(start.ks, np.float64))
+        return start, Stage(name="relax", sigma=1.0, steps=1, status="OK", energy=0.0)
+
+    monkeypatch.setattr(rx, "settle", fake_settle)
+    monkeypatch.setattr(rx, "guard_dt", lambda *a, **k: 0.1)
+    ctx = type("Ctx", (), {"term": staticmethod(lambda sigma, m: None)})()
+    cfg = jm.DynamicConfig(relax_ks=0.3, relax_shear_ks=shear_ks, relax_rounds=2)
+    out, stages = rx.relax(mesh, cfg, ctx)
+    ks0, kind = np.asarray(mesh.ks, np.float64), np.asarray(mesh.kind)
+    shear = kind == int(jm.SpringKind.SHEAR)
+    assert shear.any() and (~shear).any() and len(seen) == 2 == len(stages)
+    for ks in seen:
+        np.testing.assert_allclose(ks[~shear], 0.3 * ks0[~shear], rtol=1e-6)
+        np.testing.assert_allclose(ks[shear], (0.3 if shear_ks is None else shear_ks) * ks0[shear], rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(out.ks), np.asarray(mesh.ks))
+    with pytest.raises(ValueError, match=r"relax_shear_ks=1.5 must be in \(0, 1\] or None"):
+        jm.DynamicConfig(relax_shear_ks=1.5)

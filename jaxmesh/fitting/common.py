@@ -263,6 +263,10 @@ class DynamicsConfig(Options):
         Integrator of the stages (``"euler"``, paper eq. 4, by default). ``kv`` may be 0 (no drag).
     relax_ks : float or None
         Spring softening factor of the closing relaxation (None: no relaxation).
+    relax_shear_ks : float or None
+        The shear springs' softening factor in the relaxation (None: ``relax_ks``). Softer shear springs
+        let the boundary slide along the medial axis, so a thinner or more curled subject (a thin body,
+        a genu hook) is reached while the bend, thickness and boundary springs keep the outline smooth.
     relax_rounds : int
         Relaxation rounds; each resets the rest lengths to the current lengths (plastic creep).
     relax_bound : float or None
@@ -276,13 +280,16 @@ class DynamicsConfig(Options):
     steps: int = 150
     speed_tol: float = 0.02
     relax_ks: float | None = 0.3
+    relax_shear_ks: float | None = 0.1
     relax_rounds: int = 3
     relax_bound: float | None = 0.3
 
     def __post_init__(self):
         self.check_positive("dt", "kv", "speed_tol", zero_ok=("kv",))
-        if self.relax_ks is not None and not 0 < self.relax_ks <= 1:
-            raise ValueError(f"relax_ks={self.relax_ks!r} must be in (0, 1] or None")
+        for name in ("relax_ks", "relax_shear_ks"):
+            v = getattr(self, name)
+            if v is not None and not (np.isfinite(v) and 0 < v <= 1):
+                raise ValueError(f"{name}={v!r} must be in (0, 1] or None")
         if self.relax_bound is not None and not (np.isfinite(self.relax_bound) and self.relax_bound >= 0):
             raise ValueError(f"relax_bound={self.relax_bound!r} must be a finite number >= 0 or None")
         for name in ("steps", "relax_rounds"):

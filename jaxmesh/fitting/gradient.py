@@ -125,10 +125,12 @@ class GradientConfig(FitConfig, DynamicsConfig):
     energy_rtol : float
         A stage stops when the energy changed by less than this fraction over the last 5
         iterations (:func:`stalled`).
-    dt, kv, steps, speed_tol, integrator, relax_ks, relax_rounds, relax_bound
+    dt, kv, steps, speed_tol, integrator, relax_ks, relax_shear_ks, relax_rounds, relax_bound
         The closing relaxation (:func:`jaxmesh.fitting.relax.relax`): bounded creep under the
         image forces, so the boundary reaches edges the starting shape or the model's span
-        misses (``relax_ks=None`` or ``relax_rounds=0`` turns it off).
+        misses (``relax_ks=None`` or ``relax_rounds=0`` turns it off). ``relax_shear_ks`` is None
+        here (the shear springs softened as the others): the gradient stages already fit the shape,
+        and the softer shear springs of the dynamic fit lowered its dev Dice (0.9558 -> 0.9545).
     tol, bound
         Deprecated names of ``energy_rtol`` and ``mode_bound``.
     """
@@ -150,6 +152,7 @@ class GradientConfig(FitConfig, DynamicsConfig):
     prior_weight: float = 1.0
     op_weight: float = 50.0
     energy_rtol: float = 1e-3
+    relax_shear_ks: float | None = None
     tol: float | None = None
     bound: float | None = None
 

@@ -12,7 +12,8 @@
   lengths (plastic creep) and the springs softened by ``relax_ks``, ``relax_rounds`` times, each
   reset clipped to within a factor ``1 + relax_bound`` of the rest lengths the fit arrived with,
   so that the boundary can reach edges the starting shape (or the shape model) does not span
-  while the bend and shear springs keep the outline smooth and the bound keeps it a CC.
+  while the bend and boundary springs keep the outline smooth and the bound keeps it a CC (the
+  shear springs are softened more, ``relax_shear_ks``, so the boundary can slide along the axis).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from ..geometry import to_device
+from ..mesh import SpringKind
 from ..simulate import simulate
 from ..stability import NonFiniteError, Status, max_stable_dt
 from .common import FieldCache, Stage, boundary_energy
@@ -135,7 +137,7 @@ def relax(mesh, cfg, ctx: Any, *, name: str = "relax"):
     Each round resets the rest lengths to the current lengths, clipped to within a factor
     ``1 + cfg.relax_bound`` of the rest lengths at the start of the relaxation (the fit's own:
     the init's, or the shape model's), softens the springs to ``relax_ks`` times their
-    stiffness and settles (:func:`settle`) at the finest sigma. ``ctx`` has ``term(sigma, mesh)``.
+    stiffness (the shear springs to ``relax_shear_ks`` times, when given) and settles (:func:`settle`) at the finest sigma. ``ctx`` has ``term(sigma, mesh)``.
     The rounds share one scene (the same springs, softening and image term), so the stability
     bound is computed for the first and reused (the guard still checks every run).
 
@@ -149,7 +151,10 @@ def relax(mesh, cfg, ctx: Any, *, name: str = "relax"):
     # numpy on the concrete mesh (the preparation of each round; the settle itself is compiled)
     dtype = mesh.x.dtype
     ks0, rest0 = mesh.ks, np.asarray(mesh.rest, np.float64)
-    ks_soft = to_device(np.asarray(ks0, np.float64) * cfg.relax_ks, dtype)
+    soft = np.full(np.shape(ks0), float(cfg.relax_ks))
+    if cfg.relax_shear_ks is not None:
+        soft[np.asarray(mesh.kind) == SpringKind.SHEAR] = float(cfg.relax_shear_ks)
+    ks_soft = to_device(np.asarray(ks0, np.float64) * soft, dtype)
     sigma = cfg.sigmas[-1]
     if cfg.relax_bound is None:
         lo = hi = None
