@@ -24,7 +24,10 @@ as experiments/batch_throughput.py, no model, float32):
 - ``r``: 150 steps of the compiled dynamics (``simulate``'s core, eq. 4, springs plus the fit's
   image term) for one mesh, against the same program ``jax.vmap``-ed over 64 copies (each with its
   own copy of the fields), per image; and the same for the image term alone with the fields cropped
-  to a 64 x 96 px window around the mesh, to separate the cache from the batching.
+  to a 64 x 96 px window around the mesh, to separate the cache from the batching;
+- ``threads``: the same one-by-one fits spread over a pool of 2 Python threads (``jm.segment`` per slice,
+  ``concurrent.futures.ThreadPoolExecutor``) against one thread, alternated: what the second core gives
+  a fit whose Python work holds the interpreter lock (the ceilings above assume one core).
 
 Writes ``ceiling.md`` and ``ceiling.json`` to ``--out``.
 """
@@ -38,6 +41,7 @@ import os
 import pstats
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -160,6 +164,27 @@ def vmap_ratio(item, batch=64, crop=None):
                 ratio=per_image / single)
 
 
+def threads_ratio(items, method, repeats):
+    """Seconds per slice of the one-by-one fits in one thread and over 2 threads, alternated, and the lowest
+    Dice between a slice's two masks (1: the threads fit the same)."""
+    def one_fit(item):
+        return np.asarray(fit(item[0], item[1], method)[0])
+
+    with ThreadPoolExecutor(2) as pool:
+        list(pool.map(one_fit, items))  # compiled, and every thread has run once
+        one, two = [], []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            d1 = [one_fit(it) for it in items]
+            one.append((time.perf_counter() - t) / len(items))
+            t = time.perf_counter()
+            d2 = list(pool.map(one_fit, items))
+            two.append((time.perf_counter() - t) / len(items))
+    return dict(method=method, one_thread=float(np.median(one)), two_threads=float(np.median(two)),
+                speedup=float(np.median(one) / np.median(two)),
+                min_dice_between=min(float(jm.metrics.dice(m1, m2)) for m1, m2 in zip(d1, d2)))
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--slices", type=int, default=32)
@@ -171,6 +196,9 @@ def main(argv=None):
     ratios = [vmap_ratio(items[0]), vmap_ratio(items[0], crop=(64, 96))]
     for r in ratios:
         print(r, flush=True)
+    threads = [threads_ratio(items, m, a.repeats) for m in METHODS]
+    for t in threads:
+        print(t, flush=True)
     r_full = ratios[0]["ratio"]
     summary = []
     for m in METHODS:
@@ -206,12 +234,19 @@ def main(argv=None):
               "| fields | one | vmap over 64, per image | r |", "|---|---|---|---|"]
     for r in ratios:
         lines.append(f"| {r['field']} | {r['single_ms']:.2f} | {r['vmap_ms']:.2f} | {r['ratio']:.2f} |")
+    lines += ["", "The second core: the same one-by-one fits over a pool of 2 Python threads against one thread, s "
+              f"per slice (medians of {a.repeats} alternated rounds; Dice between: the lowest Dice of a slice's two "
+              "masks):", "",
+              "| method | 1 thread | 2 threads | speed-up | Dice between |", "|---|---|---|---|---|"]
+    for t in threads:
+        lines.append(f"| {t['method']} | {t['one_thread']:.3f} | {t['two_threads']:.3f} | {t['speedup']:.2f}x | "
+                     f"{t['min_dice_between']:.4f} |")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     with atomic_write(out / "ceiling.md", "w") as f:
         f.write("\n".join(lines) + "\n")
     with atomic_write(out / "ceiling.json", "w") as f:
-        json.dump(dict(rows=rows, summary=summary, vmap=ratios), f, indent=1)
+        json.dump(dict(rows=rows, summary=summary, vmap=ratios, threads=threads), f, indent=1)
     print("\n".join(lines))
     return 0
 

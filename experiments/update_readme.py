@@ -248,6 +248,13 @@ def build() -> str:
               "a batched fit whose Python orchestration costs almost nothing.", "",
               "\n".join(line for line in ce.splitlines() if line.startswith("Command")), "", _tables(ce)[0], "",
               _tables(ce)[1], ""]
+    if cj.get("threads"):
+        th = ", ".join(f"{t['speedup']:.2f}x ({t['method']})" for t in cj["threads"])
+        parts += ["The ceilings count one core. The second core gives little: the same one-by-one fits over a pool "
+                  f"of 2 Python threads run {th} as fast as in one thread, since the fits' Python work (the "
+                  "dispatch of compiled calls, numpy preparation, the stages' orchestration) holds the interpreter "
+                  "lock. Two worker processes (`jaxmesh cc --workers 2`, below) are the way to use both cores.", "",
+                  _tables(ce)[2], ""]
 
     # cohorts on Dask ---------------------------------------------------------------------------
     c = _read("results/cohort/cohort_scale.md")

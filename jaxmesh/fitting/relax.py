@@ -137,7 +137,8 @@ def relax(mesh, cfg, ctx: Any, *, name: str = "relax"):
     Each round resets the rest lengths to the current lengths, clipped to within a factor
     ``1 + cfg.relax_bound`` of the rest lengths at the start of the relaxation (the fit's own:
     the init's, or the shape model's), softens the springs to ``relax_ks`` times their
-    stiffness (the shear springs to ``relax_shear_ks`` times, when given) and settles (:func:`settle`) at the finest sigma. ``ctx`` has ``term(sigma, mesh)``.
+    stiffness (the shear springs to ``relax_shear_ks`` times, when given) and settles
+    (:func:`settle`) at the finest sigma. ``ctx`` has ``term(sigma, mesh)``.
     The rounds share one scene (the same springs, softening and image term), so the stability
     bound is computed for the first and reused (the guard still checks every run).
 
