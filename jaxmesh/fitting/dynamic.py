@@ -22,10 +22,11 @@ The paper's physics end to end:
    posed rest lengths plus image forces, with sigma running coarse to fine
    (``sigmas[1:]``), each stage until max |v| < ``speed_tol``.
 5. **Relaxation.** Rest lengths are relaxed to the current lengths and the
-   springs softened (``relax_ks``), so that the boundary can follow the image
-   where the subject's shape differs from the init (thickness, arch height),
-   while the bend and shear springs keep it smooth: a weak or missing edge does
-   not let it leak.
+   springs softened (``relax_ks``; the shear springs more, ``relax_shear_ks``, so
+   the boundary can slide along the axis), so that the boundary can follow the image
+   where the subject's shape differs from the init (thickness, arch height, a genu
+   hook), while the bend and boundary springs keep it smooth and the bound
+   (``relax_bound``) keeps it a CC: a weak or missing edge does not let it leak.
 
 The output mask is ``rasterize(fitted mesh)``: the model is the product.
 The image force is the polarity-aware edge force by default
