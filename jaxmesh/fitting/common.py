@@ -21,6 +21,7 @@ import numpy as np
 from ..cache import program
 from ..geometry import pose_transform, to_device
 from ..image import as_image, binarize, estimate_polarity
+from ..meshing.medial import principal_axis
 from .fields import FieldCache, TermSum
 
 __all__ = ["GRID_PER_EDGE", "IMAGE_TERMS", "MIN_SIGMA", "POLARITY_MARGIN", "DynamicsConfig", "FieldCache",
@@ -417,12 +418,11 @@ def check_size(mask, pixel_mm) -> str | None:
     (1 when None). Returns, outside :data:`CC_LENGTH_MM`, a one-line text that names the length and the
     fix (:func:`jaxmesh.segment` warns with it and adds it to ``info.warnings``), else None.
     """
-    rc = np.argwhere(np.asarray(mask, bool)).astype(np.float64)
-    if len(rc) < 3:
+    m = np.asarray(mask, bool)
+    if m.sum() < 3:
         return None
-    rc -= rc.mean(axis=0)
-    axis = np.linalg.eigh(rc.T @ rc)[1][:, -1]
-    along = rc @ axis
+    c, axis = principal_axis(m)
+    along = (np.argwhere(m) - c) @ axis
     length_px = float(along.max() - along.min() + 1.0)
     mm = 1.0 if pixel_mm is None else float(pixel_mm)
     lo, hi = CC_LENGTH_MM

@@ -21,7 +21,7 @@ from skimage.morphology import skeletonize
 from ..geometry import arclength, dedupe, first_exit, resample_path, signed_area, unit
 from ..image.preprocess import binarize
 
-__all__ = ["DENSE_STEP", "POLY_SIGN", "MaskGeometry", "choose_start", "mask_geometry"]
+__all__ = ["DENSE_STEP", "POLY_SIGN", "MaskGeometry", "choose_start", "mask_geometry", "principal_axis"]
 
 _SPUR_RATIO = 1.5  # spur: an end branch shorter than this times the distance-to-background at its junction
 _TRIM_RATIO = 1.0  # fork trimming: cut the ends whose end pixel lies within ratio x the maximal disc
@@ -200,7 +200,8 @@ def _end_tangent(path, length):
     return unit(path[-1] - path[k])
 
 
-def _principal_axis(mask):
+def principal_axis(mask):
+    """``(centre, unit axis)`` of a mask's pixels: the direction of their largest variance (+col if isotropic)."""
     pts = np.argwhere(mask).astype(np.float64)
     c = pts.mean(axis=0)
     if len(pts) < 2:
@@ -291,7 +292,7 @@ def mask_geometry(mask, *, threshold=None, start="max_col") -> MaskGeometry:
             core = None
     if core is None:
         fallback = True
-        c, axis = _principal_axis(binary)
+        c, axis = principal_axis(binary)
         dense = np.stack([c - 0.25 * axis, c + 0.25 * axis])
         win = 0.5
     else:
