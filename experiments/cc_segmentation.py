@@ -53,6 +53,8 @@ from jaxmesh.viz import overlay_figure, save_figure  # noqa: E402
 
 JAXMESH = {"dynamic": ("dynamic", False), "dynamic + model": ("dynamic", True), "gradient": ("gradient", False),
            "gradient + model": ("gradient", True)}
+#: The issue's time target per slice, s (after compilation; this machine's median, so it moves with the machine).
+TIME_TARGET_S = 0.25
 BASELINES = ("chan_vese", "geodesic", "snake")
 BASELINE_GRID = {
     "chan_vese": dict(num_iter=[60, 150], smoothing=[1, 2, 3], lambda2=[1.0, 2.0]),
@@ -256,6 +258,14 @@ def targets(rows):
         results.append(dict(target=name, mean=m, min=lo, n=n, ok=ok, versus=dyn[0]))
         lines.append(f"| {name} | {m:.3f} vs {dyn[0]:.3f} | {'yes' if lo >= 0.80 else 'no'} (min {lo:.3f}) | "
                      f"{'PASS' if ok else 'FAIL'} |")
+    for method in JAXMESH:
+        sub = _sel(test, method=method)
+        if not sub:
+            continue
+        sec = float(np.median([r["seconds"] for r in sub]))
+        name = f"{method}: median s per slice <= {TIME_TARGET_S} after compilation (near and far)"
+        results.append(dict(target=name, median_s=sec, n=len(sub), ok=sec <= TIME_TARGET_S))
+        lines.append(f"| {name} | {sec:.3f} s (n = {len(sub)}) | - | {'PASS' if sec <= TIME_TARGET_S else 'FAIL'} |")
     return "\n".join(lines), results
 
 

@@ -225,7 +225,8 @@ def report(rows, out: Path, split, quick, n_cases, names=()):
     with atomic_write(out / "speed_accuracy.md", "w") as f:
         f.write("\n".join(lines) + "\n")
     with atomic_write(out / "speed_accuracy.json", "w") as f:
-        json.dump(dict(split=split, rows=rows, recommended=best["config"]), f, indent=1, default=str)
+        json.dump(dict(split=split, rows=rows, recommended=best["config"], defaults=splits.fit_defaults()), f, indent=1,
+                  default=str)
     print("\n".join(lines))
 
 

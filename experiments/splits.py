@@ -11,7 +11,7 @@ the test split has been looked at while choosing a default.
 **Dev** (may tune a default): the MNI152 slices x = 0, 3, 6 mm (the slices the defaults of
 earlier issues were measured on), phantom seeds 100..107 (seed 101 tuned the polarity margin)
 and the phantom population of seed 300 (training shapes), with perturbations of them; and the warp
-probe (:func:`warp_probe`): phantom seeds 108..171, warped.
+probes (:func:`warp_probe`): phantom seeds 108..171 and 172..299, warped.
 
 **Test** (reported only): the MNI152 slices x = 1, 2, 4, 5 mm at 1 mm and x = 2, 5 at 2 mm,
 phantom seeds 1000..1011 (never used before this split), and perturbations of them: noise,
@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 from typing import Any
 
 import numpy as np
@@ -62,6 +63,9 @@ DEV_PHANTOMS = tuple(range(100, 108))
 #: Dev phantoms of the warp probe (:func:`warp_probe`): seeds in no other split, warped, near and far starts;
 #: a wider look at thin and curled subjects than the dev split's eight seeds (``relax_shear_ks`` was chosen on it).
 PROBE_PHANTOMS = tuple(range(108, 172))
+#: A second, larger dev warp probe (:func:`warp_probe` ``(2)``): seeds 172..299, in no other split either
+#: (the dynamic fit's ``sigmas`` were chosen on both probes and the dev split).
+PROBE2_PHANTOMS = tuple(range(172, 300))
 TEST_PHANTOMS = tuple(range(1000, 1012))
 #: Training shapes of the phantom shape model (dev): ``phantom_population(N_TRAIN_PHANTOMS, seed=300)``.
 TRAIN_PHANTOM_SEED, N_TRAIN_PHANTOMS = 300, 40
@@ -124,6 +128,14 @@ TUNED = {
         "case and start (116 fits): dynamic 0.9576 / 0.910 -> 0.9582 / 0.904 (MNI 0.9382 -> 0.9354, MNI area "
         "+8.2 -> +8.5 %, phantoms 0.9694 -> 0.9721), + model 0.9579 / 0.921 -> 0.9581 / 0.922, gradient 0.9558 / "
         "0.897 -> 0.9545 / 0.897 (so not for the gradient fit)",
+    "DynamicConfig.sigmas = (3.5, 2.0, 1.0) (was (3, 2, 1); the gradient fit keeps (3, 2, 1))": "mean / worst "
+        "Dice, sigmas (3, 2, 1) / (3.5, 2, 1) / (4, 2, 1): every dev case and start (116 fits) 0.9582 / 0.904, "
+        "0.9586 / 0.924, 0.9574 / 0.901 (MNI 0.9354, 0.9364, 0.9339); warp probe 1 (128 fits) 0.9567 / 0.836, "
+        "0.9580 / 0.867, 0.9587 / 0.875; warp probe 2 (phantoms 172..299 warped, 256 fits) 0.9571 / 0.662, "
+        "0.9609 / 0.840, 0.9610 / 0.866 (phantom 273: at 3 px the pose dynamics shrank the start to 0.77x onto "
+        "the arch and missed the splenium; its final energy was lower than the right fit's); no pose dynamics "
+        "(pose_steps 0) 0.9570 / 0.883, 0.9573 / 0.838, 0.9584 / 0.837; + model at (4, 2, 1) 0.9581 / 0.921 "
+        "(0.9581 / 0.922 at (3, 2, 1))",
     "GradientConfig.stages = (('shape', 30),)": "dev small: pose from the grid and pose dynamics, then the shape "
                                                 "(0.953 with a model, 0.950 without; re-fitting the pose at finer "
                                                 "sigma: 0.928 / 0.919)",
@@ -297,9 +309,35 @@ def dev_split(quick: bool = False) -> list[Case]:
                              + (("invert", "rotate", "noise") if s < 104 else ())))
 
 
-def warp_probe() -> list[Case]:
-    """The dev warp probe: :data:`PROBE_PHANTOMS`, each warped (dev; not in :func:`dev_split`'s tables)."""
-    return _phantom_cases("dev", PROBE_PHANTOMS, lambda s: ("warp",))
+def warp_probe(which: int = 1) -> list[Case]:
+    """A dev warp probe: :data:`PROBE_PHANTOMS` (``which=1``) or :data:`PROBE2_PHANTOMS` (``2``), each warped
+    (dev; not in :func:`dev_split`'s tables)."""
+    if which not in (1, 2):
+        raise ValueError(f"which={which!r} is not a warp probe; use 1 or 2")
+    return _phantom_cases("dev", PROBE_PHANTOMS if which == 1 else PROBE2_PHANTOMS, lambda s: ("warp",))
+
+
+#: The thick-splenium dev probe (:func:`thick_probe`): seeds 108..147 with ``t_splenium`` set to these px (16 is
+#: the top of :data:`jaxmesh.phantoms.PHANTOM_RANGES`), warped; the failure class of the test worst case.
+THICK_SPLENIA = (16.0, 19.0)
+
+
+def thick_probe() -> list[Case]:
+    """The dev thick-splenium probe: a bulbous splenium the start's thickness is far from, warped (dev).
+
+    The phantoms of seeds 108..147 (:data:`PROBE_PHANTOMS`) with their splenium thickness set to each of
+    :data:`THICK_SPLENIA`; the start is the mean-shape phantom, as for every phantom case.
+    """
+    tpl = _phantom(0, vary=False)[1]
+    out = []
+    for t in THICK_SPLENIA:
+        for seed in PROBE_PHANTOMS[:40]:
+            ph = data.cc_phantom(seed, t_splenium=t)
+            img, ref, tpl2, mm = perturb(np.asarray(ph.image, float), np.asarray(ph.mask, bool), tpl, "warp", seed=seed)
+            out.append(Case(name=f"phantom {seed} splenium {t:g} px warp", dataset="phantom", split="dev",
+                            perturbation="warp", image=img, reference=ref, pixel_mm=mm, template=tpl2,
+                            model_key=("phantom",)))
+    return out
 
 
 def test_split(quick: bool = False) -> list[Case]:
@@ -313,6 +351,12 @@ def test_split(quick: bool = False) -> list[Case]:
             + _phantom_cases("test", TEST_PHANTOMS, lambda s: ("none", "mirror", "warp")
                              + (("invert", "rotate", "noise") if s < 1004 else ()))
             + [_itk_case()] + _extra_cases())
+
+
+def fit_defaults() -> dict:
+    """The fits' default configs (JSON-ready): a table records them, so a reader can tell when it is stale."""
+    return json.loads(json.dumps({name: dataclasses.asdict(cls()) for name, cls in
+                                  (("dynamic", jm.DynamicConfig), ("gradient", jm.GradientConfig))}, default=str))
 
 
 def cases(split: str, quick: bool = False) -> list[Case]:

@@ -43,6 +43,22 @@ GALLERY = (
 )
 
 
+def _stale_defaults(path: Path) -> str:
+    """A line saying which fit defaults changed since the speed/accuracy run (``""`` when none did)."""
+    sys.path.insert(0, str(ROOT / "experiments"))
+    from splits import fit_defaults
+
+    then = json.loads(path.read_text()).get("defaults") if path.exists() else None
+    if then is None:
+        return ("**Stale:** this run did not record the fits' defaults; they may have changed since "
+                "(the segmentation tables above are current). Rerun `python experiments/speed_accuracy.py`.")
+    now = fit_defaults()
+    changed = [f"{fit}.{k} {then[fit].get(k)!r} -> {v!r}" for fit in now for k, v in now[fit].items()
+               if then.get(fit, {}).get(k) != v]
+    return ("**Stale:** the fits' defaults changed since this run (" + "; ".join(changed) + "). Rerun `python "
+            "experiments/speed_accuracy.py`.") if changed else ""
+
+
 def _read(rel):
     path = ROOT / rel
     if not path.exists():
@@ -152,10 +168,11 @@ def build() -> str:
     # speed / accuracy -------------------------------------------------------------------------
     sa = _read("results/speed_accuracy/speed_accuracy.md")
     sd = _read("results/speed_accuracy/dynamic_speedup.md")
+    stale = _stale_defaults(ROOT / "results/speed_accuracy/speed_accuracy.json")
     parts += ["### Speed / accuracy (test)", "",
               "`python experiments/speed_accuracy.py` (results/speed_accuracy/speed_accuracy.md), on the unperturbed "
               "test images. The recommendation is the line below the table, picked on test by the rule it states.",
-              "", _lines_with(sa, "Command").strip(), "", _tables(sa)[0], "",
+              "", _lines_with(sa, "Command").strip(), "", *([stale, ""] if stale else []), _tables(sa)[0], "",
               "\n".join(line for line in sa.splitlines() if line.startswith(("Recommended", "Fastest", "Pareto"))),
               "", _img("results/speed_accuracy/pareto.png", "speed/accuracy Pareto plot", 640), "",
               "The dynamic default against the package before this issue, side by side in one process "

@@ -125,4 +125,4 @@ def test_a_2mm_slice_fits_with_its_pixel_size():
                              scale=0.95)
     mask, mesh, info = jm.segment(img, init, pixel_mm=2.0)
     assert info.pixel_mm == 2.0 and dice(mask, ref) >= 0.85
-    assert info.stages[0].sigma == 1.5  # the pose grid at 3 mm = 1.5 px
+    assert info.stages[0].sigma == jm.DynamicConfig().sigmas[0] / 2  # the pose grid at sigmas[0] mm, in 2 mm px

@@ -2,11 +2,14 @@
 case's reference, shape models train on dev references only, and a real subject joins test with one line."""
 
 import dataclasses
+import json
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+import jaxmesh as jm
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))
@@ -66,8 +69,9 @@ def test_one_line_adds_a_test_case(monkeypatch):
 def test_targets_table_passes_and_fails_on_the_numbers():
     import cc_segmentation as cs
 
-    def rows(method, dice):
-        return [dict(split="test", method=method, start=s, dice=d) for s in ("near", "far") for d in dice]
+    def rows(method, dice, seconds=0.2):
+        return [dict(split="test", method=method, start=s, dice=d, seconds=seconds) for s in ("near", "far")
+                for d in dice]
 
     good = rows("dynamic", [0.95, 0.94]) + rows("dynamic + model", [0.95, 0.95]) + rows("gradient", [0.93, 0.92]) \
         + rows("gradient + model", [0.96, 0.95])
@@ -81,3 +85,25 @@ def test_targets_table_passes_and_fails_on_the_numbers():
     assert not ok["dynamic default, far starts: mean Dice >= 0.90"]
     assert ok["dynamic + model no worse than without (near and far)"]  # 0.90 against 0.87
     assert ok["gradient without a model, near and far: mean Dice >= 0.90"]
+    slow = good[:4] + [dict(r, seconds=0.3) for r in good[4:8]] + good[8:]  # dynamic + model at 0.3 s
+    _, res = cs.targets(slow)
+    ok = {r["target"]: r["ok"] for r in res}
+    assert ok[f"dynamic: median s per slice <= {cs.TIME_TARGET_S} after compilation (near and far)"]
+    assert not ok[f"dynamic + model: median s per slice <= {cs.TIME_TARGET_S} after compilation (near and far)"]
+
+
+def test_a_table_with_other_fit_defaults_is_marked_stale(tmp_path):
+    import update_readme
+
+    now = splits.fit_defaults()
+    assert now["dynamic"]["sigmas"] == list(jm.DynamicConfig().sigmas)
+    rec = tmp_path / "speed_accuracy.json"
+    rec.write_text(json.dumps(dict(rows=[], defaults=now)))
+    assert update_readme._stale_defaults(rec) == ""
+    then = json.loads(json.dumps(now))
+    then["dynamic"]["relax_rounds"] = now["dynamic"]["relax_rounds"] + 1
+    rec.write_text(json.dumps(dict(rows=[], defaults=then)))
+    line = update_readme._stale_defaults(rec)
+    assert line.startswith("**Stale:**") and "dynamic.relax_rounds" in line and "sigmas" not in line
+    rec.write_text(json.dumps(dict(rows=[])))  # a run that did not record them
+    assert update_readme._stale_defaults(rec).startswith("**Stale:**")

@@ -77,8 +77,15 @@ class DynamicConfig(FitConfig, DynamicsConfig):
         The closing relaxation (:func:`jaxmesh.fitting.relax.relax`; ``relax_ks=None`` turns it off).
     tol : float or None
         Deprecated name of ``speed_tol``.
+
+    Notes
+    -----
+    ``sigmas`` is ``(3.5, 2.0, 1.0)`` here (``(3.0, 2.0, 1.0)`` for the gradient fit): the pose's fine grid
+    and its pose dynamics at 3.5 px keep a thin, curled subject's start from shrinking onto part of it
+    (tuned on dev: the dev split and both warp probes, ``experiments/splits.py``).
     """
 
+    sigmas: tuple[float, ...] = (3.5, 2.0, 1.0)
     tol: float | None = None
 
     def __post_init__(self):
