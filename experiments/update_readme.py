@@ -53,7 +53,7 @@ def _stale_defaults(path: Path) -> str:
         return ("**Stale:** this run did not record the fits' defaults; they may have changed since "
                 "(the segmentation tables above are current). Rerun `python experiments/speed_accuracy.py`.")
     now = fit_defaults()
-    changed = [f"{fit}.{k} {then[fit].get(k)!r} -> {v!r}" for fit in now for k, v in now[fit].items()
+    changed = [f"{fit}.{k} {then.get(fit, {}).get(k)!r} -> {v!r}" for fit in now for k, v in now[fit].items()
                if then.get(fit, {}).get(k) != v]
     return ("**Stale:** the fits' defaults changed since this run (" + "; ".join(changed) + "). Rerun `python "
             "experiments/speed_accuracy.py`.") if changed else ""
