@@ -107,3 +107,18 @@ def test_a_table_with_other_fit_defaults_is_marked_stale(tmp_path):
     assert line.startswith("**Stale:**") and "dynamic.relax_rounds" in line and "sigmas" not in line
     rec.write_text(json.dumps(dict(rows=[])))  # a run that did not record them
     assert update_readme._stale_defaults(rec).startswith("**Stale:**")
+
+
+def test_the_dev_probes_are_dev_and_in_no_other_split():
+    test_seeds = set(splits.TEST_PHANTOMS)
+    for seeds in (splits.PROBE_PHANTOMS, splits.PROBE2_PHANTOMS):
+        assert not test_seeds & set(seeds) and not set(splits.DEV_PHANTOMS) & set(seeds)
+    assert not set(splits.PROBE_PHANTOMS) & set(splits.PROBE2_PHANTOMS)
+    with pytest.raises(ValueError, match="which=3 is not a warp probe"):
+        splits.warp_probe(3)
+    thick = splits.thick_probe()
+    assert len(thick) == 40 * len(splits.THICK_SPLENIA) and len({c.name for c in thick}) == len(thick)
+    assert all(c.split == "dev" and c.perturbation == "warp" for c in thick)
+    # the same seed's reference grows with the splenium thickness it was given
+    by_t = [next(c for c in thick if c.name.startswith(f"phantom 132 splenium {t:g} px")) for t in splits.THICK_SPLENIA]
+    assert by_t[0].reference.sum() < by_t[1].reference.sum()
