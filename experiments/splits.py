@@ -239,8 +239,8 @@ def _mni(x, resolution):
 
 
 @functools.cache
-def _phantom(seed, vary=True, scale=1.0):
-    ph = data.cc_phantom(seed, vary=vary, scale=scale)
+def _phantom(seed, vary=True, scale=1.0, **overrides):
+    ph = data.cc_phantom(seed, vary=vary, scale=scale, **overrides)
     return np.asarray(ph.image, float), np.asarray(ph.mask, bool)
 
 
@@ -256,14 +256,16 @@ def _mni_cases(split, xs, resolution, perts):
     return out
 
 
-def _phantom_cases(split, seeds, perts):
+def _phantom_cases(split, seeds, perts, t_splenium=None):
+    """Phantom cases; ``t_splenium``: the splenium thickness, px, instead of each seed's draw (in the name)."""
+    over, tag = ({}, "") if t_splenium is None else (dict(t_splenium=float(t_splenium)), f" splenium {t_splenium:g} px")
     out = []
     for seed in seeds:
-        img, ref = _phantom(seed)
+        img, ref = _phantom(seed, **over)
         tpl = _phantom(seed, vary=False)[1]
         for kind in perts(seed):
             i2, r2, t2, mm = perturb(img, ref, tpl, kind, seed=seed)
-            out.append(Case(name=f"phantom {seed} {kind}", dataset="phantom", split=split, perturbation=kind,
+            out.append(Case(name=f"phantom {seed}{tag} {kind}", dataset="phantom", split=split, perturbation=kind,
                             image=i2, reference=r2, pixel_mm=mm, template=t2, model_key=("phantom",)))
     return out
 
@@ -319,25 +321,16 @@ def warp_probe(which: int = 1) -> list[Case]:
 
 #: The thick-splenium dev probe (:func:`thick_probe`): seeds 108..147 with ``t_splenium`` set to these px (16 is
 #: the top of :data:`jaxmesh.phantoms.PHANTOM_RANGES`), warped; the failure class of the test worst case.
-THICK_SPLENIA = (16.0, 19.0)
+THICK_PHANTOMS, THICK_SPLENIA = PROBE_PHANTOMS[:40], (16.0, 19.0)
 
 
 def thick_probe() -> list[Case]:
     """The dev thick-splenium probe: a bulbous splenium the start's thickness is far from, warped (dev).
 
-    The phantoms of seeds 108..147 (:data:`PROBE_PHANTOMS`) with their splenium thickness set to each of
-    :data:`THICK_SPLENIA`; the start is the mean-shape phantom, as for every phantom case.
+    The phantoms of :data:`THICK_PHANTOMS` with their splenium thickness set to each of :data:`THICK_SPLENIA`;
+    the start is the mean-shape phantom, as for every phantom case.
     """
-    tpl = _phantom(0, vary=False)[1]
-    out = []
-    for t in THICK_SPLENIA:
-        for seed in PROBE_PHANTOMS[:40]:
-            ph = data.cc_phantom(seed, t_splenium=t)
-            img, ref, tpl2, mm = perturb(np.asarray(ph.image, float), np.asarray(ph.mask, bool), tpl, "warp", seed=seed)
-            out.append(Case(name=f"phantom {seed} splenium {t:g} px warp", dataset="phantom", split="dev",
-                            perturbation="warp", image=img, reference=ref, pixel_mm=mm, template=tpl2,
-                            model_key=("phantom",)))
-    return out
+    return [c for t in THICK_SPLENIA for c in _phantom_cases("dev", THICK_PHANTOMS, lambda s: ("warp",), t_splenium=t)]
 
 
 def test_split(quick: bool = False) -> list[Case]:

@@ -43,18 +43,17 @@ GALLERY = (
 )
 
 
-def _stale_defaults(path: Path) -> str:
-    """A line saying which fit defaults changed since the speed/accuracy run (``""`` when none did)."""
-    sys.path.insert(0, str(ROOT / "experiments"))
-    from splits import fit_defaults
-
+def _stale_defaults(path: Path, now: dict) -> str:
+    """A line saying which of the fits' defaults ``now`` (``splits.fit_defaults()``) differ from those the
+    speed/accuracy run at ``path`` recorded (``""`` when none do)."""
     then = json.loads(path.read_text()).get("defaults") if path.exists() else None
     if then is None:
         return ("**Stale:** this run did not record the fits' defaults; they may have changed since "
                 "(the segmentation tables above are current). Rerun `python experiments/speed_accuracy.py`.")
-    now = fit_defaults()
-    changed = [f"{fit}.{k} {then.get(fit, {}).get(k)!r} -> {v!r}" for fit in now for k, v in now[fit].items()
-               if then.get(fit, {}).get(k) != v]
+    changed = []
+    for fit, cfg in now.items():
+        old = then.get(fit, {})
+        changed += [f"{fit}.{k} {old.get(k)!r} -> {v!r}" for k, v in cfg.items() if old.get(k) != v]
     return ("**Stale:** the fits' defaults changed since this run (" + "; ".join(changed) + "). Rerun `python "
             "experiments/speed_accuracy.py`.") if changed else ""
 
@@ -168,7 +167,7 @@ def build() -> str:
     # speed / accuracy -------------------------------------------------------------------------
     sa = _read("results/speed_accuracy/speed_accuracy.md")
     sd = _read("results/speed_accuracy/dynamic_speedup.md")
-    stale = _stale_defaults(ROOT / "results/speed_accuracy/speed_accuracy.json")
+    stale = _stale_defaults(ROOT / "results/speed_accuracy/speed_accuracy.json", splits.fit_defaults())
     parts += ["### Speed / accuracy (test)", "",
               "`python experiments/speed_accuracy.py` (results/speed_accuracy/speed_accuracy.md), on the unperturbed "
               "test images. The recommendation is the line below the table, picked on test by the rule it states.",

@@ -99,14 +99,14 @@ def test_a_table_with_other_fit_defaults_is_marked_stale(tmp_path):
     assert now["dynamic"]["sigmas"] == list(jm.DynamicConfig().sigmas)
     rec = tmp_path / "speed_accuracy.json"
     rec.write_text(json.dumps(dict(rows=[], defaults=now)))
-    assert update_readme._stale_defaults(rec) == ""
+    assert update_readme._stale_defaults(rec, now) == ""
     then = json.loads(json.dumps(now))
     then["dynamic"]["relax_rounds"] = now["dynamic"]["relax_rounds"] + 1
     rec.write_text(json.dumps(dict(rows=[], defaults=then)))
-    line = update_readme._stale_defaults(rec)
+    line = update_readme._stale_defaults(rec, now)
     assert line.startswith("**Stale:**") and "dynamic.relax_rounds" in line and "sigmas" not in line
     rec.write_text(json.dumps(dict(rows=[])))  # a run that did not record them
-    assert update_readme._stale_defaults(rec).startswith("**Stale:**")
+    assert update_readme._stale_defaults(rec, now).startswith("**Stale:**")
 
 
 def test_the_dev_probes_are_dev_and_in_no_other_split():
