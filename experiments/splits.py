@@ -136,6 +136,16 @@ TUNED = {
         "the arch and missed the splenium; its final energy was lower than the right fit's); no pose dynamics "
         "(pose_steps 0) 0.9570 / 0.883, 0.9573 / 0.838, 0.9584 / 0.837; + model at (4, 2, 1) 0.9581 / 0.921 "
         "(0.9581 / 0.922 at (3, 2, 1))",
+    "DynamicsConfig.relax_k_reg = None (the closing relaxation's region strength: k_reg)": "the thick-splenium "
+        "probe (phantoms 108..147 with 16 and 19 px splenia, warped, 160 fits) and every dev case and start (116 "
+        "fits), mean / worst Dice, `python experiments/dev_probe.py --set thick --override relax_k_reg=V` (and "
+        "`--set dev`): None (0.2) 0.9467 / 0.779 and 0.9586 / 0.924 (MNI 0.9364, area +8.6 %); 0.8: 0.9608 / "
+        "0.816 and 0.9568 / 0.891 (MNI 0.9299, area +13.3 %: the outline leaks below the splenium at x = 6), so "
+        "not taken. Nothing else "
+        "tried closes the probe without costing the MNI slices: relax_ks 0.15 0.9532 / 0.789, relax_rounds 5 "
+        "0.9523 / 0.782, k_reg 0.35 0.9534 / 0.801, sigmas (4, 2, 1) 0.9492 / 0.794, stretches (1, 1.15, 1.3) "
+        "0.9466 / 0.779; a start thickened 1.6x as one more grid candidate (a scratch trial, not in jaxmesh) "
+        "0.9591 / 0.806, but the grid chose it on the MNI slices (dev 0.9044 / 0.564, MNI area +63 %)",
     "GradientConfig.stages = (('shape', 30),)": "dev small: pose from the grid and pose dynamics, then the shape "
                                                 "(0.953 with a model, 0.950 without; re-fitting the pose at finer "
                                                 "sigma: 0.928 / 0.919)",

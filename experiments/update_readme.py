@@ -131,9 +131,14 @@ def build() -> str:
     parts += ["### Dev and test", "",
               "`experiments/splits.py` declares which images may tune a default (dev) and which are only reported "
               "(test); every table below says which split it is on, and the recommended method is picked on test. "
+              "**Dev** "
               + splits.__doc__.split("**Dev**", 1)[1].split("**Shape models**", 1)[0].replace("\n", " ").strip()
               .replace("  ", " "), "",
               "**Shape models** " + splits.__doc__.split("**Shape models**", 1)[1].strip().replace("\n", " "), "",
+              "**Tuning.** `python experiments/dev_probe.py --set dev|warp1|warp2|thick [--override NAME=VALUE]` "
+              "fits one dev set (the dev split, a warp probe, the thick-splenium probe) under a config's overrides "
+              "and prints the mean and worst Dice and the MNI slices' area bias; it refuses a test case. The rows "
+              "below that quote a probe come from it (or from the same fits before it existed).", "",
               _details("every tuned constant and the dev data it was tuned on",
                        "| constant | tuned on (dev) |\n|---|---|\n"
                        + "\n".join(f"| `{k}` | {v} |" for k, v in splits.TUNED.items())), ""]

@@ -474,7 +474,7 @@ def test_relaxation_softens_the_shear_springs_by_their_own_factor(monkeypatch, s
 
     monkeypatch.setattr(rx, "settle", fake_settle)
     monkeypatch.setattr(rx, "guard_dt", lambda *a, **k: 0.1)
-    ctx = type("Ctx", (), {"term": staticmethod(lambda sigma, m: None)})()
+    ctx = type("Ctx", (), {"term": staticmethod(lambda sigma, m, k_reg=None: None)})()
     cfg = jm.DynamicConfig(relax_ks=0.3, relax_shear_ks=shear_ks, relax_rounds=2)
     out, stages = rx.relax(mesh, cfg, ctx)
     ks0, kind = np.asarray(mesh.ks, np.float64), np.asarray(mesh.kind)
@@ -486,3 +486,36 @@ def test_relaxation_softens_the_shear_springs_by_their_own_factor(monkeypatch, s
     np.testing.assert_array_equal(np.asarray(out.ks), np.asarray(mesh.ks))
     with pytest.raises(ValueError, match=r"relax_shear_ks=1.5 must be in \(0, 1\] or None"):
         jm.DynamicConfig(relax_shear_ks=1.5)
+
+
+def test_relax_k_reg_sets_the_region_term_of_the_relaxation_only(monkeypatch):
+    """relax_k_reg is the region term's strength in the relaxation's settles, k_reg in every other stage's."""
+    from jaxmesh.fitting import dynamic as dynamic_fit
+    from jaxmesh.fitting import relax as rx
+
+    ph = data.cc_phantom(100)
+    init = np.roll(np.asarray(ph.mask, bool), (2, 2), axis=(0, 1))
+    seen = []
+    real = rx.settle
+
+    def spy(mesh, term, cfg, **kw):
+        region = [t for t in term.terms if isinstance(t, jm.RegionForce)]
+        seen.append((kw["name"], abs(float(region[0].k_reg))))  # k_reg times the polarity
+        return real(mesh, term, cfg, **kw)
+
+    monkeypatch.setattr(rx, "settle", spy)
+    monkeypatch.setattr(dynamic_fit, "settle", spy)  # the deformation stages' settles
+    masks = {}
+    for k in (None, 0.2, 0.9):
+        seen.clear()
+        masks[k] = jm.segment(ph.image, init, config=jm.DynamicConfig(n_medial=12, relax_k_reg=k),
+                              anterior="right")[0]
+        relax_k = np.array([v for name, v in seen if name == "relax"])
+        other_k = np.array([v for name, v in seen if name != "relax"])
+        assert relax_k.size and other_k.size, seen
+        np.testing.assert_allclose(relax_k, 0.2 if k is None else k, rtol=1e-6)
+        np.testing.assert_allclose(other_k, 0.2, rtol=1e-6)
+    np.testing.assert_array_equal(masks[None], masks[0.2])  # None is k_reg
+    assert masks[0.9].sum() > masks[None].sum()  # a stronger pull outward grows the outline
+    with pytest.raises(ValueError, match=r"relax_k_reg=-1.0 must be a finite number >= 0 or None \(None: k_reg\)"):
+        jm.DynamicConfig(relax_k_reg=-1.0)

@@ -122,3 +122,31 @@ def test_the_dev_probes_are_dev_and_in_no_other_split():
     # the same seed's reference grows with the splenium thickness it was given
     by_t = [next(c for c in thick if c.name.startswith(f"phantom 132 splenium {t:g} px")) for t in splits.THICK_SPLENIA]
     assert by_t[0].reference.sum() < by_t[1].reference.sum()
+
+
+def test_dev_probe_fits_dev_cases_under_overrides_and_refuses_test(tmp_path, capsys):
+    """experiments/dev_probe.py: its overrides reach the fit, its record is whole, and a test case is refused."""
+    import dev_probe
+
+    out = tmp_path / "probe.json"
+    args = ["--set", "thick", "--limit", "1", "--override", "relax_k_reg=0.8", "--override", "sigmas=[3.5, 2, 1]"]
+    assert dev_probe.main(args + ["--out", str(out)]) == 0
+    rec = json.loads(out.read_text())
+    assert rec["overrides"] == {"relax_k_reg": 0.8, "sigmas": [3.5, 2, 1]} and rec["set"] == "thick"
+    first = splits.thick_probe()[0].name
+    assert [(r["case"], r["start"]) for r in rec["rows"]] == [(first, "near"), (first, "far")]
+    s = rec["summary"]
+    assert s["n"] == 2 and 0.5 < s["worst"] <= s["mean"] <= 1 and s["mni_mean"] is None
+    assert capsys.readouterr().out.startswith("thick dynamic {'relax_k_reg': 0.8, 'sigmas': (3.5, 2, 1)} mean ")
+    # the override changed the fit: the relaxation's stronger region term grows the outline
+    base = dev_probe.run(splits.thick_probe()[:1])[0]
+    assert [r["area"] for r in rec["rows"]] != [r["area"] for r in base]
+    with pytest.raises(SystemExit):
+        dev_probe.main(["--set", "thick", "--override", "relax_kreg=0.8"])
+    assert "expected NAME=VALUE with NAME an option of DynamicConfig" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        dev_probe.main(["--set", "thick", "--override", "sigmas=(3, 2)"])
+    assert "is not JSON" in capsys.readouterr().err
+    test_case = splits.test_split(quick=True)[0]
+    with pytest.raises(ValueError, match=r"is test: a probe tunes on dev cases only"):
+        dev_probe.run([test_case])

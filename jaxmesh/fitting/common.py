@@ -273,6 +273,11 @@ class DynamicsConfig(Options):
     relax_bound : float or None
         Each reset keeps every rest length within a factor ``1 + relax_bound`` of the rest lengths the
         relaxation started from (the fit's shape, or the shape model's); None: unbounded.
+    relax_k_reg : float or None
+        Strength of the region term in the closing relaxation (None: ``k_reg``, as in every other stage).
+        A stronger pull fills a splenium far thicker than the start and leaks where the CC's edge is weak:
+        on dev it helps the phantoms and costs the MNI slices (the measured trade is in
+        ``experiments/splits.py``, ``TUNED``), so the default is None.
     """
 
     dt: float = 0.1
@@ -284,6 +289,7 @@ class DynamicsConfig(Options):
     relax_shear_ks: float | None = 0.1
     relax_rounds: int = 3
     relax_bound: float | None = 0.3
+    relax_k_reg: float | None = None
 
     def __post_init__(self):
         self.check_positive("dt", "kv", "speed_tol", zero_ok=("kv",))
@@ -293,6 +299,8 @@ class DynamicsConfig(Options):
                 raise ValueError(f"{name}={v!r} must be in (0, 1] or None")
         if self.relax_bound is not None and not (np.isfinite(self.relax_bound) and self.relax_bound >= 0):
             raise ValueError(f"relax_bound={self.relax_bound!r} must be a finite number >= 0 or None")
+        if self.relax_k_reg is not None and not (np.isfinite(self.relax_k_reg) and self.relax_k_reg >= 0):
+            raise ValueError(f"relax_k_reg={self.relax_k_reg!r} must be a finite number >= 0 or None (None: k_reg)")
         for name in ("steps", "relax_rounds"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < (1 if name == "steps" else 0):

@@ -73,7 +73,7 @@ class DynamicConfig(FitConfig, DynamicsConfig):
         The shape model's active modes, when a model is given (:func:`jaxmesh.segment_with_model`).
     dt, kv, steps, speed_tol, integrator
         The guarded dynamics of the deformation stages (:class:`jaxmesh.fitting.common.DynamicsConfig`).
-    relax_ks, relax_shear_ks, relax_rounds, relax_bound
+    relax_ks, relax_shear_ks, relax_rounds, relax_bound, relax_k_reg
         The closing relaxation (:func:`jaxmesh.fitting.relax.relax`; ``relax_ks=None`` turns it off).
     tol : float or None
         Deprecated name of ``speed_tol``.

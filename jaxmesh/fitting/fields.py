@@ -65,24 +65,27 @@ class FieldCache:
             self._cache[key] = f
         return self._cache[key]
 
-    def terms(self, sigma, mesh, *, polarity, per_edge):
+    def terms(self, sigma, mesh, *, polarity, per_edge, k_reg=None):
         """The scene's image term at ``sigma``: the edge term, plus the region term if ``k_reg > 0``.
+
+        ``k_reg``: the region term's strength (None: ``cfg.k_reg``).
 
         With a fixed ``per_edge`` a term depends on the mesh's topology only (its outline), so it is
         built once per (sigma, polarity, sampling, outline) and reused by every stage of the fit.
         """
+        k_reg = float(self.cfg.k_reg if k_reg is None else k_reg)
         key = None
         if per_edge is not None:
-            key = ("term", float(sigma), float(polarity), int(per_edge),
+            key = ("term", float(sigma), float(polarity), int(per_edge), k_reg,
                    np.asarray(mesh.outline_index()).astype(np.int64).tobytes())
             if key in self._cache:
                 return self._cache[key]
-        term = self._build_terms(sigma, mesh, polarity=polarity, per_edge=per_edge)
+        term = self._build_terms(sigma, mesh, polarity=polarity, per_edge=per_edge, k_reg=k_reg)
         if key is not None:
             self._cache[key] = term
         return term
 
-    def _build_terms(self, sigma, mesh, *, polarity, per_edge):
+    def _build_terms(self, sigma, mesh, *, polarity, per_edge, k_reg):
         cfg = self.cfg
         if cfg.image_term == "polarity":
             edge = PolarityEdgeForce.create(self.get("intensity", sigma), mesh, polarity=polarity, k_ext=cfg.k_ext,
@@ -92,8 +95,8 @@ class FieldCache:
                                            per_edge=per_edge)
         else:
             edge = EdgeForce.create(self.get("potential", sigma), mesh, k_ext=cfg.k_ext)
-        if not cfg.k_reg:
+        if not k_reg:
             return edge
-        region = RegionForce.create(self.get("region", sigma), mesh, k_reg=cfg.k_reg * polarity,
+        region = RegionForce.create(self.get("region", sigma), mesh, k_reg=k_reg * polarity,
                                     spacing=cfg.spacing, per_edge=per_edge)
         return TermSum((edge, region))

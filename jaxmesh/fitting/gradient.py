@@ -125,7 +125,7 @@ class GradientConfig(FitConfig, DynamicsConfig):
     energy_rtol : float
         A stage stops when the energy changed by less than this fraction over the last 5
         iterations (:func:`stalled`).
-    dt, kv, steps, speed_tol, integrator, relax_ks, relax_shear_ks, relax_rounds, relax_bound
+    dt, kv, steps, speed_tol, integrator, relax_ks, relax_shear_ks, relax_rounds, relax_bound, relax_k_reg
         The closing relaxation (:func:`jaxmesh.fitting.relax.relax`): bounded creep under the
         image forces, so the boundary reaches edges the starting shape or the model's span
         misses (``relax_ks=None`` or ``relax_rounds=0`` turns it off). ``relax_shear_ks`` is None

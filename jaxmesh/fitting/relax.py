@@ -50,9 +50,9 @@ class DeformContext:
     per_edge: int
     energy: float
 
-    def term(self, sigma, mesh):
-        """The image term at ``sigma`` for ``mesh``."""
-        return self.fields.terms(sigma, mesh, polarity=self.polarity, per_edge=self.per_edge)
+    def term(self, sigma, mesh, *, k_reg=None):
+        """The image term at ``sigma`` for ``mesh`` (``k_reg``: the region term's strength, None: the fit's)."""
+        return self.fields.terms(sigma, mesh, polarity=self.polarity, per_edge=self.per_edge, k_reg=k_reg)
 
 
 def guard_dt(mesh, term, cfg) -> float:
@@ -138,7 +138,8 @@ def relax(mesh, cfg, ctx: Any, *, name: str = "relax"):
     ``1 + cfg.relax_bound`` of the rest lengths at the start of the relaxation (the fit's own:
     the init's, or the shape model's), softens the springs to ``relax_ks`` times their
     stiffness (the shear springs to ``relax_shear_ks`` times, when given) and settles
-    (:func:`settle`) at the finest sigma. ``ctx`` has ``term(sigma, mesh)``.
+    (:func:`settle`) at the finest sigma, with the region term at ``cfg.relax_k_reg`` when given.
+    ``ctx`` has ``term(sigma, mesh, k_reg=...)`` (:class:`DeformContext`).
     The rounds share one scene (the same springs, softening and image term), so the stability
     bound is computed for the first and reused (the guard still checks every run).
 
@@ -166,7 +167,7 @@ def relax(mesh, cfg, ctx: Any, *, name: str = "relax"):
         rest = np.asarray(mesh.lengths(), np.float64)
         rest = to_device(rest if lo is None else np.clip(rest, lo, hi), dtype)
         start = dataclasses.replace(mesh, rest=rest, ks=ks_soft, v=to_device(np.zeros(mesh.v.shape), dtype))
-        term = ctx.term(sigma, start)
+        term = ctx.term(sigma, start, k_reg=cfg.relax_k_reg)
         dt = guard_dt(start, term, cfg) if dt is None else dt
         try:
             mesh, st = settle(start, term, cfg, name=name, sigma=sigma, dt=dt)
