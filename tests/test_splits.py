@@ -138,7 +138,7 @@ def test_dev_probe_fits_dev_cases_under_overrides_and_refuses_test(tmp_path, cap
     s = rec["summary"]
     assert s["n"] == 2 and 0.5 < s["worst"] <= s["mean"] <= 1 and s["mni_mean"] is None
     assert capsys.readouterr().out.startswith("thick dynamic {'relax_k_reg': 0.8, 'sigmas': (3.5, 2, 1)} mean ")
-    # the override changed the fit: the relaxation's stronger region term grows the outline
+    # the override reached the fit: the same case fits differently without it
     base = dev_probe.run(splits.thick_probe()[:1])[0]
     assert [r["area"] for r in rec["rows"]] != [r["area"] for r in base]
     with pytest.raises(SystemExit):
