@@ -41,7 +41,7 @@ import jaxmesh as jm  # noqa: E402
 from jaxmesh.io import atomic_write  # noqa: E402
 from jaxmesh.metrics import dice  # noqa: E402
 
-SETS = {"dev": lambda: splits.dev_split(), "warp1": lambda: splits.warp_probe(1),
+SETS = {"dev": splits.dev_split, "warp1": lambda: splits.warp_probe(1),
         "warp2": lambda: splits.warp_probe(2), "thick": splits.thick_probe}
 CONFIGS = {"dynamic": jm.DynamicConfig, "gradient": jm.GradientConfig}
 
