@@ -3,7 +3,8 @@
 Usage::
 
     python experiments/dev_probe.py [--set dev|warp1|warp2|thick] [--method dynamic|gradient] [--model]
-                                    [--override NAME=VALUE]... [--limit N] [--out FILE.json]
+                                    [--override NAME=VALUE]... [--against-defaults] [--limit N]
+                                    [--out FILE.json]
 
 Sets (all dev, :mod:`splits`; no test image can be named): ``dev`` the dev split (:func:`splits.dev_split`,
 the shape model of each case's dev training masks with ``--model``), ``warp1`` and ``warp2`` the warp probes
@@ -16,6 +17,9 @@ VALUE is JSON (``null``, a number, a list for a tuple). The numbers of :data:`sp
 come from this script, e.g. the relaxation's region strength on the thick probe::
 
     python experiments/dev_probe.py --set thick --override relax_k_reg=0.8
+
+``--against-defaults`` fits every case with the defaults too, alternating with the overrides, so that
+their times are measured side by side (a time step's cost, e.g. ``--override dt=0.05``).
 
 Prints one summary line (mean and worst Dice, fits below 0.85, the MNI cases' mean Dice and mean area
 bias, the phantoms' mean Dice, the median seconds per fit after the first) and the five worst fits; with
@@ -61,22 +65,7 @@ def parse_override(text: str, method: str) -> tuple[str, object]:
     return name, tuple(value) if isinstance(value, list) else value
 
 
-def run(cases, *, method="dynamic", model=False, overrides=None, limit=None):
-    """Fit every case (the first ``limit``) from its near and far starts; returns (rows, summary)."""
-    overrides = dict(overrides or {})
-    CONFIGS[method](**overrides)  # a bad value fails here, before any fit
-    rows, seconds = [], []
-    for case in list(cases)[:limit]:
-        if case.split != "dev":
-            raise ValueError(f"case {case.name!r} is {case.split}: a probe tunes on dev cases only")
-        shape_model = splits.model_for(case) if model else None
-        for start in ("near", "far"):
-            t0 = time.perf_counter()
-            mask = jm.segment(case.image, splits.start_mask(case, start), method=method, model=shape_model,
-                              pixel_mm=case.pixel_mm, **overrides)[0]
-            seconds.append(time.perf_counter() - t0)
-            rows.append(dict(case=case.name, dataset=case.dataset, start=start, dice=float(dice(mask, case.reference)),
-                             area=float(mask.sum() / case.reference.sum() - 1.0)))
+def _summary(rows, seconds) -> dict:
     d = np.array([r["dice"] for r in rows])
     mni = [r for r in rows if r["dataset"] == "MNI"]
     phantom = [r for r in rows if r["dataset"] == "phantom"]
@@ -84,10 +73,46 @@ def run(cases, *, method="dynamic", model=False, overrides=None, limit=None):
     def mean(rs, key):
         return float(np.mean([r[key] for r in rs])) if rs else None
 
-    summary = dict(n=len(rows), mean=float(d.mean()), worst=float(d.min()), below_085=int((d < 0.85).sum()),
-                   mni_mean=mean(mni, "dice"), mni_area=mean(mni, "area"), phantom_mean=mean(phantom, "dice"),
-                   median_s=float(np.median(seconds[1:] if len(seconds) > 1 else seconds)))
-    return rows, summary
+    return dict(n=len(rows), mean=float(d.mean()), worst=float(d.min()), below_085=int((d < 0.85).sum()),
+                mni_mean=mean(mni, "dice"), mni_area=mean(mni, "area"), phantom_mean=mean(phantom, "dice"),
+                median_s=float(np.median(seconds[1:] if len(seconds) > 1 else seconds)))
+
+
+def run(cases, *, method="dynamic", model=False, overrides=None, limit=None, against_defaults=False):
+    """Fit every case (the first ``limit``) from its near and far starts; returns (rows, summary).
+
+    ``against_defaults``: every fit is also made with the defaults, the two alternating (which goes
+    first swaps from fit to fit), so that their times are measured side by side in one run; the
+    summary then has ``defaults`` (the defaults' summary, their rows under ``"config": "defaults"``)
+    and ``time_ratio`` (the median over fits of the overrides' seconds over the defaults').
+    """
+    overrides = dict(overrides or {})
+    CONFIGS[method](**overrides)  # a bad value fails here, before any fit
+    configs = {"overrides": overrides, **({"defaults": {}} if against_defaults else {})}
+    rows = {k: [] for k in configs}
+    seconds = {k: [] for k in configs}
+    for case in list(cases)[:limit]:
+        if case.split != "dev":
+            raise ValueError(f"case {case.name!r} is {case.split}: a probe tunes on dev cases only")
+        shape_model = splits.model_for(case) if model else None
+        for start in ("near", "far"):
+            init = splits.start_mask(case, start)
+            order = list(configs) if len(seconds["overrides"]) % 2 == 0 else list(configs)[::-1]
+            for key in order:
+                t0 = time.perf_counter()
+                mask = jm.segment(case.image, init, method=method, model=shape_model, pixel_mm=case.pixel_mm,
+                                  **configs[key])[0]
+                seconds[key].append(time.perf_counter() - t0)
+                rows[key].append(dict(case=case.name, dataset=case.dataset, start=start,
+                                      dice=float(dice(mask, case.reference)),
+                                      area=float(mask.sum() / case.reference.sum() - 1.0)))
+    summary = _summary(rows["overrides"], seconds["overrides"])
+    if not against_defaults:
+        return rows["overrides"], summary
+    ratio = np.asarray(seconds["overrides"][1:] or seconds["overrides"]) / np.asarray(
+        seconds["defaults"][1:] or seconds["defaults"])
+    summary.update(defaults=_summary(rows["defaults"], seconds["defaults"]), time_ratio=float(np.median(ratio)))
+    return rows["overrides"] + [dict(r, config="defaults") for r in rows["defaults"]], summary
 
 
 def summary_line(tag: str, s: dict) -> str:
@@ -107,16 +132,22 @@ def main(argv=None) -> int:
     p.add_argument("--model", action="store_true", help="fit with each case's dev shape model")
     p.add_argument("--override", action="append", default=[], metavar="NAME=VALUE")
     p.add_argument("--limit", type=int, default=None, help="only the first N cases (for the tests)")
+    p.add_argument("--against-defaults", action="store_true",
+                   help="also fit each case with the defaults, alternating, and print the median time ratio")
     p.add_argument("--out", default=None, help="write the rows and the summary to this JSON file")
     a = p.parse_args(argv)
     try:
         overrides = dict(parse_override(o, a.method) for o in a.override)
-        rows, summary = run(SETS[a.set](), method=a.method, model=a.model, overrides=overrides, limit=a.limit)
+        rows, summary = run(SETS[a.set](), method=a.method, model=a.model, overrides=overrides, limit=a.limit,
+                            against_defaults=a.against_defaults)
     except ValueError as e:
         p.error(str(e))
     tag = f"{a.set} {a.method}{' + model' if a.model else ''} {overrides or 'defaults'}"
     print(summary_line(tag, summary))
-    for r in sorted(rows, key=lambda r: r["dice"])[:5]:
+    if a.against_defaults:
+        print(summary_line(f"{a.set} {a.method}{' + model' if a.model else ''} defaults", summary["defaults"]))
+        print(f"time ratio (overrides / defaults, median over fits, side by side): {summary['time_ratio']:.3f}")
+    for r in sorted((r for r in rows if "config" not in r), key=lambda r: r["dice"])[:5]:
         print(f"    {r['case']} ({r['start']}): Dice {r['dice']:.3f}, area {100 * r['area']:+.1f}%")
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)

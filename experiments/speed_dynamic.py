@@ -12,7 +12,8 @@ the case's ``pixel_mm``, which the baseline has no option for), alternately, aft
 each; every time is the median of ``--repeats`` fits. The stage profile times the current default's
 stages on MNI x = 2 mm (each stage blocked until its result is ready).
 
-Writes ``dynamic_speedup.md`` and ``dynamic_speedup.json``.
+Writes ``dynamic_speedup.md`` and ``dynamic_speedup.json`` (which records the fits' defaults, so that
+``experiments/update_readme.py`` can say when the table is stale).
 """
 
 from __future__ import annotations
@@ -160,7 +161,8 @@ def main(argv=None):
     with atomic_write(out / "dynamic_speedup.md", "w") as f:
         f.write("\n".join(lines) + "\n")
     with atomic_write(out / "dynamic_speedup.json", "w") as f:
-        json.dump(dict(baseline=a.baseline, rows=rows, median=med, profile=prof), f, indent=1)
+        json.dump(dict(baseline=a.baseline, rows=rows, median=med, profile=prof,
+                       defaults=splits.fit_defaults()), f, indent=1)
     print("\n".join(lines))
     return 0
 

@@ -145,7 +145,18 @@ TUNED = {
         "tried closes the probe without costing the MNI slices: relax_ks 0.15 0.9532 / 0.789, relax_rounds 5 "
         "0.9523 / 0.782, k_reg 0.35 0.9534 / 0.801, sigmas (4, 2, 1) 0.9492 / 0.794, stretches (1, 1.15, 1.3) "
         "0.9466 / 0.779; a start thickened 1.6x as one more grid candidate (a scratch trial, not in jaxmesh) "
-        "0.9591 / 0.806, but the grid chose it on the MNI slices (dev 0.9044 / 0.564, MNI area +63 %)",
+        "0.9591 / 0.806, but the grid chose it on the MNI slices (dev 0.9044 / 0.564, MNI area +63 %); relax_bound "
+        "None 0.9475 / 0.787 (the bound does not bind: the outline stops inside the bulb); the relaxation at 0.8 "
+        "only where the default outline runs along a weak edge (|grad I_1| < 0.15 of the contrast) for over 10 % "
+        "of its length (a scratch trial) 0.9574 / 0.790, dev 0.9579 / 0.891 (MNI 0.9345: MNI outlines have such "
+        "stretches too). The gradient fit misses the same bulbs (0.9484 / 0.721)",
+    "DynamicsConfig.dt = 0.1 (kept; 0.05 tried for the dynamic fit)": "mean / worst Dice, dt 0.1 / 0.05: every "
+        "dev case and start (116 fits) 0.9586 / 0.924, 0.9584 / 0.925 (MNI 0.9364, 0.9365), and side by side in "
+        "that run (`python experiments/dev_probe.py --override dt=0.05 --against-defaults`) a median time ratio "
+        "0.05 / 0.1 of 1.003 (the guard halves dt=0.1 where a step overshoots, so the smaller dt saves no time); "
+        "warp probe 1 0.9580 / 0.867, 0.9573 / 0.872; warp probe 2 0.9609 / 0.840, 0.9603 / 0.842; the thick "
+        "probe 0.9467 / 0.779, 0.9477 / 0.788; + model on dev 0.9581 / 0.922, 0.9582 / 0.921; the gradient fit's "
+        "relaxation on dev 0.9558 / 0.897, 0.9553 / 0.894. No column moves by more than 0.01, so not changed",
     "GradientConfig.stages = (('shape', 30),)": "dev small: pose from the grid and pose dynamics, then the shape "
                                                 "(0.953 with a model, 0.950 without; re-fitting the pose at finer "
                                                 "sigma: 0.928 / 0.919)",

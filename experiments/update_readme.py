@@ -43,19 +43,19 @@ GALLERY = (
 )
 
 
-def _stale_defaults(path: Path, now: dict) -> str:
+def _stale_defaults(path: Path, now: dict, script: str = "speed_accuracy.py") -> str:
     """A line saying which of the fits' defaults ``now`` (``splits.fit_defaults()``) differ from those the
-    speed/accuracy run at ``path`` recorded (``""`` when none do)."""
+    run of ``experiments/<script>`` at ``path`` recorded (``""`` when none do)."""
     then = json.loads(path.read_text()).get("defaults") if path.exists() else None
     if then is None:
         return ("**Stale:** this run did not record the fits' defaults; they may have changed since "
-                "(the segmentation tables above are current). Rerun `python experiments/speed_accuracy.py`.")
+                f"(the segmentation tables above are current). Rerun `python experiments/{script}`.")
     changed = []
     for fit, cfg in now.items():
         old = then.get(fit, {})
         changed += [f"{fit}.{k} {old.get(k)!r} -> {v!r}" for k, v in cfg.items() if old.get(k) != v]
     return ("**Stale:** the fits' defaults changed since this run (" + "; ".join(changed) + "). Rerun `python "
-            "experiments/speed_accuracy.py`.") if changed else ""
+            f"experiments/{script}`.") if changed else ""
 
 
 def _read(rel):
@@ -173,6 +173,8 @@ def build() -> str:
     sa = _read("results/speed_accuracy/speed_accuracy.md")
     sd = _read("results/speed_accuracy/dynamic_speedup.md")
     stale = _stale_defaults(ROOT / "results/speed_accuracy/speed_accuracy.json", splits.fit_defaults())
+    sd_stale = _stale_defaults(ROOT / "results/speed_accuracy/dynamic_speedup.json", splits.fit_defaults(),
+                               "speed_dynamic.py")
     parts += ["### Speed / accuracy (test)", "",
               "`python experiments/speed_accuracy.py` (results/speed_accuracy/speed_accuracy.md), on the unperturbed "
               "test images. The recommendation is the line below the table, picked on test by the rule it states.",
@@ -181,7 +183,7 @@ def build() -> str:
               "", _img("results/speed_accuracy/pareto.png", "speed/accuracy Pareto plot", 640), "",
               "The dynamic default against the package before this issue, side by side in one process "
               "(`python experiments/speed_dynamic.py`, results/speed_accuracy/dynamic_speedup.md):", "",
-              _lines_with(sd, "Command").strip(), "", _tables(sd)[0], "",
+              _lines_with(sd, "Command").strip(), "", *([sd_stale, ""] if sd_stale else []), _tables(sd)[0], "",
               _details("where its time goes", _tables(sd)[1]), ""]
     eq = _read("results/gradfit/equilibrium.md")
     eqt = _tables(eq)

@@ -105,8 +105,10 @@ def test_a_table_with_other_fit_defaults_is_marked_stale(tmp_path):
     rec.write_text(json.dumps(dict(rows=[], defaults=then)))
     line = update_readme._stale_defaults(rec, now)
     assert line.startswith("**Stale:**") and "dynamic.relax_rounds" in line and "sigmas" not in line
+    assert "speed_accuracy.py" in line
     rec.write_text(json.dumps(dict(rows=[])))  # a run that did not record them
-    assert update_readme._stale_defaults(rec, now).startswith("**Stale:**")
+    line = update_readme._stale_defaults(rec, now, "speed_dynamic.py")
+    assert line.startswith("**Stale:**") and "experiments/speed_dynamic.py" in line
 
 
 def test_the_dev_probes_are_dev_and_in_no_other_split():
@@ -141,6 +143,11 @@ def test_dev_probe_fits_dev_cases_under_overrides_and_refuses_test(tmp_path, cap
     # the override reached the fit: the same case fits differently without it
     base = dev_probe.run(splits.thick_probe()[:1])[0]
     assert [r["area"] for r in rec["rows"]] != [r["area"] for r in base]
+    # side by side: the overrides' fits and the defaults' alternate, and each matches its own separate run
+    rows, both = dev_probe.run(splits.thick_probe()[:1], overrides=dict(relax_k_reg=0.8), against_defaults=True)
+    assert [r["area"] for r in rows if "config" not in r] == [r["area"] for r in rec["rows"]]
+    assert [r["area"] for r in rows if r.get("config") == "defaults"] == [r["area"] for r in base]
+    assert both["defaults"]["n"] == 2 and both["time_ratio"] > 0 and both["mean"] == s["mean"]
     with pytest.raises(SystemExit):
         dev_probe.main(["--set", "thick", "--override", "relax_kreg=0.8"])
     assert "expected NAME=VALUE with NAME an option of DynamicConfig" in capsys.readouterr().err
