@@ -153,7 +153,8 @@ TUNED = {
     "DynamicsConfig.dt = 0.1 (kept; 0.05 tried for the dynamic fit)": "mean / worst Dice, dt 0.1 / 0.05: every "
         "dev case and start (116 fits) 0.9586 / 0.924, 0.9584 / 0.925 (MNI 0.9364, 0.9365), and side by side in "
         "that run (`python experiments/dev_probe.py --override dt=0.05 --against-defaults`) a median time ratio "
-        "0.05 / 0.1 of 1.003 (the guard halves dt=0.1 where a step overshoots, so the smaller dt saves no time); "
+        "0.05 / 0.1 of 1.003, fit by fit (the speed/accuracy table, which times one configuration after another, "
+        "reads 0.215 / 0.248 s); "
         "warp probe 1 0.9580 / 0.867, 0.9573 / 0.872; warp probe 2 0.9609 / 0.840, 0.9603 / 0.842; the thick "
         "probe 0.9467 / 0.779, 0.9477 / 0.788; + model on dev 0.9581 / 0.922, 0.9582 / 0.921; the gradient fit's "
         "relaxation on dev 0.9558 / 0.897, 0.9553 / 0.894. No column moves by more than 0.01, so not changed",
