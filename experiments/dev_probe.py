@@ -65,6 +65,11 @@ def parse_override(text: str, method: str) -> tuple[str, object]:
     return name, tuple(value) if isinstance(value, list) else value
 
 
+def _after_first(seconds) -> np.ndarray:
+    """The times after the first fit (which compiles), or the only one."""
+    return np.asarray(seconds[1:] or seconds)
+
+
 def _summary(rows, seconds) -> dict:
     d = np.array([r["dice"] for r in rows])
     mni = [r for r in rows if r["dataset"] == "MNI"]
@@ -75,7 +80,7 @@ def _summary(rows, seconds) -> dict:
 
     return dict(n=len(rows), mean=float(d.mean()), worst=float(d.min()), below_085=int((d < 0.85).sum()),
                 mni_mean=mean(mni, "dice"), mni_area=mean(mni, "area"), phantom_mean=mean(phantom, "dice"),
-                median_s=float(np.median(seconds[1:] if len(seconds) > 1 else seconds)))
+                median_s=float(np.median(_after_first(seconds))))
 
 
 def run(cases, *, method="dynamic", model=False, overrides=None, limit=None, against_defaults=False):
@@ -109,8 +114,7 @@ def run(cases, *, method="dynamic", model=False, overrides=None, limit=None, aga
     summary = _summary(rows["overrides"], seconds["overrides"])
     if not against_defaults:
         return rows["overrides"], summary
-    ratio = np.asarray(seconds["overrides"][1:] or seconds["overrides"]) / np.asarray(
-        seconds["defaults"][1:] or seconds["defaults"])
+    ratio = _after_first(seconds["overrides"]) / _after_first(seconds["defaults"])
     summary.update(defaults=_summary(rows["defaults"], seconds["defaults"]), time_ratio=float(np.median(ratio)))
     return rows["overrides"] + [dict(r, config="defaults") for r in rows["defaults"]], summary
 
@@ -142,10 +146,10 @@ def main(argv=None) -> int:
                             against_defaults=a.against_defaults)
     except ValueError as e:
         p.error(str(e))
-    tag = f"{a.set} {a.method}{' + model' if a.model else ''} {overrides or 'defaults'}"
-    print(summary_line(tag, summary))
+    fit = f"{a.set} {a.method}{' + model' if a.model else ''}"
+    print(summary_line(f"{fit} {overrides or 'defaults'}", summary))
     if a.against_defaults:
-        print(summary_line(f"{a.set} {a.method}{' + model' if a.model else ''} defaults", summary["defaults"]))
+        print(summary_line(f"{fit} defaults", summary["defaults"]))
         print(f"time ratio (overrides / defaults, median over fits, side by side): {summary['time_ratio']:.3f}")
     for r in sorted((r for r in rows if "config" not in r), key=lambda r: r["dice"])[:5]:
         print(f"    {r['case']} ({r['start']}): Dice {r['dice']:.3f}, area {100 * r['area']:+.1f}%")

@@ -494,7 +494,8 @@ def test_relax_k_reg_sets_the_region_term_of_the_relaxation_only(monkeypatch):
     from jaxmesh.fitting import relax as rx
 
     ph = data.cc_phantom(100)
-    init = np.roll(np.asarray(ph.mask, bool), (2, 2), axis=(0, 1))
+    # the start: the mean-shape phantom moved by a fixed offset, not this phantom's own mask
+    init = np.roll(np.asarray(data.cc_phantom(0, vary=False).mask, bool), (2, 2), axis=(0, 1))
     seen = []
     real = rx.settle
 

@@ -297,10 +297,10 @@ class DynamicsConfig(Options):
             v = getattr(self, name)
             if v is not None and not (np.isfinite(v) and 0 < v <= 1):
                 raise ValueError(f"{name}={v!r} must be in (0, 1] or None")
-        if self.relax_bound is not None and not (np.isfinite(self.relax_bound) and self.relax_bound >= 0):
-            raise ValueError(f"relax_bound={self.relax_bound!r} must be a finite number >= 0 or None")
-        if self.relax_k_reg is not None and not (np.isfinite(self.relax_k_reg) and self.relax_k_reg >= 0):
-            raise ValueError(f"relax_k_reg={self.relax_k_reg!r} must be a finite number >= 0 or None (None: k_reg)")
+        for name, none_means in (("relax_bound", ""), ("relax_k_reg", " (None: k_reg)")):
+            v = getattr(self, name)
+            if v is not None and not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name}={v!r} must be a finite number >= 0 or None{none_means}")
         for name in ("steps", "relax_rounds"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < (1 if name == "steps" else 0):
