@@ -511,8 +511,8 @@ def test_relax_k_reg_sets_the_region_term_of_the_relaxation_only(monkeypatch):
         seen.clear()
         masks[k] = jm.segment(ph.image, init, config=jm.DynamicConfig(n_medial=12, relax_k_reg=k),
                               anterior="right")[0]
-        relax_k = np.array([v for name, v in seen if name == "relax"])
-        other_k = np.array([v for name, v in seen if name != "relax"])
+        relax_k = np.array([v for name, v in seen if name.endswith("relax")])  # the fit's and the splenium refit's
+        other_k = np.array([v for name, v in seen if not name.endswith("relax")])
         assert relax_k.size and other_k.size, seen
         np.testing.assert_allclose(relax_k, 0.2 if k is None else k, rtol=1e-6)
         np.testing.assert_allclose(other_k, 0.2, rtol=1e-6)
@@ -520,3 +520,65 @@ def test_relax_k_reg_sets_the_region_term_of_the_relaxation_only(monkeypatch):
     assert masks[0.9].sum() > masks[None].sum()  # a stronger pull outward grows the outline
     with pytest.raises(ValueError, match=r"relax_k_reg=-1.0 must be a finite number >= 0 or None \(None: k_reg\)"):
         jm.DynamicConfig(relax_k_reg=-1.0)
+
+
+def test_folded_cells_counts_inverted_cells():
+    """An unfolded mesh (and its mirror image) has no inverted cell; reflected boundary nodes invert theirs."""
+    from jaxmesh.fitting.splenium import folded_cells
+
+    mesh = jm.mesh_from_mask(data.cc_phantom(0, vary=False).mask, n_medial=12)
+    assert folded_cells(mesh) == 0
+    x = np.asarray(mesh.x, np.float64)
+    mirrored = x * np.array([1.0, -1.0])
+    assert folded_cells(dataclasses.replace(mesh, x=jnp.asarray(mirrored, mesh.x.dtype))) == 0
+    med, left = np.asarray(mesh.medial), np.asarray(mesh.left)
+    folded = x.copy()
+    for i in (5, 6, 7):  # three left nodes reflected through their medial nodes: the two cells between them flip
+        folded[left[i]] = 2 * x[med[i]] - x[left[i]]
+    assert 2 <= folded_cells(dataclasses.replace(mesh, x=jnp.asarray(folded, mesh.x.dtype))) <= 4
+
+
+def _thick_splenium_case():
+    """A dev phantom of the thick-splenium probe (seed 132, 19 px splenium) and the mean-shape start moved (2, 2)."""
+    ph = data.cc_phantom(132, t_splenium=19.0)
+    init = np.roll(np.asarray(data.cc_phantom(0, vary=False).mask, bool), (2, 2), axis=(0, 1))
+    return np.asarray(ph.image, float), np.asarray(ph.mask, bool), init
+
+
+def test_splenium_refit_reaches_a_splenium_thicker_than_the_start():
+    """The default fit ends with the splenium refit (eq. 6 at the posterior end); on a bulb twice the start's
+    thickness it is kept, and it reaches the bulb that the fit without it stops inside."""
+    img, ref, init = _thick_splenium_case()
+    before = init.copy()
+    off, _, info_off = jm.segment(img, init, anterior="right", splenium_scale=None)
+    on, mesh, info = jm.segment(img, init, anterior="right")
+    np.testing.assert_array_equal(init, before)
+    assert not any(s.name.startswith("splenium") for s in info_off.stages)
+    last = info.stages[-1]
+    assert last.name == "splenium" and last.status.startswith("KEPT"), last
+    assert last.details["energy_refit"] < last.details["energy_fit"] and info.energy == last.details["energy_refit"]
+    assert dice(on, ref) > dice(off, ref) + 0.05, (dice(off, ref), dice(on, ref))
+    assert on.sum() > off.sum()
+    np.testing.assert_array_equal(on, jm.rasterize(mesh, img.shape))
+
+
+def test_splenium_refit_not_kept_leaves_the_fit_as_it_was():
+    """A refit with a higher energy (a splenium shrunk, K < 1, on a CC the start fits) is reported and not kept:
+    the mask, mesh and energy are those of the fit without the refit."""
+    ph = data.cc_phantom(100)
+    init = np.roll(np.asarray(data.cc_phantom(0, vary=False).mask, bool), (2, 2), axis=(0, 1))
+    off, mesh_off, info_off = jm.segment(ph.image, init, anterior="right", n_medial=12, splenium_scale=None)
+    out, mesh, info = jm.segment(ph.image, init, anterior="right", n_medial=12, splenium_scale=0.5)
+    last = info.stages[-1]
+    assert last.name == "splenium" and last.status.startswith("NOT KEPT: energy"), last
+    assert last.details["energy_refit"] >= last.details["energy_fit"]
+    np.testing.assert_array_equal(out, off)
+    np.testing.assert_array_equal(np.asarray(mesh.x), np.asarray(mesh_off.x))
+    assert info.energy == info_off.energy
+    assert [s.name for s in info.stages if not s.name.startswith("splenium")] == [s.name for s in info_off.stages]
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.4, float("nan"), True, "1.4"])
+def test_splenium_scale_is_checked(bad):
+    with pytest.raises(ValueError, match=r"splenium_scale=.* must be a finite number > 0 \(eq. 6's amplitude"):
+        jm.DynamicConfig(splenium_scale=bad)

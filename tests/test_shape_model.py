@@ -614,7 +614,9 @@ def test_segment_with_model_far_and_near_starts(mni0, mni_model):
     assert info.method == "dynamic+model"
     names = [st.name for st in info.stages]
     assert names[:3] == ["place model", "pose grid", "pose dynamics"] and "model level 0" in names
-    assert "relax (model rest lengths)" in names and names[-1] == "relax"  # then the bounded creep rounds
+    fit = [n for n in names if not n.startswith("splenium")]  # the fit, then its splenium refit
+    assert "relax (model rest lengths)" in fit and fit[-1] == "relax"  # then the bounded creep rounds
+    assert names[-1] == "splenium" and "splenium model level 0" in names
     np.testing.assert_array_equal(mask, jm.rasterize(mesh, img.shape))
     for st in info.stages:
         if st.name.startswith("model level") and st.details.get("modes"):

@@ -3,6 +3,7 @@
 - :mod:`.common`: the options every fit shares, input checks, the image-energy terms, the pose
   grid and the polarity rule, the typed :class:`Stage` and :class:`SegmentInfo` records;
 - :mod:`.dynamic`: the paper's dynamics (pose grid, pose dynamics, deformation, relaxation);
+- :mod:`.splenium`: the dynamic fit's last step, a refit with the start's splenium enlarged (eq. 6);
 - :mod:`.model_dynamic`: the same with the shape model's projected deformation (sec. 3.4);
 - :mod:`.gradient`: autodiff of the boundary energy through the static equilibrium (optax);
 - :mod:`.batch`: many gradient fits in one compiled program;

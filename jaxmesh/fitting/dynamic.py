@@ -27,6 +27,11 @@ The paper's physics end to end:
    where the subject's shape differs from the init (thickness, arch height, a genu
    hook), while the bend and boundary springs keep it smooth and the bound
    (``relax_bound``) keeps it a CC: a weak or missing edge does not let it leak.
+6. **Splenium refit** (:mod:`jaxmesh.fitting.splenium`). Steps 4-5 run again from the same
+   pose on the start with its splenium, the bulbous posterior end, enlarged by spring
+   actuation (paper eq. 6, ``splenium_scale``); the refit is kept when its boundary energy is
+   lower and it folds no more cells: a splenium much thicker than the start's is reached, a
+   CC whose splenium is not is left as step 5 fitted it.
 
 The output mask is ``rasterize(fitted mesh)``: the model is the product.
 The image force is the polarity-aware edge force by default
@@ -57,6 +62,7 @@ from .common import (
 )
 from .posing import find_pose, pose_dynamics
 from .relax import SETTLE_RETRIES, DeformContext, relax, settle
+from .splenium import refit_splenium
 
 __all__ = ["SETTLE_RETRIES", "DeformContext", "DynamicConfig", "pose_dynamics", "segment_dynamic", "settle"]
 
@@ -75,6 +81,10 @@ class DynamicConfig(FitConfig, DynamicsConfig):
         The guarded dynamics of the deformation stages (:class:`jaxmesh.fitting.common.DynamicsConfig`).
     relax_ks, relax_shear_ks, relax_rounds, relax_bound, relax_k_reg
         The closing relaxation (:func:`jaxmesh.fitting.relax.relax`; ``relax_ks=None`` turns it off).
+    splenium_scale : float or None
+        Amplitude K of eq. 6 of the splenium refit (:func:`jaxmesh.fitting.splenium.refit_splenium`);
+        None turns it off. 1.4 (tuned on dev: the thick-splenium probe and the dev split,
+        ``experiments/splits.py``, ``TUNED``).
     tol : float or None
         Deprecated name of ``speed_tol``.
 
@@ -86,12 +96,18 @@ class DynamicConfig(FitConfig, DynamicsConfig):
     """
 
     sigmas: tuple[float, ...] = (3.5, 2.0, 1.0)
+    splenium_scale: float | None = 1.4
     tol: float | None = None
 
     def __post_init__(self):
         FitConfig.__post_init__(self)
         self.alias("tol", "speed_tol")
         DynamicsConfig.__post_init__(self)
+        v = self.splenium_scale
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating))
+                              or not (np.isfinite(v) and v > 0)):
+            raise ValueError(f"splenium_scale={v!r} must be a finite number > 0 (eq. 6's amplitude; > 1 enlarges) "
+                             "or None (no splenium refit)")
 
 
 #: A deformation stage: ``deform(mesh, ctx) -> (mesh, energy, stages)``.
@@ -130,20 +146,21 @@ def segment_dynamic(image, init_mask, cfg: DynamicConfig, *, init_mesh=None, dty
     best, q, energy, stages, start, c0 = find_pose(fields, cfg, mesh0, c0, polarity_candidates(cfg, img, m),
                                                    per_edge=per_edge,
                                                    stretches=cfg.stretches if deform is None else (1.0,))
-    mesh = transform_mesh(start, angle=float(q[2]), scale=float(np.exp(q[3])), translation=tuple(q[:2]),
-                          center=tuple(np.asarray(c0)))
-
-    # 4. deformation, coarse to fine (or the replacement stage), 5. relaxation
     ctx = DeformContext(fields=fields, polarity=best.polarity, per_edge=per_edge, energy=energy)
-    if deform is not None:
-        mesh, energy, more = deform(mesh, ctx)
-    else:
-        mesh, energy, more = deform_by_dynamics(mesh, cfg, ctx)
+
+    def fit_from(shape):
+        """Steps 4 (deformation, coarse to fine, or the replacement stage) and 5 (relaxation) from ``shape`` posed."""
+        m_ = transform_mesh(shape, angle=float(q[2]), scale=float(np.exp(q[3])), translation=tuple(q[:2]),
+                            center=tuple(np.asarray(c0)))
+        m_, e_, st_ = deform(m_, ctx) if deform is not None else deform_by_dynamics(m_, cfg, ctx)
+        m_, more_ = relax(m_, cfg, ctx)
+        return m_, (more_[-1].energy if more_ else e_), st_ + more_
+
+    mesh, energy, more = fit_from(start)
     stages += more
-    mesh, more = relax(mesh, cfg, ctx)
+    # 6. the splenium refit: steps 4-5 again from the start with its splenium enlarged, kept if better
+    mesh, energy, more = refit_splenium(mesh, energy, start, fit_from, cfg, ctx)
     stages += more
-    if more:
-        energy = more[-1].energy
     mesh = dataclasses.replace(mesh, v=to_device(np.zeros(mesh.v.shape), mesh.v.dtype))
     seconds = time.perf_counter() - t0
     info = SegmentInfo(method=method, polarity=best.polarity,
