@@ -582,3 +582,27 @@ def test_splenium_refit_not_kept_leaves_the_fit_as_it_was():
 def test_splenium_scale_is_checked(bad):
     with pytest.raises(ValueError, match=r"splenium_scale=.* must be a finite number > 0 \(eq. 6's amplitude"):
         jm.DynamicConfig(splenium_scale=bad)
+
+
+def test_enlarge_splenium_is_eq6_at_the_posterior_end():
+    """The refit's start: eq. 6, ``r = ((1 - d/R)_+ (K - 1) + 1) r_old`` for springs with an endpoint within R of
+    C, C at 90 % of the medial arclength and R 20 % of it, checked against plain numpy."""
+    from jaxmesh.fitting.splenium import SPLENIUM_FRACTION, SPLENIUM_RADIUS, enlarge_splenium
+
+    mesh = jm.mesh_from_mask(data.cc_phantom(0, vary=False).mask, n_medial=12)
+    out = enlarge_splenium(mesh, 1.4)
+    x, springs, rest = (np.asarray(a, np.float64) for a in (mesh.x, mesh.springs, mesh.rest))
+    med = x[np.asarray(mesh.medial)]
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(med, axis=0), axis=1))])
+    c = np.array([np.interp(SPLENIUM_FRACTION * s[-1], s, med[:, k]) for k in range(2)])
+    r = SPLENIUM_RADIUS * s[-1]
+    xi, xj = x[springs[:, 0].astype(int)], x[springs[:, 1].astype(int)]
+    inside = (np.linalg.norm(xi - c, axis=1) <= r) | (np.linalg.norm(xj - c, axis=1) <= r)
+    d = np.linalg.norm(0.5 * (xi + xj) - c, axis=1)
+    expected = np.where(inside, (np.clip(1 - d / r, 0, 1) * 0.4 + 1) * rest, rest)
+    np.testing.assert_allclose(np.asarray(out.rest, np.float64), expected, rtol=1e-5)
+    assert np.any(expected > rest * 1.1)  # the splenium grows
+    np.testing.assert_array_equal(np.asarray(out.x), np.asarray(mesh.x))  # only the rest lengths change
+    genu = (np.linalg.norm(xi - med[0], axis=1) < 0.3 * s[-1]) & ~inside  # the anterior end keeps its springs
+    assert genu.sum() > 10
+    np.testing.assert_array_equal(np.asarray(out.rest)[genu], np.asarray(mesh.rest)[genu])
