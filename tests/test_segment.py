@@ -587,15 +587,17 @@ def test_splenium_scale_is_checked(bad):
 def test_enlarge_splenium_is_eq6_at_the_posterior_end():
     """The refit's start: eq. 6, ``r = ((1 - d/R)_+ (K - 1) + 1) r_old`` for springs with an endpoint within R of
     C, C at 90 % of the medial arclength and R 20 % of it, checked against plain numpy."""
-    from jaxmesh.fitting.splenium import SPLENIUM_FRACTION, SPLENIUM_RADIUS, enlarge_splenium
+    from jaxmesh.fitting.splenium import SPLENIUM_OPERATOR, enlarge_splenium
+
+    assert (SPLENIUM_OPERATOR.kind, SPLENIUM_OPERATOR.fraction, SPLENIUM_OPERATOR.radius) == ("local_scale", 0.9, 0.2)
 
     mesh = jm.mesh_from_mask(data.cc_phantom(0, vary=False).mask, n_medial=12)
     out = enlarge_splenium(mesh, 1.4)
     x, springs, rest = (np.asarray(a, np.float64) for a in (mesh.x, mesh.springs, mesh.rest))
     med = x[np.asarray(mesh.medial)]
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(med, axis=0), axis=1))])
-    c = np.array([np.interp(SPLENIUM_FRACTION * s[-1], s, med[:, k]) for k in range(2)])
-    r = SPLENIUM_RADIUS * s[-1]
+    c = np.array([np.interp(0.9 * s[-1], s, med[:, k]) for k in range(2)])
+    r = 0.2 * s[-1]
     xi, xj = x[springs[:, 0].astype(int)], x[springs[:, 1].astype(int)]
     inside = (np.linalg.norm(xi - c, axis=1) <= r) | (np.linalg.norm(xj - c, axis=1) <= r)
     d = np.linalg.norm(0.5 * (xi + xj) - c, axis=1)

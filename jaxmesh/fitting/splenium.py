@@ -8,8 +8,8 @@ interior, where the edge force is zero, and the bounded relaxation cannot creep 
 
 :func:`refit_splenium` therefore fits a second shape from the same pose: the start with its
 splenium enlarged by spring actuation, paper eq. 6 (:func:`jaxmesh.local_scale`, amplitude
-``splenium_scale`` at :data:`SPLENIUM_FRACTION` of the medial axis, radius :data:`SPLENIUM_RADIUS`
-of its length), deformed coarse to fine and relaxed as the fit was. The refit is kept only when
+``splenium_scale``, placed as :data:`SPLENIUM_OPERATOR` says: at 90 % of the medial axis, radius
+20 % of its length), deformed coarse to fine and relaxed as the fit was. The refit is kept only when
 its boundary energy is lower than the fit's and it folds no more mesh cells
 (:func:`folded_cells`); where the subject's splenium is not larger, the coarse-to-fine edges pull
 the enlarged end back onto the subject's, or its energy is higher and the fit stays as it was.
@@ -22,18 +22,17 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax.numpy as jnp
 import numpy as np
 
-from ..operators import local_scale, medial_point
 from ..stability import NonFiniteError
 from .common import Stage, boundary_energy
+from .energy import OperatorSpec, apply_operators
 
-__all__ = ["SPLENIUM_FRACTION", "SPLENIUM_RADIUS", "folded_cells", "refit_splenium"]
+__all__ = ["SPLENIUM_OPERATOR", "folded_cells", "refit_splenium"]
 
-#: Where along the medial axis (0: genu tip, 1: splenium tip) the enlargement is centred.
-SPLENIUM_FRACTION = 0.9
-#: The enlargement's radius, as a fraction of the medial axis's length.
-SPLENIUM_RADIUS = 0.2
+#: The enlargement: eq. 6 centred at 90 % of the medial axis (0: genu tip, 1: splenium tip), radius 20 % of its length.
+SPLENIUM_OPERATOR = OperatorSpec("local_scale", fraction=0.9, radius=0.2)
 
 
 def folded_cells(mesh) -> int:
@@ -56,11 +55,8 @@ def folded_cells(mesh) -> int:
 
 
 def enlarge_splenium(mesh, amplitude: float):
-    """``mesh`` with the rest lengths around its splenium scaled by eq. 6 (:func:`jaxmesh.local_scale`)."""
-    med = np.asarray(mesh.x, np.float64)[np.asarray(mesh.medial)]
-    length = float(np.sum(np.linalg.norm(np.diff(med, axis=0), axis=1)))
-    return local_scale(mesh, center=medial_point(mesh, SPLENIUM_FRACTION), radius=SPLENIUM_RADIUS * length,
-                       amplitude=float(amplitude))
+    """``mesh`` with the rest lengths around its splenium scaled by eq. 6 (:data:`SPLENIUM_OPERATOR`)."""
+    return apply_operators(mesh, jnp.log(jnp.full((1,), float(amplitude), mesh.x.dtype)), (SPLENIUM_OPERATOR,))
 
 
 def refit_splenium(mesh, energy, start, fit_from, cfg, ctx, *, name: str = "splenium"):
