@@ -163,6 +163,57 @@ def test_derivative_bounds_bound_the_interpolant():
     assert sampled_grad >= 0.9 * grad and sampled_hess >= 0.7 * hess  # and they are not loose
 
 
+
+def test_cell_bounds_give_the_same_bounds_in_every_box():
+    """ImageField.with_cell_bounds: the per-cell maxima computed once give exactly the bounds of the pass over
+    the image, on the whole image, in boxes (one cell, a corner, a box reaching past the border) and traced."""
+    from scipy.ndimage import gaussian_filter
+
+    rng = np.random.default_rng(4)
+    chans = [gaussian_filter(rng.normal(size=(37, 52)), s) for s in (1.0, 2.0)]
+    field = ImageField.from_arrays(*chans, dtype="float64")
+    cached = field.with_cell_bounds()
+    h, w = field.data.shape[-2] - 4, field.data.shape[-1] - 4  # the bucketed image's cells
+    assert field.cells is None and cached.cells.shape == (2, 2, h, w)
+    assert cached.with_cell_bounds() is cached
+    boxes = [None, (10.2, 10.8, 20.1, 20.9), (-5.0, 6.0, -5.0, 8.0), (30.0, 60.0, 40.0, 90.0), (3.0, 25.0, 7.0, 44.0)]
+    for box in boxes:
+        for a, b in zip(field.derivative_bounds(box), cached.derivative_bounds(box)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # a box meeting fewer cells cannot have larger maxima, and the one-cell box is below the image's
+    whole, one = cached.derivative_bounds(), cached.derivative_bounds(boxes[1])
+    assert np.all(np.asarray(one[1]) <= np.asarray(whole[1])) and np.any(np.asarray(one[1]) < np.asarray(whole[1]))
+    traced = jax.jit(lambda f, b: f.derivative_bounds(b))(cached, jnp.asarray(boxes[4]))
+    for a, b in zip(traced, field.derivative_bounds(boxes[4])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12)
+
+
+def test_guarded_terms_carry_cell_bounds_and_the_same_stability_bound():
+    """DeformContext.term (every guarded stage) builds its term on a field with cell bounds: the stability
+    bound of the scene is the one the term without them gives."""
+    from jaxmesh.fitting.common import FieldCache
+    from jaxmesh.fitting.relax import DeformContext
+
+    img = np.zeros((96, 128))
+    img[40:58, 20:105] = 1.0
+    mask = np.zeros(img.shape, bool)
+    mask[42:56, 25:100] = True
+    mesh = jm.mesh_from_mask(mask, n_medial=12)
+    cfg = jm.DynamicConfig(n_medial=12).in_pixels()
+    fields = FieldCache(cfg, img, mask, mesh.x.dtype)
+    ctx = DeformContext(fields=fields, polarity=1.0, per_edge=2, energy=0.0)
+    guarded = ctx.term(1.0, mesh)
+    plain = fields.terms(1.0, mesh, polarity=1.0, per_edge=2)
+    edge_g = guarded.terms[0] if hasattr(guarded, "terms") else guarded
+    edge_p = plain.terms[0] if hasattr(plain, "terms") else plain
+    assert edge_g.field.cells is not None and edge_p.field.cells is None
+    assert edge_g.field.data is edge_p.field.data  # one field, computed once
+    a = jm.max_stable_dt(mesh, kv=cfg.kv, forces=(guarded,))
+    b = jm.max_stable_dt(mesh, kv=cfg.kv, forces=(plain,))
+    assert np.isfinite(a) and a == pytest.approx(b, rel=1e-6)
+    assert ctx.term(1.0, mesh) is guarded  # cached
+
+
 def _bar_scene(k_ext, sigma, dtype="float64"):
     img = np.zeros((128, 128))
     img[54:75, 23:106] = 1.0

@@ -52,9 +52,18 @@ class FieldCache:
         self.cfg, self.image, self.init_mask, self.dtype = cfg, image, init_mask, dtype
         self._cache = {}
 
-    def get(self, kind, sigma):
-        """The ``"intensity"``, ``"potential"`` or ``"region"`` field at ``sigma``."""
+    def get(self, kind, sigma, *, cell_bounds: bool = False):
+        """The ``"intensity"``, ``"potential"`` or ``"region"`` field at ``sigma``.
+
+        ``cell_bounds``: with its per-cell derivative maxima (:meth:`jaxmesh.image.ImageField.with_cell_bounds`),
+        for the fields of guarded stages, whose stability bounds then cost a masked max each.
+        """
         key = (kind, float(sigma))
+        if cell_bounds:
+            bkey = (*key, "cells")
+            if bkey not in self._cache:
+                self._cache[bkey] = self.get(kind, sigma).with_cell_bounds()
+            return self._cache[bkey]
         if key not in self._cache:
             if kind == "intensity":
                 f = intensity_field(self.image, sigma, dtype=self.dtype)
@@ -65,10 +74,11 @@ class FieldCache:
             self._cache[key] = f
         return self._cache[key]
 
-    def terms(self, sigma, mesh, *, polarity, per_edge, k_reg=None):
+    def terms(self, sigma, mesh, *, polarity, per_edge, k_reg=None, cell_bounds: bool = False):
         """The scene's image term at ``sigma``: the edge term, plus the region term if ``k_reg > 0``.
 
-        ``k_reg``: the region term's strength (None: ``cfg.k_reg``).
+        ``k_reg``: the region term's strength (None: ``cfg.k_reg``). ``cell_bounds``: the edge term's
+        field carries its per-cell derivative maxima (:meth:`get`), for terms of guarded stages.
 
         With a fixed ``per_edge`` a term depends on the mesh's topology only (its outline), so it is
         built once per (sigma, polarity, sampling, outline) and reused by every stage of the fit.
@@ -76,25 +86,26 @@ class FieldCache:
         k_reg = float(self.cfg.k_reg if k_reg is None else k_reg)
         key = None
         if per_edge is not None:
-            key = ("term", float(sigma), float(polarity), int(per_edge), k_reg,
+            key = ("term", float(sigma), float(polarity), int(per_edge), k_reg, bool(cell_bounds),
                    np.asarray(mesh.outline_index()).astype(np.int64).tobytes())
             if key in self._cache:
                 return self._cache[key]
-        term = self._build_terms(sigma, mesh, polarity=polarity, per_edge=per_edge, k_reg=k_reg)
+        term = self._build_terms(sigma, mesh, polarity=polarity, per_edge=per_edge, k_reg=k_reg,
+                                 cell_bounds=cell_bounds)
         if key is not None:
             self._cache[key] = term
         return term
 
-    def _build_terms(self, sigma, mesh, *, polarity, per_edge, k_reg):
+    def _build_terms(self, sigma, mesh, *, polarity, per_edge, k_reg, cell_bounds=False):
         cfg = self.cfg
         if cfg.image_term == "polarity":
-            edge = PolarityEdgeForce.create(self.get("intensity", sigma), mesh, polarity=polarity, k_ext=cfg.k_ext,
+            edge = PolarityEdgeForce.create(self.get("intensity", sigma, cell_bounds=cell_bounds), mesh, polarity=polarity, k_ext=cfg.k_ext,
                                             spacing=cfg.spacing, per_edge=per_edge)
         elif cfg.image_term == "potential":
-            edge = PolygonEdgeForce.create(self.get("potential", sigma), mesh, k_ext=cfg.k_ext, spacing=cfg.spacing,
+            edge = PolygonEdgeForce.create(self.get("potential", sigma, cell_bounds=cell_bounds), mesh, k_ext=cfg.k_ext, spacing=cfg.spacing,
                                            per_edge=per_edge)
         else:
-            edge = EdgeForce.create(self.get("potential", sigma), mesh, k_ext=cfg.k_ext)
+            edge = EdgeForce.create(self.get("potential", sigma, cell_bounds=cell_bounds), mesh, k_ext=cfg.k_ext)
         if not k_reg:
             return edge
         region = RegionForce.create(self.get("region", sigma), mesh, k_reg=k_reg * polarity,

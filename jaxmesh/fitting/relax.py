@@ -51,8 +51,13 @@ class DeformContext:
     energy: float
 
     def term(self, sigma, mesh, *, k_reg=None):
-        """The image term at ``sigma`` for ``mesh`` (``k_reg``: the region term's strength, None: the fit's)."""
-        return self.fields.terms(sigma, mesh, polarity=self.polarity, per_edge=self.per_edge, k_reg=k_reg)
+        """The image term at ``sigma`` for ``mesh`` (``k_reg``: the region term's strength, None: the fit's).
+
+        Its field carries its per-cell derivative maxima (:meth:`FieldCache.get`): every stage that
+        takes this term runs under the guard, whose stability bound is then a masked max.
+        """
+        return self.fields.terms(sigma, mesh, polarity=self.polarity, per_edge=self.per_edge, k_reg=k_reg,
+                                 cell_bounds=True)
 
 
 def guard_dt(mesh, term, cfg) -> float:

@@ -22,9 +22,10 @@ from __future__ import annotations
 
 import dataclasses
 
-import jax.numpy as jnp
 import numpy as np
 
+from ..cache import program
+from ..geometry import to_device
 from ..stability import NonFiniteError
 from .common import Stage, boundary_energy
 from .energy import OperatorSpec, apply_operators
@@ -54,9 +55,16 @@ def folded_cells(mesh) -> int:
     return int(np.sum(np.sign(area) == -np.sign(np.median(area))))
 
 
+@program(static_argnames=("specs",))
+def _operated(mesh, logk, specs):
+    """:func:`jaxmesh.fitting.energy.apply_operators` as one compiled call (eager, it is dozens of dispatches)."""
+    return apply_operators(mesh, logk, specs)
+
+
 def enlarge_splenium(mesh, amplitude: float):
     """``mesh`` with the rest lengths around its splenium scaled by eq. 6 (:data:`SPLENIUM_OPERATOR`)."""
-    return apply_operators(mesh, jnp.log(jnp.full((1,), float(amplitude), mesh.x.dtype)), (SPLENIUM_OPERATOR,))
+    logk = to_device(np.log(np.full((1,), float(amplitude))), mesh.x.dtype)
+    return _operated(mesh, logk, (SPLENIUM_OPERATOR,))
 
 
 def refit_splenium(mesh, energy, start, fit_from, cfg, ctx, *, name: str = "splenium"):

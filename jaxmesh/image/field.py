@@ -86,13 +86,13 @@ STIFFNESS_REACH = 8.0
 
 
 @jax.jit
-def _derivative_bounds(data, box):
-    """Max of ``|grad u|`` and ``||Hessian u||_2`` of each channel's interpolant ``u`` over the cells in ``box``."""
+def _cell_bounds(data):
+    """(2, C, h, w): each pixel cell's max of ``|grad u|`` (0) and ``||Hessian u||_2`` (1), per channel.
+
+    ``u`` is the channel's interpolant; the max is over a :data:`_BOUND_LATTICE` x
+    :data:`_BOUND_LATTICE` lattice of the cell (a running max, so memory is that of one lattice point).
+    """
     h, w = data.shape[-2] - 4, data.shape[-1] - 4
-    rows = jnp.arange(h, dtype=data.dtype)[:, None]
-    cols = jnp.arange(w, dtype=data.dtype)[None, :]
-    # a cell (row, col) covers [row, row + 1] x [col, col + 1]
-    inside = (rows + 1 >= box[0]) & (rows <= box[1]) & (cols + 1 >= box[2]) & (cols <= box[3])
     t = jnp.linspace(0.0, 1.0, _BOUND_LATTICE).astype(data.dtype)
     ts = jnp.stack(jnp.meshgrid(t, t, indexing="ij"), -1).reshape(-1, 2)
 
@@ -110,11 +110,24 @@ def _derivative_bounds(data, box):
                 acc["rc"] = acc["rc"] + w1r[a] * w1c[b] * f
         grad = jnp.sqrt(acc["r"] ** 2 + acc["c"] ** 2)
         hess = jnp.abs(0.5 * (acc["rr"] + acc["cc"])) + jnp.sqrt(0.25 * (acc["rr"] - acc["cc"]) ** 2 + acc["rc"] ** 2)
-        return (jnp.max(jnp.where(inside[None], grad, 0.0), axis=(1, 2)),
-                jnp.max(jnp.where(inside[None], hess, 0.0), axis=(1, 2)))
+        return jnp.stack([grad, hess])
 
-    grads, hessians = jax.lax.map(at, ts)
-    return jnp.max(grads, axis=0), jnp.max(hessians, axis=0)
+    def body(k, best):
+        return jnp.maximum(best, at(ts[k]))
+
+    return jax.lax.fori_loop(0, ts.shape[0], body, jnp.zeros((2,) + data.shape[:1] + (h, w), data.dtype))
+
+
+@jax.jit
+def _bounds_in_box(cells, box):
+    """Max over the cells meeting ``box`` of :func:`_cell_bounds`' maxima: ``(grad (C,), hess (C,))``."""
+    h, w = cells.shape[-2:]
+    rows = jnp.arange(h, dtype=cells.dtype)[:, None]
+    cols = jnp.arange(w, dtype=cells.dtype)[None, :]
+    # a cell (row, col) covers [row, row + 1] x [col, col + 1]
+    inside = (rows + 1 >= box[0]) & (rows <= box[1]) & (cols + 1 >= box[2]) & (cols <= box[3])
+    best = jnp.max(jnp.where(inside, cells, 0.0), axis=(-2, -1))
+    return best[0], best[1]
 
 
 def _reach_box(x, reach=STIFFNESS_REACH):
@@ -140,11 +153,16 @@ class ImageField:
         The normaliser the potential was divided by (informational).
     extent : (2,) float
         ``(H, W)`` of the image, px (a leaf, so that another size of one bucket does not recompile).
+    cells : (2, C, Hb, Wb) float or None
+        Each pixel cell's derivative maxima (:meth:`with_cell_bounds`), so that
+        :meth:`derivative_bounds` (and the stability bound of every guarded stage on this field) is a
+        masked max rather than a pass over the whole image. None: computed on every call.
     """
 
     data: Any
     scale: Any = 1.0
     extent: Any = None
+    cells: Any = None
 
     @classmethod
     def from_arrays(cls, *channels, dtype=None, scale=1.0, bucket: int | None = None) -> ImageField:
@@ -226,7 +244,18 @@ class ImageField:
         """
         if box is None:
             box = jnp.asarray([-jnp.inf, jnp.inf, -jnp.inf, jnp.inf], self.data.dtype)
-        return _derivative_bounds(self.data, jnp.asarray(box, self.data.dtype))
+        cells = _cell_bounds(self.data) if self.cells is None else self.cells
+        return _bounds_in_box(cells, jnp.asarray(box, self.data.dtype))
+
+    def with_cell_bounds(self) -> ImageField:
+        """This field with its per-cell derivative maxima precomputed (``cells``; same bounds, computed once).
+
+        For a field that many stability bounds are taken on (every guarded stage of a fit at one
+        sigma): one pass over the image instead of one per bound.
+        """
+        if self.cells is not None:
+            return self
+        return dataclasses.replace(self, cells=_cell_bounds(self.data))
 
     def reach_bounds(self, mesh):
         """:meth:`derivative_bounds` within :data:`STIFFNESS_REACH` px of the mesh's bounding box."""
