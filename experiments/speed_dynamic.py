@@ -8,9 +8,9 @@ The baseline is the package at ``COMMIT`` (default :data:`BASELINE`, main after 
 ``git archive`` into a temporary folder as ``jaxmesh_baseline`` and imported beside ``jaxmesh``. Both
 fit the same unperturbed test images of ``experiments/splits.py`` from the same near and far starts
 (``jm.segment(image, init)``: the dynamic default without a model; the current one is also given
-the case's ``pixel_mm``, which the baseline has no option for), alternately, after a compiling fit
-each; every time is the median of ``--repeats`` fits. The stage profile times the current default's
-stages on MNI x = 2 mm (each stage blocked until its result is ready).
+the case's ``pixel_mm``, and so is a baseline with the option: the default one has none),
+alternately, after a compiling fit each; every time is the median of ``--repeats`` fits. The stage
+profile times the current default's stages on MNI x = 2 mm (each stage blocked until its result is ready).
 
 Writes ``dynamic_speedup.md`` and ``dynamic_speedup.json`` (which records the fits' defaults, so that
 ``experiments/update_readme.py`` can say when the table is stale).
@@ -127,12 +127,14 @@ def main(argv=None):
     cs = cs[:2] if a.quick else cs
     with tempfile.TemporaryDirectory() as tmp:
         old = load_baseline(a.baseline, Path(tmp))
+        takes_pixel_mm = "pixel_mm" in old.DynamicConfig.__dataclass_fields__
         rows = []
         for case in cs:
             for start in splits.STARTS:
                 init = splits.start_mask(case, start)
+                old_kw = dict(pixel_mm=case.pixel_mm) if takes_pixel_mm else {}
                 now = lambda: jm.segment(case.image, init, pixel_mm=case.pixel_mm)  # noqa: E731
-                before = lambda: old.segment(case.image, init)  # noqa: E731
+                before = lambda: old.segment(case.image, init, **old_kw)  # noqa: E731
                 now()  # compile
                 before()
                 t_new, (m_new, _, _) = _median(now, repeats)
@@ -145,9 +147,11 @@ def main(argv=None):
     prof_case = next((c for c in cs if c.dataset == "MNI" and c.pixel_mm == 1.0), cs[0])
     prof = profile_stages(prof_case, splits.start_mask(prof_case, "near"), repeats)
     med = {k: float(np.median([r[k] for r in rows])) for k in ("seconds_old", "seconds_new", "dice_old", "dice_new")}
+    flags = (" --quick" if a.quick else "") + ("" if a.baseline == BASELINE else f" --baseline {a.baseline}")
     lines = ["# The dynamic default, before and after issue 13", "",
-             f"Command: `python experiments/speed_dynamic.py{' --quick' if a.quick else ''}`. Baseline: the package at "
-             f"`{a.baseline}` (main after issue 12), in the same process; {len(cs)} unperturbed test images x near "
+             f"Command: `python experiments/speed_dynamic.py{flags}`. Baseline: the package at "
+             f"`{a.baseline}`{' (main after issue 12)' if a.baseline == BASELINE else ''}, in the same process; "
+             f"{len(cs)} unperturbed test images x near "
              f"and far starts; each time the median of {repeats} fits after compilation.", "",
              "| | median s per slice | mean Dice |", "|---|---|---|",
              f"| before (`{a.baseline}`) | {med['seconds_old']:.3f} | {np.mean([r['dice_old'] for r in rows]):.3f} |",

@@ -98,14 +98,15 @@ class FieldCache:
 
     def _build_terms(self, sigma, mesh, *, polarity, per_edge, k_reg, cell_bounds=False):
         cfg = self.cfg
+        kind = "intensity" if cfg.image_term == "polarity" else "potential"
+        field = self.get(kind, sigma, cell_bounds=cell_bounds)
         if cfg.image_term == "polarity":
-            edge = PolarityEdgeForce.create(self.get("intensity", sigma, cell_bounds=cell_bounds), mesh, polarity=polarity, k_ext=cfg.k_ext,
-                                            spacing=cfg.spacing, per_edge=per_edge)
+            edge = PolarityEdgeForce.create(field, mesh, polarity=polarity, k_ext=cfg.k_ext, spacing=cfg.spacing,
+                                            per_edge=per_edge)
         elif cfg.image_term == "potential":
-            edge = PolygonEdgeForce.create(self.get("potential", sigma, cell_bounds=cell_bounds), mesh, k_ext=cfg.k_ext, spacing=cfg.spacing,
-                                           per_edge=per_edge)
+            edge = PolygonEdgeForce.create(field, mesh, k_ext=cfg.k_ext, spacing=cfg.spacing, per_edge=per_edge)
         else:
-            edge = EdgeForce.create(self.get("potential", sigma, cell_bounds=cell_bounds), mesh, k_ext=cfg.k_ext)
+            edge = EdgeForce.create(field, mesh, k_ext=cfg.k_ext)
         if not k_reg:
             return edge
         region = RegionForce.create(self.get("region", sigma), mesh, k_reg=k_reg * polarity,
