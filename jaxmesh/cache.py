@@ -150,9 +150,13 @@ class Program:
         # one signature per program: every leaf a strongly typed array committed to the default device, so
         # that the call's wrapper is traced and loaded once, not once per mix of Python numbers, fresh
         # transfers (uncommitted) and outputs of other programs (committed)
+        # (one batched transfer for all of them: a transfer costs about as much as the call)
         device = jax.devices()[0]
-        leaves = [x if getattr(x, "committed", False) and not _weak(x) else jax.device_put(np.asarray(x), device)
-                  for x in leaves]
+        todo = [i for i, x in enumerate(leaves) if not getattr(x, "committed", False) or _weak(x)]
+        if todo:
+            leaves = list(leaves)
+            for i, x in zip(todo, jax.device_put([np.asarray(leaves[i]) for i in todo], device)):
+                leaves[i] = x
         return jax.tree_util.tree_unflatten(out_tree, call(*leaves))
 
     def _memo_key(self, statics, tree, leaves):

@@ -33,6 +33,7 @@ __all__ = [
     "signed_area",
     "similarity_fit",
     "to_device",
+    "to_device_many",
     "transform_points",
     "unit",
 ]
@@ -65,6 +66,18 @@ def to_device(x, dtype=None):
     a = np.asarray(x)
     dtype = np.dtype(jax.dtypes.canonicalize_dtype(a.dtype if dtype is None else dtype))
     return jax.device_put(a.astype(dtype, copy=False))
+
+
+def to_device_many(*pairs):
+    """:func:`to_device` of several ``(x, dtype)`` pairs (dtype None: x's own) in one transfer, as a list.
+
+    (A transfer's cost is mostly per call: four arrays in one call take about half the time of four calls.)
+    """
+    host = []
+    for x, dtype in pairs:
+        a = np.asarray(x)
+        host.append(a.astype(np.dtype(jax.dtypes.canonicalize_dtype(a.dtype if dtype is None else dtype)), copy=False))
+    return jax.device_put(host)
 
 
 # ------------------------------------------------------------------------------------------

@@ -339,13 +339,13 @@ class Mesh:
         """Node indices of the closed outline ``medial[0], left..., medial[-1], right reversed...``, (P,) int.
 
         The one definition of the boundary polygon's order: :meth:`boundary_polygon`, the image
-        terms' polygon samples, :func:`jaxmesh.rasterize` and the measures all use it.
+        terms' polygon samples, :func:`jaxmesh.rasterize` and the measures all use it. A numpy array
+        for a concrete mesh (its callers index with it in numpy), a JAX array under a trace.
         """
         parts = (self.medial, self.left, self.right)
         xp = np if is_concrete(parts) else jnp
         med, left, right = (xp.asarray(a) for a in parts)
-        idx = xp.concatenate([med[..., :1], left, med[..., -1:], right[..., ::-1]], axis=-1)
-        return to_device(idx) if xp is np else idx
+        return xp.concatenate([med[..., :1], left, med[..., -1:], right[..., ::-1]], axis=-1)
 
     def boundary_polygon(self):
         """Closed outline ``medial[0], left..., medial[-1], right reversed...``, (P, 2) (row, col)."""

@@ -418,18 +418,20 @@ def simulate(
             if not np.isfinite(fv) or fv < 0 or (name == "dt" and fv == 0):
                 raise ValueError(f"{name}={fv!r} must be finite and " + ("> 0" if name == "dt" else ">= 0"))
 
-    inv_mass = to_device(1.0 / np.asarray(mesh.mass), mesh.mass.dtype) if concrete else 1.0 / mesh.mass
+    # concrete scalars and inv_mass stay numpy: the compiled call transfers its leaves in one batch
+    inv_mass = (1.0 / np.asarray(mesh.mass)).astype(mesh.mass.dtype) if concrete else 1.0 / mesh.mass
     if fixed is not None:
+        inv_mass = to_device(inv_mass) if concrete else inv_mass
         idx = jnp.asarray(fixed, jnp.int32).reshape(-1)
         if concrete and idx.size and (int(idx.min()) < 0 or int(idx.max()) >= mesh.n_nodes):
             raise ValueError(f"fixed node indices must be in [0, {mesh.n_nodes - 1}]; got {np.asarray(idx)}")
         inv_mass = inv_mass.at[idx].set(0.0)
         mesh = dataclasses.replace(mesh, v=mesh.v.at[idx].set(0.0))
     terms = tuple(forces)
-    as_array = to_device if concrete else jnp.asarray
-    if kv is not None:
-        terms = (Drag(as_array(kv, dtype)),) + terms
+    as_array = (lambda a, d: np.asarray(a, d)) if concrete else jnp.asarray
     kv_b = None if kv is None else as_array(kv, dtype)
+    if kv is not None:
+        terms = (Drag(kv_b),) + terms
 
     bound = None
     if check_stability and concrete and integ.explicit:
@@ -451,7 +453,7 @@ def simulate(
         dt,
         terms,
         inv_mass,
-        None if tol is None else jnp.asarray(tol, dtype),
+        None if tol is None else as_array(tol, dtype),
         kv_b,
         actuation,
         integ=integ,

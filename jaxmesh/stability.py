@@ -19,7 +19,7 @@ import numpy as np
 
 from .cache import program
 from .forces import Drag, kinetic_energy, spring_energy, spring_forces
-from .geometry import safe_norm, to_device
+from .geometry import safe_norm
 from .integrators import get_integrator
 from .mesh import Mesh
 
@@ -193,8 +193,9 @@ def max_stable_dt(mesh: Mesh, *, integrator="euler", kv=None, forces=(), fixed=N
         if idx.size and (idx.min() < 0 or idx.max() >= inv_mass.shape[-1]):
             raise ValueError(f"fixed node indices must be in [0, {inv_mass.shape[-1] - 1}]; got {idx}")
         inv_mass[idx] = 0.0
-    inv_mass = to_device(inv_mass, mesh.mass.dtype)
-    kv_b = None if kv is None else to_device(kv, dtype)
+    # numpy leaves: the compiled call transfers them in one batch
+    inv_mass = inv_mass.astype(mesh.mass.dtype)
+    kv_b = None if kv is None else np.asarray(kv, dtype)
     return float(dt_bound(integ, mesh, kv_b, inv_mass, tuple(forces))[0])
 
 

@@ -188,3 +188,27 @@ def test_save_refuses_nan_and_keeps_old_file(tmp_path):
         jm.save_mesh(p, nan_mesh)
     assert p.read_text() == before
     assert [q.name for q in tmp_path.iterdir()] == ["m.json"]  # no temporary left behind
+
+
+def test_outline_index_is_numpy_on_a_concrete_mesh_and_traces_under_jit():
+    """The outline order medial[0], left..., medial[-1], right reversed: numpy for a concrete mesh, the same
+    indices as a JAX array under a trace."""
+    mesh = jm.ribbon(n_medial=5)
+    med, left, right = (np.asarray(a) for a in (mesh.medial, mesh.left, mesh.right))
+    want = np.concatenate([med[:1], left, med[-1:], right[::-1]])
+    idx = mesh.outline_index()
+    assert isinstance(idx, np.ndarray) and np.array_equal(idx, want)
+    traced = jax.jit(lambda m: m.outline_index())(mesh)
+    assert isinstance(traced, jax.Array) and np.array_equal(np.asarray(traced), want)
+    np.testing.assert_array_equal(np.asarray(mesh.boundary_polygon()), np.asarray(mesh.x)[want])
+
+
+def test_to_device_many_equals_to_device_pair_by_pair():
+    from jaxmesh.geometry import to_device, to_device_many
+
+    pairs = [(np.arange(5, dtype=np.int64), None), ([0.5, 1.5], np.float32), (2.0, np.float32),
+             (np.ones((2, 3)), None)]
+    for got, (x, dtype) in zip(to_device_many(*pairs), pairs, strict=True):
+        want = to_device(x, dtype)
+        assert isinstance(got, jax.Array) and got.dtype == want.dtype and got.shape == want.shape
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import default_float, to_device
+from ..geometry import default_float, to_device_many
 from .preprocess import as_image, dilate, normalize_image, smooth
 
 __all__ = ["FIELD_BUCKET", "STIFFNESS_REACH", "ImageField", "bucket_size", "image_force", "image_potential",
@@ -172,7 +172,8 @@ class ImageField:
         hb, wb = bucket_size(h, bucket), bucket_size(w, bucket)
         padded = np.pad(stack, ((0, 0), (2, 2 + hb - h), (2, 2 + wb - w)), mode="edge")
         dtype = jnp.dtype(dtype) if dtype is not None else default_float()
-        return cls(data=to_device(padded, dtype), scale=to_device(scale, dtype), extent=to_device([h, w], dtype))
+        data, scale, extent = to_device_many((padded, dtype), (scale, dtype), ([h, w], dtype))
+        return cls(data=data, scale=scale, extent=extent)
 
     def _extent(self):
         if self.extent is None:

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry import concrete as is_concrete
-from ..geometry import perp, to_device
+from ..geometry import perp, to_device, to_device_many
 from .field import ImageField, image_force
 
 __all__ = ["EdgeForce", "MedialRidgeForce", "OutlineSamples", "PolarityEdgeForce", "PolygonEdgeForce", "RegionForce",
@@ -114,7 +114,8 @@ class OutlineSamples:
         a, b, tau, w = polygon_samples(mesh, spacing=spacing, per_edge=per_edge)
         dt = mesh.x.dtype
         if is_concrete(a, b, tau, w):
-            return cls(a=to_device(a), b=to_device(b), tau=to_device(tau, dt), w=to_device(w, dt))
+            a, b, tau, w = to_device_many((a, None), (b, None), (tau, dt), (w, dt))
+            return cls(a=a, b=b, tau=tau, w=w)
         return cls(a=jnp.asarray(a), b=jnp.asarray(b), tau=jnp.asarray(tau, dt), w=jnp.asarray(w, dt))
 
     def points(self, x):
@@ -194,8 +195,11 @@ class PolarityEdgeForce:
     @classmethod
     def create(cls, field, mesh, *, polarity=1.0, k_ext=1.0, spacing=1.0, per_edge=None):
         dt = mesh.x.dtype
-        xp = to_device if is_concrete(k_ext, polarity) else jnp.asarray
-        return cls(field=field, k_ext=xp(k_ext, dt), polarity=xp(polarity, dt),
+        if is_concrete(k_ext, polarity):
+            k_ext, polarity = to_device_many((k_ext, dt), (polarity, dt))
+        else:
+            k_ext, polarity = jnp.asarray(k_ext, dt), jnp.asarray(polarity, dt)
+        return cls(field=field, k_ext=k_ext, polarity=polarity,
                    samples=OutlineSamples.create(mesh, spacing=spacing, per_edge=per_edge))
 
     def energy(self, x):
