@@ -63,9 +63,7 @@ def to_device(x, dtype=None):
     (``jnp.asarray`` of a numpy array builds and compiles a small program per shape, which a fresh
     process pays for every array it makes.)
     """
-    a = np.asarray(x)
-    dtype = np.dtype(jax.dtypes.canonicalize_dtype(a.dtype if dtype is None else dtype))
-    return jax.device_put(a.astype(dtype, copy=False))
+    return jax.device_put(_host(x, dtype))
 
 
 def to_device_many(*pairs):
@@ -73,11 +71,13 @@ def to_device_many(*pairs):
 
     (A transfer's cost is mostly per call: four arrays in one call take about half the time of four calls.)
     """
-    host = []
-    for x, dtype in pairs:
-        a = np.asarray(x)
-        host.append(a.astype(np.dtype(jax.dtypes.canonicalize_dtype(a.dtype if dtype is None else dtype)), copy=False))
-    return jax.device_put(host)
+    return jax.device_put([_host(x, dtype) for x, dtype in pairs])
+
+
+def _host(x, dtype=None):
+    """``x`` as a numpy array of JAX's canonical form of ``dtype`` (default: x's own), cast in numpy."""
+    a = np.asarray(x)
+    return a.astype(np.dtype(jax.dtypes.canonicalize_dtype(a.dtype if dtype is None else dtype)), copy=False)
 
 
 # ------------------------------------------------------------------------------------------
