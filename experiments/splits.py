@@ -182,8 +182,15 @@ TUNED = {
     "GradientConfig.newton_tol = 1e-3, newton_iters = 8": "float32 force residuals of the MNI x = 0 mesh "
                                                           "(3e-4 to 9e-4 after warm-started Newton)",
     "ModelSchedule.relax = 'bounded'": "dev small: 0.9528 against 0.9517 for 'settle'",
-    "ModelSchedule project_every, rounds, model_levels = (0,)": "MNI x = 0 with the model of x = 1..6 "
-                                                               "(results/pca/segment.md)",
+    "ModelSchedule project_every, model_levels = (0,)": "MNI x = 0 with the model of x = 1..6 "
+                                                        "(results/pca/segment.md)",
+    "ModelSchedule.rounds = 4 (was 10; projections per sigma, project_every = 40)": "+ model, mean / worst Dice "
+        "and the median time ratio to 10 rounds, fit by fit in one run, rounds 10 / 4 / 3: every dev case and "
+        "start (116 fits) 0.9578 / 0.919, 0.9575 / 0.922 (0.83x), 0.9578 / 0.923 (0.80x), 2 rounds 0.9585 / 0.925 "
+        "(0.80x); the thick probe (160 fits) 0.9655 / 0.672, 0.9683 / 0.947 (0.83x), 0.9680 / 0.943; warp probe 2 "
+        "0.9632 / 0.799, 0.9631 / 0.825 (0.84x), 0.9628 / 0.822; warp probe 1 0.9638 / 0.940, 0.9634 / 0.942 "
+        "(0.82x), 0.9633 / 0.943. Past 3-4 rounds the projections no longer move the fit; the closing bounded "
+        "relaxation does the rest. 4, not 3 or 2: the same speed within 0.03x, one more round of margin",
     "ANTERIOR_MARGIN = 0.1 (fitting/orientation.py)": "dev references and starts (1 and 2 mm, as given and "
                                                       "mirrored): end-thickness ratios 1.21-2.1 at 1 mm, 0.98-1.02 "
                                                       "on the 2 mm far starts",

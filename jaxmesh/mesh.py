@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import functools
+import weakref
 from typing import Any
 
 import jax
@@ -51,6 +52,28 @@ class SpringKind(enum.IntEnum):
 _FLOAT_FIELDS = ("x", "v", "mass", "rest", "ks", "kd")
 _INT_FIELDS = ("springs", "kind", "medial", "left", "right")
 _FIELDS = ("x", "v", "mass", "springs", "rest", "ks", "kd", "kind", "medial", "left", "right")
+_VALUE_FIELDS = _FIELDS[2:]  # the fields with value checks (Mesh._check_values)
+
+#: (field, shape of x, layout) -> weak reference to a jax array whose values passed that field's checks.
+#: jax arrays are immutable, so the same array in a new mesh (``dataclasses.replace(mesh, x=...)``,
+#: every step of a fit) need not be read back from the device again. An entry dies with its array.
+_CHECKED: dict = {}
+
+
+def _already_checked(key, leaf) -> bool:
+    ref = _CHECKED.get(key)
+    return ref is not None and ref() is leaf
+
+
+def _mark_checked(key, leaf):
+    if not isinstance(leaf, jax.Array):  # numpy arrays can be changed in place: checked every time
+        return
+
+    def forget(ref, key=key):
+        if _CHECKED.get(key) is ref:
+            del _CHECKED[key]
+
+    _CHECKED[key] = weakref.ref(leaf, forget)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -258,17 +281,32 @@ class Mesh:
 
     def _check_values(self):
         n = self.x.shape[-2]
-        host = dict(zip(_FIELDS, jax.device_get(tuple(getattr(self, f) for f in _FIELDS))))
-        springs = np.asarray(host["springs"])
-        mass = np.asarray(host["mass"])
-        if not np.all(mass > 0):
-            raise ValueError(f"Mesh field 'mass' must be > 0 everywhere; smallest value is {mass.min()!r}")
+        # the positions and velocities have no value checks; a field whose (immutable) jax array passed
+        # them in another mesh of the same shape is not read back again (no wait on the device)
+        keys = {f: (f, self.x.shape, self.layout if f == "springs" else None) for f in _VALUE_FIELDS}
+        todo = [f for f in _VALUE_FIELDS if not _already_checked(keys[f], getattr(self, f))]
+        if not todo:
+            return
+        host = dict(zip(todo, jax.device_get(tuple(getattr(self, f) for f in todo))))
+        self._check_host_values(host, n)
+        for f in todo:
+            _mark_checked(keys[f], getattr(self, f))
+
+    def _check_host_values(self, host, n):
+        """The value checks of the fields in ``host`` (name -> numpy array), for ``n`` nodes."""
+        if "mass" in host:
+            mass = np.asarray(host["mass"])
+            if not np.all(mass > 0):
+                raise ValueError(f"Mesh field 'mass' must be > 0 everywhere; smallest value is {mass.min()!r}")
         for name in ("rest", "ks", "kd"):
+            if name not in host:
+                continue
             a = np.asarray(host[name])
             if not np.all(np.isfinite(a)) or (a.size and a.min() < 0):
                 bad = a[~np.isfinite(a)][:1] if not np.all(np.isfinite(a)) else [a.min()]
                 raise ValueError(f"Mesh field '{name}' must be finite and >= 0; found {bad[0]!r}")
-        if springs.size:
+        springs = np.asarray(host["springs"]) if "springs" in host else None
+        if springs is not None and springs.size:
             if springs.min() < 0 or springs.max() >= n:
                 raise ValueError(
                     f"Mesh field 'springs' has node index {springs.min() if springs.min() < 0 else springs.max()} "
@@ -290,14 +328,16 @@ class Mesh:
                         f"Mesh field 'springs' has duplicate springs between nodes {a} and "
                         f"{b}; each node pair may be connected once"
                     )
-        kind = np.asarray(host["kind"])
+        kind = np.asarray(host.get("kind", np.zeros(0, np.int32)))
         if kind.size and (kind.min() < 0 or kind.max() > max(SpringKind)):
             raise ValueError(f"Mesh field 'kind' has value {kind.max()!r} outside jm.SpringKind (0..5)")
         for name in ("medial", "left", "right"):
+            if name not in host:
+                continue
             idx = np.asarray(host[name])
             if idx.size and (idx.min() < 0 or idx.max() >= n):
                 raise ValueError(f"Mesh field '{name}' has node indices outside [0, {n - 1}]")
-        if self.layout is not None and self.x.ndim == 2:
+        if springs is not None and self.layout is not None and self.x.ndim == 2:
             want = ladder_table(self.layout.n_medial, self.layout.kinds)[0]
             if not np.array_equal(springs, want):
                 raise ValueError(

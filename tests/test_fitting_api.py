@@ -167,3 +167,26 @@ def test_grid_sigma_is_converted_with_pixel_mm_and_checked():
     for bad in (0.0, -1.0, float("nan"), "4"):
         with pytest.raises(ValueError, match="grid_sigma=.* must be a positive px value"):
             jm.DynamicConfig(grid_sigma=bad)
+
+
+def test_field_cache_shares_one_smoothing_and_equals_the_public_fields(small_ribbon):
+    """The cache smooths the normalised image once per sigma for the intensity and region fields; both equal
+    ``intensity_field`` / ``region_field`` of the image exactly."""
+    from jaxmesh.fitting.common import FieldCache
+    from jaxmesh.image import intensity_field, region_field
+
+    rng = np.random.default_rng(0)
+    img = rng.normal(0.0, 0.1, (64, 80))
+    img[np.asarray(jm.rasterize(small_ribbon, (64, 80)))] += 1.0
+    mask = jm.transform_mask(img > 0.5, translation=(2.0, 1.0))
+    fields = FieldCache(jm.DynamicConfig(), img, mask, np.float32)
+    for sigma in (1.0, 2.5):
+        got, want = fields.get("intensity", sigma), intensity_field(img, sigma, dtype=np.float32)
+        np.testing.assert_array_equal(np.asarray(got.data), np.asarray(want.data))
+        assert got.scale == want.scale
+        got, want = fields.get("region", sigma), region_field(img, sigma, mask, dtype=np.float32)
+        np.testing.assert_array_equal(np.asarray(got.data), np.asarray(want.data))
+        assert got.scale == want.scale
+    assert fields.smoothed(1.0) is fields.smoothed(1.0)
+    assert sorted(k for k in fields._cache if isinstance(k, tuple) and k[0] == "smoothed") == [
+        ("smoothed", 1.0), ("smoothed", 2.5)]

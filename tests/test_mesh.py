@@ -212,3 +212,28 @@ def test_to_device_many_equals_to_device_pair_by_pair():
         want = to_device(x, dtype)
         assert isinstance(got, jax.Array) and got.dtype == want.dtype and got.shape == want.shape
         np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+
+
+def test_value_checks_read_back_only_fields_not_checked_before(monkeypatch):
+    """A jax array that passed a field's value checks is not read back again in a new mesh (a fit rebuilds
+    its mesh with new positions at every stage); a new array, or a numpy one (mutable), is still checked."""
+    from jaxmesh import mesh as mesh_mod
+
+    m = jm.ribbon(n_medial=5)
+    m = dataclasses.replace(m, rest=m.rest + 0.0, ks=m.ks + 0.0)  # fresh jax arrays, checked once here
+    read = []
+    real = jax.device_get
+    monkeypatch.setattr(mesh_mod.jax, "device_get", lambda tree: read.append(len(tree)) or real(tree))
+    dataclasses.replace(m, x=m.x + 1.0, v=m.v * 0.0)
+    assert read == []  # x and v have no value checks, the rest passed them before
+    dataclasses.replace(m, rest=m.rest * 2.0)
+    assert read == [1]  # only the new rest lengths
+    with pytest.raises(ValueError, match="'rest' must be finite and >= 0"):
+        dataclasses.replace(m, rest=m.rest.at[0].set(-1.0))
+    with pytest.raises(ValueError, match="'ks' must be finite and >= 0"):
+        dataclasses.replace(m, ks=m.ks.at[1].set(jnp.nan))
+    host = np.asarray(m.kd).copy()
+    dataclasses.replace(m, kd=host)
+    host[0] = -1.0  # changed in place after it passed: numpy leaves are checked every time
+    with pytest.raises(ValueError, match="'kd' must be finite and >= 0"):
+        dataclasses.replace(m, kd=host)

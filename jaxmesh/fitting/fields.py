@@ -15,9 +15,10 @@ from ..image import (
     PolygonEdgeForce,
     RegionForce,
     image_potential,
-    intensity_field,
-    region_field,
+    normalize_image,
+    smooth,
 )
+from ..image.field import intensity_from_smoothed, region_from_smoothed
 
 __all__ = ["FieldCache", "TermSum"]
 
@@ -65,13 +66,23 @@ class FieldCache:
                 self._cache[bkey] = self.get(kind, sigma).with_cell_bounds()
             return self._cache[bkey]
         if key not in self._cache:
-            if kind == "intensity":
-                f = intensity_field(self.image, sigma, dtype=self.dtype)
+            if kind == "intensity":  # the same as intensity_field(image, sigma)
+                f = intensity_from_smoothed(self.smoothed(sigma), dtype=self.dtype)
             elif kind == "potential":
                 f = image_potential(self.image, sigma, dtype=self.dtype)
-            else:
-                f = region_field(self.image, sigma, self.init_mask, polarity=1.0, dtype=self.dtype)
+            else:  # the same as region_field(image, sigma, init_mask)
+                f = region_from_smoothed(self.smoothed(sigma), self.init_mask, polarity=1.0, dtype=self.dtype)
             self._cache[key] = f
+        return self._cache[key]
+
+    def smoothed(self, sigma):
+        """The normalised image (:func:`jaxmesh.image.normalize_image`, once per fit) smoothed at ``sigma``
+        (once per sigma: the intensity and region fields share it)."""
+        key = ("smoothed", float(sigma))
+        if key not in self._cache:
+            if "normalized" not in self._cache:
+                self._cache["normalized"] = normalize_image(self.image)
+            self._cache[key] = smooth(self._cache["normalized"], sigma)
         return self._cache[key]
 
     def terms(self, sigma, mesh, *, polarity, per_edge, k_reg=None, cell_bounds: bool = False):

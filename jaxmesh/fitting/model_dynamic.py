@@ -68,7 +68,10 @@ class ModelSchedule:
     project_every : int
         Simulation steps between projections (k).
     rounds : int
-        Projections per stage (a stage: one level at one sigma).
+        Projections per stage (a stage: one level at one sigma). 4 (was 10): on every dev case and
+        start of ``experiments/splits.py`` (and its thick and warp probes) 4 rounds scored the mean
+        Dice of 10 within 0.0005 (the thick probe's worst fit 0.672 -> 0.947) at 0.83x the time;
+        past 3-4 rounds the projections no longer move the fit (``splits.TUNED``).
     relax : str
         The closing relaxation under the image forces. ``"bounded"`` (default): the
         dynamics run to equilibrium (``config.speed_tol``) with the last projected rest
@@ -85,7 +88,7 @@ class ModelSchedule:
     """
 
     project_every: int = 40
-    rounds: int = 10
+    rounds: int = 4
     relax: str = "bounded"
     levels: tuple[int, ...] | None = None
     modes: object = None

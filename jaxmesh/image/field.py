@@ -313,7 +313,12 @@ def intensity_field(image, sigma: float = 2.0, *, normalize: bool = True, dtype=
     the 99th percentile of ``||grad I_s||`` (as in :func:`image_potential`).
     """
     a = normalize_image(image) if normalize else as_image(image)
-    s = smooth(a, sigma)
+    return intensity_from_smoothed(smooth(a, sigma), normalize=normalize, dtype=dtype)
+
+
+def intensity_from_smoothed(s, *, normalize: bool = True, dtype=None) -> ImageField:
+    """:func:`intensity_field` from the smoothed image ``I_s`` itself (fits that also need the
+    region field at the same sigma smooth once)."""
     gr, gc = _grad(s)
     scale = 1.0
     if normalize:
@@ -335,13 +340,20 @@ def region_field(image, sigma: float, init_mask, *, polarity: float = 1.0, windo
     ImageField
         One channel, ``G`` (its row derivative is ``f``).
     """
-    from skimage.filters import threshold_otsu
-
     a = normalize_image(image)
-    s = smooth(a, sigma)
     m = np.asarray(init_mask).astype(bool)
     if m.shape != a.shape:
         raise ValueError(f"init mask has shape {m.shape}; expected the image's shape {a.shape}")
+    return region_from_smoothed(smooth(a, sigma), m, polarity=polarity, window=window, dtype=dtype)
+
+
+def region_from_smoothed(s, init_mask, *, polarity: float = 1.0, window: int = 12, dtype=None) -> ImageField:
+    """:func:`region_field` from the smoothed normalised image ``I_s`` itself (``init_mask`` of its shape)."""
+    from skimage.filters import threshold_otsu
+
+    m = np.asarray(init_mask).astype(bool)
+    if m.shape != s.shape:
+        raise ValueError(f"init mask has shape {m.shape}; expected the image's shape {s.shape}")
     roi = dilate(m, int(window)) if m.any() else np.ones_like(m)
     vals = s[roi]
     tau = float(threshold_otsu(vals)) if np.ptp(vals) > 1e-12 else float(vals.mean())
