@@ -164,6 +164,46 @@ def test_derivative_bounds_bound_the_interpolant():
 
 
 
+def _keys_np(t):
+    """Keys (a = -1/2) cubic convolution weights of the taps at -1, 0, 1, 2 for the fraction t in [0, 1], and
+    their first and second derivatives in t, from the kernel's pieces (numpy): the cell's own polynomial
+    up to its edges, 1.5 u^3 - 2.5 u^2 + 1 for the taps at distance u = t, 1 - t and
+    -0.5 u^3 + 2.5 u^2 - 4 u + 2 for those at u = 1 + t, 2 - t."""
+    inner, outer = np.polynomial.Polynomial([1, 0, -2.5, 1.5]), np.polynomial.Polynomial([2, -4, 2.5, -0.5])
+    taps = ((outer, 1 + t, 1.0), (inner, t, 1.0), (inner, 1 - t, -1.0), (outer, 2 - t, -1.0))  # (piece, u, du/dt)
+    w0 = np.array([p(u) for p, u, _ in taps])
+    w1 = np.array([p.deriv()(u) * du for p, u, du in taps])
+    w2 = np.array([p.deriv(2)(u) for p, u, _ in taps])
+    return w0, w1, w2
+
+
+def test_cell_bounds_equal_a_direct_numpy_pass_over_the_lattice():
+    """The separable per-cell maxima (image/field.py ``_cell_bounds``) equal the direct 16-tap sums of every
+    derivative of the interpolant at every lattice point of every cell, in plain numpy."""
+    from scipy.ndimage import gaussian_filter
+
+    from jaxmesh.image.field import _BOUND_LATTICE, _cell_bounds
+
+    img = gaussian_filter(np.random.default_rng(7).normal(size=(9, 11)), 1.2)
+    field = ImageField.from_arrays(img, dtype="float64")
+    data = np.asarray(field.data)[0]
+    h, w = data.shape[0] - 4, data.shape[1] - 4
+    want = np.zeros((2, h, w))
+    for ta in np.linspace(0.0, 1.0, _BOUND_LATTICE):
+        for tb in np.linspace(0.0, 1.0, _BOUND_LATTICE):
+            wr, wc = _keys_np(ta), _keys_np(tb)
+            for r in range(h):
+                for c in range(w):
+                    f = data[r + 1:r + 5, c + 1:c + 5]
+                    d = {key: wr[i] @ f @ wc[j] for key, (i, j) in
+                         dict(r=(1, 0), c=(0, 1), rr=(2, 0), cc=(0, 2), rc=(1, 1)).items()}
+                    grad = np.hypot(d["r"], d["c"])
+                    hess = abs(d["rr"] + d["cc"]) / 2 + np.sqrt((d["rr"] - d["cc"]) ** 2 / 4 + d["rc"] ** 2)
+                    want[:, r, c] = np.maximum(want[:, r, c], (grad, hess))
+    got = np.asarray(_cell_bounds(field.data))[:, 0]
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+
+
 def test_cell_bounds_give_the_same_bounds_in_every_box():
     """ImageField.with_cell_bounds: the per-cell maxima computed once give exactly the bounds of the pass over
     the image, on the whole image, in boxes (one cell, a corner, a box reaching past the border) and traced."""

@@ -90,32 +90,32 @@ def _cell_bounds(data):
     """(2, C, h, w): each pixel cell's max of ``|grad u|`` (0) and ``||Hessian u||_2`` (1), per channel.
 
     ``u`` is the channel's interpolant; the max is over a :data:`_BOUND_LATTICE` x
-    :data:`_BOUND_LATTICE` lattice of the cell (a running max, so memory is that of one lattice point).
+    :data:`_BOUND_LATTICE` lattice of the cell. The 4 x 4 kernel is separable, so each lattice row
+    first combines the rows (value, first and second derivative weights: 3 x 4 taps), then each
+    lattice point the columns (5 derivatives x 4 taps): 3.3x fewer operations than 16 taps per
+    derivative. A running max over the lattice rows keeps memory at one row's intermediates.
     """
     h, w = data.shape[-2] - 4, data.shape[-1] - 4
-    t = jnp.linspace(0.0, 1.0, _BOUND_LATTICE).astype(data.dtype)
-    ts = jnp.stack(jnp.meshgrid(t, t, indexing="ij"), -1).reshape(-1, 2)
+    n = _BOUND_LATTICE
+    t = jnp.linspace(0.0, 1.0, n).astype(data.dtype)
+    w0 = _keys_weights(t)
+    w1, w2 = _keys_derivatives(t)  # (n, 4) each: the weights at every lattice fraction
 
-    def at(tt):
-        w0r, w0c = _keys_weights(tt[0]), _keys_weights(tt[1])
-        (w1r, w2r), (w1c, w2c) = _keys_derivatives(tt[0]), _keys_derivatives(tt[1])
-        acc = {k: 0.0 for k in ("r", "c", "rr", "cc", "rc")}
-        for a in range(4):
-            for b in range(4):
-                f = data[:, 1 + a:1 + a + h, 1 + b:1 + b + w]  # f at (row + a - 1, col + b - 1)
-                acc["r"] = acc["r"] + w1r[a] * w0c[b] * f
-                acc["c"] = acc["c"] + w0r[a] * w1c[b] * f
-                acc["rr"] = acc["rr"] + w2r[a] * w0c[b] * f
-                acc["cc"] = acc["cc"] + w0r[a] * w2c[b] * f
-                acc["rc"] = acc["rc"] + w1r[a] * w1c[b] * f
-        grad = jnp.sqrt(acc["r"] ** 2 + acc["c"] ** 2)
-        hess = jnp.abs(0.5 * (acc["rr"] + acc["cc"])) + jnp.sqrt(0.25 * (acc["rr"] - acc["cc"]) ** 2 + acc["rc"] ** 2)
-        return jnp.stack([grad, hess])
+    def body(i, best):
+        # f at (row + a - 1, every col) combined over a with the row weights of lattice row i
+        rows = [sum(wk[i, a] * data[:, 1 + a:1 + a + h, :] for a in range(4)) for wk in (w0, w1, w2)]
+        for j in range(n):
+            def cols(r, wk):
+                return sum(wk[j, b] * r[:, :, 1 + b:1 + b + w] for b in range(4))
 
-    def body(k, best):
-        return jnp.maximum(best, at(ts[k]))
+            dr, dc = cols(rows[1], w0), cols(rows[0], w1)
+            drr, dcc, drc = cols(rows[2], w0), cols(rows[0], w2), cols(rows[1], w1)
+            grad = jnp.sqrt(dr ** 2 + dc ** 2)
+            hess = jnp.abs(0.5 * (drr + dcc)) + jnp.sqrt(0.25 * (drr - dcc) ** 2 + drc ** 2)
+            best = jnp.maximum(best, jnp.stack([grad, hess]))
+        return best
 
-    return jax.lax.fori_loop(0, ts.shape[0], body, jnp.zeros((2,) + data.shape[:1] + (h, w), data.dtype))
+    return jax.lax.fori_loop(0, n, body, jnp.zeros((2,) + data.shape[:1] + (h, w), data.dtype))
 
 
 @jax.jit
