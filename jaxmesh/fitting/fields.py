@@ -15,10 +15,11 @@ from ..image import (
     PolygonEdgeForce,
     RegionForce,
     image_potential,
+    intensity_from_smoothed,
     normalize_image,
+    region_from_smoothed,
     smooth,
 )
-from ..image.field import intensity_from_smoothed, region_from_smoothed
 
 __all__ = ["FieldCache", "TermSum"]
 

@@ -49,7 +49,9 @@ from .field import bucket_size as bucket_size
 from .field import image_force as image_force
 from .field import image_potential as image_potential
 from .field import intensity_field as intensity_field
+from .field import intensity_from_smoothed as intensity_from_smoothed
 from .field import region_field as region_field
+from .field import region_from_smoothed as region_from_smoothed
 from .preprocess import as_image as as_image
 from .preprocess import binarize as binarize
 from .preprocess import estimate_polarity as estimate_polarity

@@ -20,7 +20,7 @@ from ..geometry import default_float, to_device_many
 from .preprocess import as_image, dilate, normalize_image, smooth
 
 __all__ = ["FIELD_BUCKET", "STIFFNESS_REACH", "ImageField", "bucket_size", "image_force", "image_potential",
-           "intensity_field", "region_field"]
+           "intensity_field", "intensity_from_smoothed", "region_field", "region_from_smoothed"]
 
 
 def _grad(a):
