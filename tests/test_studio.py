@@ -320,7 +320,7 @@ def test_fit_from_here(browser, image_studio):
     page.click("#fit")
     _wait_edit(page, n0 + 2, "fit (dynamic)", timeout=LONG)
     fit = page.evaluate("window.studio.lastFit")
-    assert page.evaluate("window.studio.progress.length") > 0  # progress while it ran
+    assert page.evaluate("window.studio.progress.length") > 0  # progress when it started (and every 0.25 s)
     assert [s["stage"] for s in fit["stages"]][:2] == ["pose grid", "pose dynamics"]
     assert "fit: dynamic" in page.inner_text("#fit-progress")
     x_fit = _x(studio)

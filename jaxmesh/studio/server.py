@@ -216,14 +216,16 @@ class Studio:
             raise ValueError(f"unknown request type {kind!r}")
 
     async def _with_progress(self, send, what, fn, *args, **kw):
+        """Run ``fn`` in a thread; a progress message when it starts and every 0.25 s until it ends
+        (a fit after compilation can take less than one interval: the client still sees it start)."""
         task = asyncio.create_task(asyncio.to_thread(fn, *args, **kw))
         t0 = time.perf_counter()
         while True:
+            await send(dict(type="progress", what=what, elapsed=round(time.perf_counter() - t0, 2),
+                            text=f"{what}... {time.perf_counter() - t0:.1f} s"))
             done, _ = await asyncio.wait({task}, timeout=0.25)
             if done:
                 return task.result()
-            await send(dict(type="progress", what=what, elapsed=round(time.perf_counter() - t0, 2),
-                            text=f"{what}... {time.perf_counter() - t0:.1f} s"))
 
 
 def create_app(studio: Studio):
