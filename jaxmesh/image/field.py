@@ -340,11 +340,8 @@ def region_field(image, sigma: float, init_mask, *, polarity: float = 1.0, windo
     ImageField
         One channel, ``G`` (its row derivative is ``f``).
     """
-    a = normalize_image(image)
-    m = np.asarray(init_mask).astype(bool)
-    if m.shape != a.shape:
-        raise ValueError(f"init mask has shape {m.shape}; expected the image's shape {a.shape}")
-    return region_from_smoothed(smooth(a, sigma), m, polarity=polarity, window=window, dtype=dtype)
+    return region_from_smoothed(smooth(normalize_image(image), sigma), init_mask, polarity=polarity, window=window,
+                                dtype=dtype)
 
 
 def region_from_smoothed(s, init_mask, *, polarity: float = 1.0, window: int = 12, dtype=None) -> ImageField:
