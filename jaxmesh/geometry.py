@@ -324,22 +324,33 @@ def unit(v):
     return v / np.where(nrm > 0, nrm, 1.0)
 
 
+def ray_segment_hits(origins, directions, a, b):
+    """Intersections of R rays ``origins[r] + s * directions[r]`` (s > 0) with S segments a->b, (R, S) each.
+
+    Returns ``(s, u, hit, exits)``: ``u`` in [0, 1] is the position on the segment, ``hit`` where a ray
+    crosses a segment (``s`` and ``u`` are meaningless elsewhere), ``exits`` the sign of cross(edge, direction).
+    """
+    e = (b - a)[None, :, :]
+    d = directions[:, None, :]
+    denom = cross2(d, e)
+    ok = np.abs(denom) > 1e-12
+    rel = a[None, :, :] - origins[:, None, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(ok, cross2(rel, e) / np.where(ok, denom, 1.0), -1.0)
+        u = np.where(ok, cross2(rel, d) / np.where(ok, denom, 1.0), -1.0)
+    hit = ok & (s > 1e-9) & (u >= 0.0) & (u <= 1.0)
+    return s, u, hit, np.sign(cross2(e, d))
+
+
 def ray_hits(origin, direction, a, b):
     """Intersections of the ray ``origin + s * direction`` (s > 0) with segments a->b.
 
     Returns (s, u, seg_index, exits) for every hit; ``u`` in [0, 1] is the
     position on the segment, ``exits`` is the sign of cross(edge, direction).
     """
-    e = b - a
-    denom = cross2(direction[None, :], e)
-    ok = np.abs(denom) > 1e-12
-    rel = a - origin[None, :]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = np.where(ok, cross2(rel, e) / np.where(ok, denom, 1.0), -1.0)
-        u = np.where(ok, cross2(rel, direction[None, :]) / np.where(ok, denom, 1.0), -1.0)
-    hit = ok & (s > 1e-9) & (u >= 0.0) & (u <= 1.0)
-    idx = np.nonzero(hit)[0]
-    return s[idx], u[idx], idx, np.sign(cross2(e[idx], direction[None, :]))
+    s, u, hit, exits = ray_segment_hits(np.asarray(origin)[None], np.asarray(direction)[None], a, b)
+    idx = np.nonzero(hit[0])[0]
+    return s[0, idx], u[0, idx], idx, exits[0, idx]
 
 
 def first_exit(origin, direction, poly, area_sign):

@@ -564,3 +564,54 @@ def test_figures_script_quick(tmp_path):
     assert (tmp_path / "fig16_mni.png").stat().st_size > 10_000
     rows = json.loads((tmp_path / "roundtrip.json").read_text())["rows"]
     assert all(r[m] >= 0.95 for r in rows for m in meshing.SAMPLING_METHODS)
+
+
+def test_geometry_on_the_crop_equals_the_whole_image_pass(mni0):
+    """The pixel steps run on the object's bounding box; the skeleton, cleaned mask and contour equal a
+    direct pass over the whole image (skeletonize and the zero-padded iso-contour), for a mask in the middle
+    of the image and for one cut by the image's edges."""
+    from skimage.morphology import skeletonize
+
+    cut = np.zeros((40, 90), bool)
+    cut[:, :] = ellipse(shape=(40, 90), center=(3.0, 40.0), axes=(14.0, 38.0))  # cut by the top edge
+    for mask in (mni0, cut):
+        geom = medial.mask_geometry(mask)
+        binary = ndi.binary_fill_holes(mask)
+        np.testing.assert_array_equal(geom.mask, binary)
+        np.testing.assert_array_equal(geom.skeleton, skeletonize(binary))
+        ref = max(iso_contour(binary), key=len)
+        got = geom.contour
+        assert {tuple(p) for p in got} == {tuple(p) for p in ref}  # the same points (oriented and deduplicated)
+
+
+def test_mesh_from_mask_moves_with_the_mask():
+    """A mask shifted inside a larger image meshes to the same mesh shifted by the same whole pixels."""
+    small = ellipse(shape=(40, 90), center=(19.0, 44.0), axes=(10.0, 33.0), angle=0.2)
+    big = np.zeros((150, 220), bool)
+    big[57:97, 101:191] = small
+    a = np.asarray(jm.mesh_from_mask(small, n_medial=20, dtype="float64").x)
+    b = np.asarray(jm.mesh_from_mask(big, n_medial=20, dtype="float64").x)
+    np.testing.assert_allclose(b - a, np.broadcast_to([57.0, 101.0], a.shape), atol=1e-9)
+
+
+def test_ray_segment_hits_equal_a_loop_over_rays_and_segments():
+    """Every ray against every segment at once, against a plain loop of 2x2 solves."""
+    from jaxmesh.geometry import ray_segment_hits
+
+    rng = np.random.default_rng(3)
+    a, b = rng.uniform(-5, 5, (30, 2)), rng.uniform(-5, 5, (30, 2))
+    o, d = rng.uniform(-3, 3, (7, 2)), rng.normal(size=(7, 2))
+    s, u, hit, exits = ray_segment_hits(o, d, a, b)
+    for r in range(len(o)):
+        for k in range(len(a)):
+            m = np.array([d[r], a[k] - b[k]]).T  # o + s d = a + u (b - a)
+            if abs(np.linalg.det(m)) < 1e-12:
+                assert not hit[r, k]
+                continue
+            ss, uu = np.linalg.solve(m, a[k] - o[r])
+            expect = ss > 1e-9 and 0.0 <= uu <= 1.0
+            assert hit[r, k] == expect
+            if expect:
+                np.testing.assert_allclose([s[r, k], u[r, k]], [ss, uu], rtol=1e-9, atol=1e-12)
+                e = b[k] - a[k]
+                assert exits[r, k] == np.sign(e[0] * d[r, 1] - e[1] * d[r, 0])

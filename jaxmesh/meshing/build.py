@@ -11,7 +11,7 @@ import dataclasses
 
 import numpy as np
 
-from ..geometry import arclength, cross2, dedupe, interp_path, left_normal, ray_hits, unit
+from ..geometry import arclength, cross2, dedupe, interp_path, left_normal, ray_segment_hits, unit
 from ..mesh import Mesh
 from ..templates import DEFAULT_KD, DEFAULT_KS, DEFAULT_MASS, check_n_medial, from_medial
 from .medial import POLY_SIGN, MaskGeometry, choose_start, mask_geometry
@@ -65,13 +65,15 @@ def _boundary_nodes(chain, origins, directions, area_sign):
     s_chain = arclength(chain)
     a, b = chain[:-1], chain[1:]
     pos = np.empty(len(origins))
+    s, u, hit, sgn = ray_segment_hits(origins, directions, a, b)  # every ray at once, (R, S)
+    out = hit & (sgn * area_sign < 0)
+    # the nearest exit through the chain, else the nearest crossing of any direction
+    pick = np.where(np.where(out.any(axis=1)[:, None], out, hit), s, np.inf)
+    first = np.argmin(pick, axis=1)
     for k, (o, d) in enumerate(zip(origins, directions)):
-        s, u, idx, sgn = ray_hits(o, d, a, b)
-        if len(s):
-            out = sgn * area_sign < 0
-            pick = np.where(out, s, np.inf) if out.any() else s
-            j = int(np.argmin(pick))
-            pos[k] = _chain_position(s_chain, idx[j], u[j])
+        if hit[k].any():
+            j = first[k]
+            pos[k] = _chain_position(s_chain, j, u[k, j])
         else:  # no crossing: the chain vertex closest to the normal line, on the ray's side
             rel = chain - o
             along = rel @ d

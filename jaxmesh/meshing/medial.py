@@ -31,19 +31,21 @@ DENSE_STEP = 0.25  # px, resampling step of the dense medial path
 
 # shoelace sign, in (row, col), of the boundary polygon medial[0], left..., medial[-1], right reversed
 # (for a ribbon along +col the left side is at smaller row, and this polygon has negative area)
-# shoelace sign, in (row, col), of the boundary polygon medial[0], left..., medial[-1], right reversed
-# (for a ribbon along +col the left side is at smaller row, and this polygon has negative area)
 POLY_SIGN = -1.0
 
 
-def _clean(binary):
-    """Largest 4-connected component (warning if others are dropped), holes filled."""
+def _check_not_empty(binary):
     if not binary.any():
         raise ValueError("mask is empty (no foreground pixel); pass a mask with the object set to True")
     if binary.all():
         raise ValueError(
             f"mask is all True ({binary.shape[0]}x{binary.shape[1]}); the object needs background around it"
         )
+
+
+def _clean(binary):
+    """Largest 4-connected component (warning if others are dropped), holes filled."""
+    _check_not_empty(binary)
     lab, n = ndi.label(binary)
     if n > 1:
         sizes = np.bincount(lab.ravel())[1:]
@@ -55,6 +57,38 @@ def _clean(binary):
         )
         binary = lab == keep
     return ndi.binary_fill_holes(binary)
+
+
+#: Background pixels kept around the object's bounding box by :func:`_crop`.
+_CROP_MARGIN = 2
+
+
+def _crop(binary):
+    """The bounding box of ``binary``'s foreground with :data:`_CROP_MARGIN` background pixels on every
+    side (zeros beyond the image's edges), and the box's top-left corner in the image ``(r0, c0)``.
+
+    Component labelling, hole filling, the distance transform, the iso-contour and the skeleton are
+    translation-invariant once at least one background pixel surrounds the object (the distance
+    transform too: clamping any background pixel outside the box onto the box brings it no farther
+    from a pixel inside), so on the crop they give the image's values at a fraction of its size.
+    """
+    rows, cols = np.nonzero(binary.any(axis=1))[0], np.nonzero(binary.any(axis=0))[0]
+    m = _CROP_MARGIN
+    r0, c0 = int(rows[0]) - m, int(cols[0]) - m
+    out = np.zeros((int(rows[-1]) + m + 1 - r0, int(cols[-1]) + m + 1 - c0), bool)
+    sr, sc = max(r0, 0), max(c0, 0)
+    er, ec = min(r0 + out.shape[0], binary.shape[0]), min(c0 + out.shape[1], binary.shape[1])
+    out[sr - r0 : er - r0, sc - c0 : ec - c0] = binary[sr:er, sc:ec]
+    return out, (r0, c0)
+
+
+def _uncrop(a, shape, r0, c0):
+    """An image-sized array with the crop ``a`` (top-left corner ``(r0, c0)``) in place, zeros elsewhere."""
+    out = np.zeros(shape, a.dtype)
+    sr, sc = max(r0, 0), max(c0, 0)
+    er, ec = min(r0 + a.shape[0], shape[0]), min(c0 + a.shape[1], shape[1])
+    out[sr:er, sc:ec] = a[sr - r0 : er - r0, sc - c0 : ec - c0]
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -252,11 +286,15 @@ def mask_geometry(mask, *, threshold=None, start="max_col") -> MaskGeometry:
     -------
     MaskGeometry
     """
-    binary = _clean(binarize(mask, threshold))
-    padded = np.pad(binary, 1)
-    dist = ndi.distance_transform_edt(padded)[1:-1, 1:-1]
-    contours = find_contours(padded.astype(np.float64), 0.5)
-    contour = max(contours, key=len) - 1.0
+    raw = binarize(mask, threshold)
+    _check_not_empty(raw)
+    # the pixel steps run on the object's bounding box with a background margin (:func:`_crop`)
+    crop, (r0, c0) = _crop(raw)
+    crop = _clean(crop)
+    contours = find_contours(crop.astype(np.float64), 0.5)
+    contour = max(contours, key=len) + np.array([r0, c0], np.float64)
+    binary, dist, skel = (_uncrop(a, raw.shape, r0, c0)
+                          for a in (crop, ndi.distance_transform_edt(crop), skeletonize(crop)))
     if not np.allclose(contour[0], contour[-1]):
         contour = np.concatenate([contour, contour[:1]])
     contour = dedupe(contour)
@@ -264,7 +302,6 @@ def mask_geometry(mask, *, threshold=None, start="max_col") -> MaskGeometry:
         raise ValueError("mask boundary is degenerate; pass a larger object")
     area_sign = np.sign(signed_area(contour))
 
-    skel = skeletonize(binary)
     if not skel.any():
         skel = np.zeros_like(binary)
         r, c = np.unravel_index(np.argmax(dist), dist.shape)
