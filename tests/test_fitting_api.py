@@ -25,6 +25,20 @@ def test_configs_share_the_image_energy_and_pose_grid():
     np.testing.assert_allclose(grid[:, 2].max(), np.deg2rad(5.0))
 
 
+def test_pose_grids_list_every_pose_in_nested_loop_order():
+    """Coarse and fine grids equal plain nested loops (t_row, t_col, angle, scale; the last varying fastest)."""
+    cfg = jm.DynamicConfig(shift=8.0, shift_step=4.0, angles=(-5.0, 0.0, 10.0), scales=(0.9, 1.0))
+    shifts = [-8.0, -4.0, 0.0, 4.0, 8.0]
+    loops = [[r, c, np.pi * a / 180.0, np.log(s)]
+             for r in shifts for c in shifts for a in cfg.angles for s in cfg.scales]
+    np.testing.assert_allclose(cfg.coarse_grid(), loops, rtol=1e-15, atol=0)
+    q = np.array([1.0, -2.0, 0.1, 0.05])
+    da, ds = np.pi * 2.5 / 180.0, 0.5 * np.log(1.0 / 0.9)
+    steps = [-2.0, -1.0, 0.0, 1.0, 2.0]
+    fine = [q + [a, b, c, d] for a in steps for b in steps for c in (-da, 0.0, da) for d in (-ds, 0.0, ds)]
+    np.testing.assert_allclose(cfg.fine_grid(q), fine, rtol=1e-12, atol=1e-15)
+
+
 @pytest.mark.parametrize("cls, old, new, value", [
     (jm.DynamicConfig, "tol", "speed_tol", 0.05),
     (jm.GradientConfig, "tol", "energy_rtol", 2e-3),

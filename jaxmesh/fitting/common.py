@@ -116,6 +116,11 @@ class ImageEnergyConfig(Options):
         return tuple(self.sigmas[1:]) or tuple(self.sigmas)
 
 
+def _product(axes) -> np.ndarray:
+    """Every combination of the values of four axes, the last varying fastest, (K, 4) float64."""
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(axes)).astype(np.float64)
+
+
 @dataclasses.dataclass(frozen=True)
 class PoseGridConfig(Options):
     """The pose grid of the first stage of every fit.
@@ -168,8 +173,8 @@ class PoseGridConfig(Options):
     def coarse_grid(self) -> np.ndarray:
         """Every pose of the grid, (K, 4): ``(t_row, t_col, angle rad, log scale)``."""
         shifts = np.arange(-self.shift, self.shift + 1e-9, self.shift_step)
-        return np.array([[tr, tc, np.deg2rad(a), np.log(s)] for tr in shifts for tc in shifts
-                         for a in self.angles for s in self.scales])
+        angles, scales = np.asarray(self.angles, np.float64), np.asarray(self.scales, np.float64)
+        return _product((shifts, shifts, np.deg2rad(angles), np.log(scales)))
 
     def fine_grid(self, q) -> np.ndarray:
         """A finer grid around pose ``q``: +-half a step in translation, angle and scale, (K, 4)."""
@@ -177,8 +182,7 @@ class PoseGridConfig(Options):
         da = np.deg2rad(np.diff(self.angles).min() / 2) if len(self.angles) > 1 else 0.0
         ds = np.log(self.scales[1] / self.scales[0]) / 2 if len(self.scales) > 1 else 0.0
         steps = np.linspace(-half, half, 5)
-        return np.array([np.asarray(q) + np.array([a, b, c, d]) for a in steps for b in steps for c in (-da, 0.0, da)
-                         for d in (-ds, 0.0, ds)])
+        return np.asarray(q) + _product((steps, steps, np.array([-da, 0.0, da]), np.array([-ds, 0.0, ds])))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -45,16 +45,18 @@ def polygon_samples(mesh, *, spacing: float = 1.0, min_per_edge: int = 1, per_ed
     program); the parametric positions then move with the nodes.
     """
     idx = np.asarray(mesh.outline_index()).astype(np.int32)
-    x = np.asarray(mesh.x, np.float64)
     a, b = idx, np.roll(idx, -1)
-    lengths = np.linalg.norm(x[b] - x[a], axis=1)
-    if per_edge is not None:
+    if per_edge is not None:  # the positions are not read (no wait for a mesh still being computed)
         counts = np.full(len(a), max(1, int(per_edge)))
     else:
+        x = np.asarray(mesh.x, np.float64)
+        lengths = np.linalg.norm(x[b] - x[a], axis=1)
         counts = np.maximum(min_per_edge, np.ceil(lengths / float(spacing)).astype(int))
     aa = np.repeat(a, counts)
     bb = np.repeat(b, counts)
-    tau = np.concatenate([(np.arange(n) + 0.5) / n for n in counts])
+    n = np.repeat(counts, counts)
+    k = np.arange(len(n)) - np.repeat(np.cumsum(counts) - counts, counts)  # each sample's index on its edge
+    tau = (k + 0.5) / n
     w = np.repeat(1.0 / counts, counts)
     return aa, bb, tau, w
 
