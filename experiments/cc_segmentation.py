@@ -16,8 +16,11 @@ method gets the same image, init mask and pixel size:
   plus 20 px, the connected component overlapping the init, with parameters tuned by the sweep
   in :data:`BASELINE_GRID` on the dev MNI near starts (x = 0, 3, 6, unperturbed).
 
-Times are one fit each after a compiling fit per image shape and model (the speed/accuracy
-experiment takes medians of repeated fits). Writes ``cc_segmentation.md`` and ``.json`` (every fit),
+Times come after a compiling fit per image shape and model. On test every fit runs ``--repeats``
+times (default 3) and its time is the fastest run (the runs are kept in the JSON, and the targets
+also give the median of the first runs): this machine is shared, and the same fit's time moves by up
+to 1.6x within minutes with its neighbours' load, which only ever adds time. Dev fits run once. (The
+speed/accuracy experiment takes medians of repeated fits.) Writes ``cc_segmentation.md`` and ``.json`` (every fit),
 ``targets.md`` (the issue's targets on test, pass or fail) and overlays of the typical and worst
 test cases.
 """
@@ -153,7 +156,8 @@ def fit(method, case, init, params):
     return mask, mesh, info, time.perf_counter() - t0
 
 
-def run_split(split, quick, params, methods):
+def run_split(split, quick, params, methods, repeats=1):
+    """Every method on every case and start of ``split``; each fit ``repeats`` times, timed by its fastest run."""
     rows, fits, warm = [], {}, set()
     for case in splits.cases(split, quick):
         for start in splits.STARTS:
@@ -165,9 +169,15 @@ def run_split(split, quick, params, methods):
                     fit(method, case, init, params)
                     warm.add(key)
                 mask, mesh, info, seconds = fit(method, case, init, params)
+                runs = [seconds]
+                for _ in range(repeats - 1):  # the same fit again, for its time only
+                    again, *_, t = fit(method, case, init, params)
+                    if not np.array_equal(again, mask):
+                        raise RuntimeError(f"{method} on {case.name} ({start}) is not deterministic")
+                    runs.append(t)
                 s = summary(mask, case.reference, pixel_mm=case.pixel_mm)
                 row = dict(split=split, dataset=case.dataset, case=case.name, perturbation=case.perturbation,
-                           start=start, method=method, init_dice=base["dice"], seconds=seconds, **s)
+                           start=start, method=method, init_dice=base["dice"], seconds=min(runs), runs=runs, **s)
                 if info is not None:
                     row.update(anterior=info.orientation.anterior, anterior_rule=info.orientation.rule,
                                polarity=info.polarity, warnings=list(info.warnings))
@@ -263,9 +273,13 @@ def targets(rows):
         if not sub:
             continue
         sec = float(np.median([r["seconds"] for r in sub]))
+        first = float(np.median([r.get("runs", [r["seconds"]])[0] for r in sub]))
+        k = len(sub[0].get("runs", [0]))
         name = f"{method}: median s per slice <= {TIME_TARGET_S} after compilation (near and far)"
-        results.append(dict(target=name, median_s=sec, n=len(sub), ok=sec <= TIME_TARGET_S))
-        lines.append(f"| {name} | {sec:.3f} s (n = {len(sub)}) | - | {'PASS' if sec <= TIME_TARGET_S else 'FAIL'} |")
+        results.append(dict(target=name, median_s=sec, median_first_s=first, repeats=k, n=len(sub),
+                            ok=sec <= TIME_TARGET_S))
+        lines.append(f"| {name} | {sec:.3f} s, each fit's fastest of {k} (first runs {first:.3f} s; n = {len(sub)}) "
+                     f"| - | {'PASS' if sec <= TIME_TARGET_S else 'FAIL'} |")
     return "\n".join(lines), results
 
 
@@ -273,9 +287,11 @@ def write_report(rows, fits, params, out: Path, quick: bool, methods):
     out.mkdir(parents=True, exist_ok=True)
     cmd = f"python experiments/cc_segmentation.py{' --quick' if quick else ''}"
     n = {s: len({r['case'] for r in rows if r['split'] == s}) for s in ("test", "dev")}
+    reps = max((len(r.get("runs", [0])) for r in rows if r["split"] == "test"), default=1)
     lines = ["# Corpus callosum segmentation on the dev and test splits", "",
              f"Command: `{cmd}`. Test {n['test']} images, dev {n['dev']} images (experiments/splits.py), near "
-             f"and far starts each; baselines tuned on the dev MNI near starts: `{json.dumps(params)}`.", ""]
+             f"and far starts each; baselines tuned on the dev MNI near starts: `{json.dumps(params)}`. "
+             f"Times: test fits run {reps} times each and take the fastest run; dev fits run once.", ""]
     for split in ("test", "dev"):
         if any(r["split"] == split for r in rows):
             lines += [f"## {split.capitalize()}", "", split_tables(rows, split, methods), ""]
@@ -311,13 +327,16 @@ def main(argv=None):
     p.add_argument("--split", default="both", choices=["test", "dev", "both"])
     p.add_argument("--quick", action="store_true", help="a few images of each split (for the tests)")
     p.add_argument("--no-baselines", action="store_true", help="jaxmesh's fits only")
+    p.add_argument("--repeats", type=int, default=3, help="runs of each test fit; its time is the fastest (>= 1)")
     p.add_argument("--out", default="results/segmentation")
     a = p.parse_args(argv)
+    if a.repeats < 1:
+        p.error(f"--repeats {a.repeats} must be >= 1")
     methods = tuple(JAXMESH) + (() if a.no_baselines else BASELINES)
     params = {} if a.no_baselines else tune_baselines(a.quick)
     rows, fits = [], {}
     for split in (("test", "dev") if a.split == "both" else (a.split,)):
-        r, f = run_split(split, a.quick, params, methods)
+        r, f = run_split(split, a.quick, params, methods, repeats=a.repeats if split == "test" else 1)
         rows += r
         fits.update(f)
     write_report(rows, fits, params, Path(a.out), a.quick, methods)

@@ -90,6 +90,13 @@ def test_targets_table_passes_and_fails_on_the_numbers():
     ok = {r["target"]: r["ok"] for r in res}
     assert ok[f"dynamic: median s per slice <= {cs.TIME_TARGET_S} after compilation (near and far)"]
     assert not ok[f"dynamic + model: median s per slice <= {cs.TIME_TARGET_S} after compilation (near and far)"]
+    # repeated fits: a fit's time is its fastest run; the first runs' median is reported beside it
+    noisy = [dict(r, seconds=0.2, runs=[0.3, 0.2, 0.24]) for r in good]
+    tab, res = cs.targets(noisy)
+    timed = [r for r in res if "median_s" in r]
+    assert len(timed) == 4 and all(r["ok"] and r["median_s"] == 0.2 for r in timed)
+    assert all(r["median_first_s"] == 0.3 and r["repeats"] == 3 for r in timed)
+    assert "fastest of 3 (first runs 0.300 s" in tab
 
 
 def test_a_table_with_other_fit_defaults_is_marked_stale(tmp_path):
