@@ -180,14 +180,20 @@ def _pareto(rows):
 
 
 def report(rows, out: Path, split, quick, n_cases, names=()):
+    """Write the table, the picks and the Pareto plot. Only configurations that fit every image are picked or
+    on the front: one that skips images (a mesh too fine for a 2 mm slice) is scored on the easier rest."""
     out.mkdir(parents=True, exist_ok=True)
-    front = _pareto(rows)
+    complete = [r for r in rows if not r["skipped"]]
+    front = _pareto(complete)
     fig, ax = plt.subplots(figsize=(8, 5))
-    for r in rows:
+    for r in rows:  # named on the plot: the front and the defaults; the rest by the table
         c = "#d62728" if r["method"] == "gradient" else "#1f77b4"
-        ax.plot(r["seconds"], r["mean_dice"], "o", color=c, ms=6 if r in front else 4)
-        ax.annotate(r["config"], (r["seconds"], r["mean_dice"]), fontsize=6, xytext=(3, 2),
-                    textcoords="offset points")
+        ax.plot(r["seconds"], r["mean_dice"], "o", ms=6 if r in front else 4, color=c,
+                mfc="none" if r["skipped"] else c)
+        if r in front or "(default)" in r["config"]:
+            ax.annotate(r["config"], (r["seconds"], r["mean_dice"]), fontsize=6, xytext=(3, 2),
+                        textcoords="offset points")
+    ax.plot([], [], "o", color="0.4", mfc="none", label="skips images (not picked)")
     ax.plot([r["seconds"] for r in front], [r["mean_dice"] for r in front], "k--", lw=0.8, label="Pareto front")
     ax.plot([], [], "o", color="#1f77b4", label="dynamic")
     ax.plot([], [], "o", color="#d62728", label="gradient")
@@ -198,9 +204,9 @@ def report(rows, out: Path, split, quick, n_cases, names=()):
     ax.legend(fontsize=8)
     ax.set_title(f"jaxmesh speed / accuracy ({split} split)", fontsize=10)
     save_figure(fig, out / "pareto.png")
-    good = [r for r in rows if r["min_dice"] >= 0.80 and r["seconds"] <= 0.25]
-    best = max(good or rows, key=lambda r: (round(r["mean_dice"], 3), -r["seconds"]))
-    fast = min((r for r in rows if r["min_dice"] >= 0.80), key=lambda r: r["seconds"], default=None)
+    good = [r for r in complete if r["min_dice"] >= 0.80 and r["seconds"] <= 0.25]
+    best = max(good or complete or rows, key=lambda r: (round(r["mean_dice"], 3), -r["seconds"]))
+    fast = min((r for r in complete if r["min_dice"] >= 0.80), key=lambda r: r["seconds"], default=None)
     cmd = f"python experiments/speed_accuracy.py{' --split ' + split if split != 'test' else ''}" \
           f"{' --quick' if quick else ''}" + "".join(f" --config {n!r}" for n in (names or ()))
     lines = ["# Speed / accuracy", "",
@@ -217,7 +223,8 @@ def report(rows, out: Path, split, quick, n_cases, names=()):
                      f" | {r['mean_dice']:.3f} | {r['near_dice']:.3f} | {r['far_dice']:.3f} | {r['min_dice']:.3f} | "
                      f"{r['hd95_px']:.2f} | {r['seconds']:.3f} | {r['residual']:.2g} ({r['residual_kind']}) | "
                      f"{r['unconverged']} | {len(r['skipped']) or ''} |")
-    lines += ["", f"Recommended (most accurate with every case >= 0.80 within 0.25 s, on {split}): "
+    lines += ["", "The picks and the front count only configurations that fit every image (none skipped).",
+              "", f"Recommended (most accurate with every case >= 0.80 within 0.25 s, on {split}): "
                   f"**{best['config']}** (mean Dice {best['mean_dice']:.3f}, {best['seconds']:.3f} s).",
               (f"Fastest with every case >= 0.80: **{fast['config']}** (mean Dice {fast['mean_dice']:.3f}, "
                f"{fast['seconds']:.3f} s)." if fast else "No configuration kept every case >= 0.80."),

@@ -179,7 +179,8 @@ def build() -> str:
               "`python experiments/speed_accuracy.py` (results/speed_accuracy/speed_accuracy.md), on the unperturbed "
               "test images. The recommendation is the line below the table, picked on test by the rule it states.",
               "", _lines_with(sa, "Command").strip(), "", *([stale, ""] if stale else []), _tables(sa)[0], "",
-              "\n".join(line for line in sa.splitlines() if line.startswith(("Recommended", "Fastest", "Pareto"))),
+              "\n".join(line for line in sa.splitlines()
+                        if line.startswith(("The picks", "Recommended", "Fastest", "Pareto"))),
               "", _img("results/speed_accuracy/pareto.png", "speed/accuracy Pareto plot", 640), "",
               "The dynamic default against the package before this issue, side by side in one process "
               "(`python experiments/speed_dynamic.py`, results/speed_accuracy/dynamic_speedup.md):", "",

@@ -164,3 +164,21 @@ def test_dev_probe_fits_dev_cases_under_overrides_and_refuses_test(tmp_path, cap
     test_case = splits.test_split(quick=True)[0]
     with pytest.raises(ValueError, match=r"is test: a probe tunes on dev cases only"):
         dev_probe.run([test_case])
+
+
+def test_speed_accuracy_picks_only_configurations_that_fit_every_image(tmp_path):
+    import speed_accuracy as sa
+
+    def row(config, dice, seconds, skipped=()):
+        return dict(config=config, method="gradient", n_medial=30, dtype="float32", model=True, mean_dice=dice,
+                    near_dice=dice, far_dice=dice, min_dice=dice - 0.05, hd95_px=1.0, seconds=seconds,
+                    residual=1e-3, residual_kind="force", unconverged=0, skipped=list(skipped))
+
+    rows = [row("full", 0.950, 0.10), row("fine mesh", 0.960, 0.09, skipped=["a", "b"]), row("slow", 0.955, 0.30)]
+    sa.report(rows, tmp_path, "test", False, 3)
+    md = (tmp_path / "speed_accuracy.md").read_text()
+    assert "Recommended (most accurate with every case >= 0.80 within 0.25 s, on test): **full**" in md
+    assert "Fastest with every case >= 0.80: **full**" in md
+    assert "Pareto front: full, slow." in md  # the skipping configuration is in the table, not on the front
+    assert "| fine mesh |" in md
+    assert json.loads((tmp_path / "speed_accuracy.json").read_text())["recommended"] == "full"
