@@ -57,10 +57,18 @@ def boundary_distances(a, b, *, pixel_mm: float = 1.0):
     return nearest(pa, pb) * pixel_mm, nearest(pb, pa) * pixel_mm
 
 
-def hd95(a, b, *, pixel_mm: float = 1.0) -> float:
-    """95th-percentile symmetric Hausdorff distance between the mask boundaries."""
-    d_ab, d_ba = boundary_distances(a, b, pixel_mm=pixel_mm)
+def _p95(d_ab, d_ba) -> float:
+    """The larger 95th percentile of the two distance sets; ``inf`` when a mask has no boundary
+    (numpy's percentile of ``[inf]`` is NaN, from ``inf - inf`` in its interpolation)."""
+    if not (np.isfinite(d_ab).all() and np.isfinite(d_ba).all()):
+        return float("inf")
     return float(max(np.percentile(d_ab, 95), np.percentile(d_ba, 95)))
+
+
+def hd95(a, b, *, pixel_mm: float = 1.0) -> float:
+    """95th-percentile symmetric Hausdorff distance between the mask boundaries (``inf`` when exactly one
+    mask is empty, 0 when both are)."""
+    return _p95(*boundary_distances(a, b, pixel_mm=pixel_mm))
 
 
 def mean_contour_distance(a, b, *, pixel_mm: float = 1.0) -> float:
@@ -72,6 +80,6 @@ def mean_contour_distance(a, b, *, pixel_mm: float = 1.0) -> float:
 def summary(mask, reference, *, pixel_mm: float = 1.0) -> dict:
     """Dice, HD95 (px and mm) and mean contour distance (px) of ``mask`` against ``reference``."""
     d_ab, d_ba = boundary_distances(mask, reference)
-    h = float(max(np.percentile(d_ab, 95), np.percentile(d_ba, 95)))
+    h = _p95(d_ab, d_ba)
     return dict(dice=dice(mask, reference), hd95_px=h, hd95_mm=h * pixel_mm,
                 mcd_px=float(0.5 * (d_ab.mean() + d_ba.mean())))

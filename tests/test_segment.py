@@ -280,6 +280,11 @@ def test_metrics_against_hand_values():
     assert hd95(a, a) == 0.0
     assert hd95(a, b) == pytest.approx(2.0, abs=1e-6)  # the contours are 2 px apart on the left/right sides
     assert summary(a, b, pixel_mm=2.0)["hd95_mm"] == pytest.approx(4.0, abs=1e-6)
+    # an empty mask has no boundary: the distances are infinite, never NaN
+    empty = np.zeros_like(a)
+    assert hd95(empty, a) == np.inf and hd95(a, empty) == np.inf and hd95(empty, empty) == 0.0
+    s = summary(empty, a)
+    assert s["dice"] == 0.0 and s["hd95_px"] == np.inf and s["hd95_mm"] == np.inf and s["mcd_px"] == np.inf
 
 
 # ---------------------------------------------------------------------------------------------
