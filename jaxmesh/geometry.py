@@ -17,15 +17,18 @@ __all__ = [
     "TINY",
     "arclength",
     "concrete",
+    "crop_window",
     "cross2",
     "dedupe",
     "default_float",
     "first_exit",
     "interp_path",
     "left_normal",
+    "paste_window",
     "perp",
     "pose_transform",
     "ray_hits",
+    "ray_segment_hits",
     "resample_path",
     "rotation_matrix",
     "safe_norm",
@@ -367,3 +370,28 @@ def first_exit(origin, direction, poly, area_sign):
     k = np.argmin(np.where(out, s, np.inf))
     return origin + s[k] * direction, int(idx[k]), float(u[k])
 
+
+
+def _overlap(r0, c0, h, w, shape):
+    """Where an (h, w) window with its top-left corner at ``(r0, c0)`` overlaps an array of ``shape``:
+    the slices in the array and in the window (empty where they do not overlap)."""
+    rs, cs = max(r0, 0), max(c0, 0)
+    re, ce = max(min(r0 + h, shape[0]), rs), max(min(c0 + w, shape[1]), cs)
+    return (slice(rs, re), slice(cs, ce)), (slice(rs - r0, re - r0), slice(cs - c0, ce - c0))
+
+
+def crop_window(a, r0, c0, h, w):
+    """``a[r0:r0+h, c0:c0+w]`` as a new (h, w) array, zeros where the window leaves ``a``."""
+    out = np.zeros((h, w), a.dtype)
+    big, small = _overlap(r0, c0, h, w, a.shape)
+    out[small] = a[big]
+    return out
+
+
+def paste_window(a, shape, r0, c0):
+    """An array of ``shape``, zeros except the window ``a`` placed with its top-left corner at ``(r0, c0)``
+    (the part outside the array dropped): the inverse of :func:`crop_window` on the overlap."""
+    out = np.zeros(shape, a.dtype)
+    big, small = _overlap(r0, c0, a.shape[0], a.shape[1], shape)
+    out[big] = a[small]
+    return out

@@ -572,8 +572,7 @@ def test_geometry_on_the_crop_equals_the_whole_image_pass(mni0):
     of the image and for one cut by the image's edges."""
     from skimage.morphology import skeletonize
 
-    cut = np.zeros((40, 90), bool)
-    cut[:, :] = ellipse(shape=(40, 90), center=(3.0, 40.0), axes=(14.0, 38.0))  # cut by the top edge
+    cut = ellipse(shape=(40, 90), center=(3.0, 40.0), axes=(14.0, 38.0))  # cut by the top edge
     for mask in (mni0, cut):
         geom = medial.mask_geometry(mask)
         binary = ndi.binary_fill_holes(mask)
@@ -615,3 +614,21 @@ def test_ray_segment_hits_equal_a_loop_over_rays_and_segments():
                 np.testing.assert_allclose([s[r, k], u[r, k]], [ss, uu], rtol=1e-9, atol=1e-12)
                 e = b[k] - a[k]
                 assert exits[r, k] == np.sign(e[0] * d[r, 1] - e[1] * d[r, 0])
+
+
+@pytest.mark.parametrize("r0, c0, h, w", [(2, 3, 4, 5), (-3, -2, 6, 7), (5, 6, 8, 9), (-4, -4, 20, 20),
+                                          (12, 0, 3, 3), (-9, 2, 4, 4)])
+def test_crop_and_paste_window_equal_a_zero_padded_slice(r0, c0, h, w):
+    """crop_window against slicing the array zero-padded on every side; paste_window puts the overlap back."""
+    from jaxmesh.geometry import crop_window, paste_window
+
+    a = np.arange(1, 10 * 12 + 1).reshape(10, 12)
+    p = 30
+    padded = np.pad(a, p)
+    expect = padded[r0 + p : r0 + p + h, c0 + p : c0 + p + w]
+    got = crop_window(a, r0, c0, h, w)
+    np.testing.assert_array_equal(got, expect)
+    back = paste_window(got, a.shape, r0, c0)
+    inside = np.zeros(a.shape, bool)
+    inside[max(r0, 0) : max(r0 + h, 0), max(c0, 0) : max(c0 + w, 0)] = True
+    np.testing.assert_array_equal(back, np.where(inside, a, 0))

@@ -57,7 +57,7 @@ def polygon_samples(mesh, *, spacing: float = 1.0, min_per_edge: int = 1, per_ed
     n = np.repeat(counts, counts)
     k = np.arange(len(n)) - np.repeat(np.cumsum(counts) - counts, counts)  # each sample's index on its edge
     tau = (k + 0.5) / n
-    w = np.repeat(1.0 / counts, counts)
+    w = 1.0 / n
     return aa, bb, tau, w
 
 

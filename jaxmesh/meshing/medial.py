@@ -18,7 +18,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from skimage.measure import find_contours
 from skimage.morphology import skeletonize
 
-from ..geometry import arclength, dedupe, first_exit, resample_path, signed_area, unit
+from ..geometry import arclength, crop_window, dedupe, first_exit, paste_window, resample_path, signed_area, unit
 from ..image.preprocess import binarize
 
 __all__ = ["DENSE_STEP", "POLY_SIGN", "MaskGeometry", "choose_start", "mask_geometry", "principal_axis"]
@@ -44,8 +44,8 @@ def _check_not_empty(binary):
 
 
 def _clean(binary):
-    """Largest 4-connected component (warning if others are dropped), holes filled."""
-    _check_not_empty(binary)
+    """Largest 4-connected component (warning if others are dropped), holes filled; ``binary`` has
+    passed :func:`_check_not_empty`."""
     lab, n = ndi.label(binary)
     if n > 1:
         sizes = np.bincount(lab.ravel())[1:]
@@ -75,20 +75,7 @@ def _crop(binary):
     rows, cols = np.nonzero(binary.any(axis=1))[0], np.nonzero(binary.any(axis=0))[0]
     m = _CROP_MARGIN
     r0, c0 = int(rows[0]) - m, int(cols[0]) - m
-    out = np.zeros((int(rows[-1]) + m + 1 - r0, int(cols[-1]) + m + 1 - c0), bool)
-    sr, sc = max(r0, 0), max(c0, 0)
-    er, ec = min(r0 + out.shape[0], binary.shape[0]), min(c0 + out.shape[1], binary.shape[1])
-    out[sr - r0 : er - r0, sc - c0 : ec - c0] = binary[sr:er, sc:ec]
-    return out, (r0, c0)
-
-
-def _uncrop(a, shape, r0, c0):
-    """An image-sized array with the crop ``a`` (top-left corner ``(r0, c0)``) in place, zeros elsewhere."""
-    out = np.zeros(shape, a.dtype)
-    sr, sc = max(r0, 0), max(c0, 0)
-    er, ec = min(r0 + a.shape[0], shape[0]), min(c0 + a.shape[1], shape[1])
-    out[sr:er, sc:ec] = a[sr - r0 : er - r0, sc - c0 : ec - c0]
-    return out
+    return crop_window(binary, r0, c0, int(rows[-1]) + m + 1 - r0, int(cols[-1]) + m + 1 - c0), (r0, c0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -293,7 +280,7 @@ def mask_geometry(mask, *, threshold=None, start="max_col") -> MaskGeometry:
     crop = _clean(crop)
     contours = find_contours(crop.astype(np.float64), 0.5)
     contour = max(contours, key=len) + np.array([r0, c0], np.float64)
-    binary, dist, skel = (_uncrop(a, raw.shape, r0, c0)
+    binary, dist, skel = (paste_window(a, raw.shape, r0, c0)
                           for a in (crop, ndi.distance_transform_edt(crop), skeletonize(crop)))
     if not np.allclose(contour[0], contour[-1]):
         contour = np.concatenate([contour, contour[:1]])

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..fitting import GradientConfig, segment
+from ..geometry import crop_window
 from ..io import atomic_write, save_mesh
 from ..meshing import rasterize
 from ..metrics import dice
@@ -124,16 +125,6 @@ def _window(mask, shape, pixel_mm):
     return int(round(rr.mean() - h / 2)), int(round(cc.mean() - w / 2)), h, w
 
 
-def _crop(a, r0, c0, h, w):
-    """``a[r0:r0+h, c0:c0+w]`` with zero padding where the window leaves ``a``."""
-    out = np.zeros((h, w), a.dtype)
-    rs, cs = max(r0, 0), max(c0, 0)
-    re, ce = min(r0 + h, a.shape[0]), min(c0 + w, a.shape[1])
-    if re > rs and ce > cs:
-        out[rs - r0:re - r0, cs - c0:ce - c0] = a[rs:re, cs:ce]
-    return out
-
-
 def _init_from(init_mask, slc: Slice):
     """A given init mask as slice pixels: an (H, W) array on the slice grid, a 3-D mask Volume or a NIfTI path."""
     if isinstance(init_mask, (str, Path)):
@@ -221,7 +212,7 @@ def segment_volume(volume, *, model=None, method: str = "dynamic", preset: str =
     t["init"] = time.perf_counter()
     r0, c0, h, w = _window(init, slc.shape, pixel_mm)
     opts = {} if config is None else {"config": config}
-    _, mesh_w, info = segment(_crop(slc.image, r0, c0, h, w), _crop(init, r0, c0, h, w), method=method,
+    _, mesh_w, info = segment(crop_window(slc.image, r0, c0, h, w), crop_window(init, r0, c0, h, w), method=method,
                                  model=model, **opts)
     mesh = dataclasses.replace(
         mesh_w, x=jnp.asarray(np.asarray(mesh_w.x) + np.array([[r0, c0]]), dtype=mesh_w.x.dtype))
