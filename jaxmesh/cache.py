@@ -17,18 +17,22 @@ node count is ``3 n_medial``.
 
 Where: ``$JAXMESH_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/jaxmesh/xla``, else
 ``~/.cache/jaxmesh/xla``. Off: ``jaxmesh --no-cache ...`` or ``JAXMESH_CACHE_DIR=off``. The cache is a
-trusted store (JAX runs what it finds there): keep it in a folder only you can write. Entries of
+trusted store (JAX runs what it finds there), so a folder that another user owns or that group or others
+can write (``chmod g+w``, ``/tmp`` itself) is refused with a one-line warning, and the command compiles
+as it would without a cache. Entries of
 older jaxmesh or jax versions are never loaded, only left behind: delete the folder to reclaim them.
 """
 from __future__ import annotations
 
 import os
+import stat
+import warnings
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["Program", "cache_dir", "enable_compilation_cache", "program"]
+__all__ = ["Program", "cache_dir", "enable_compilation_cache", "program", "untrusted"]
 
 _OFF = ("", "0", "off", "none", "false")
 
@@ -42,11 +46,34 @@ def cache_dir() -> Path | None:
     return Path(base) / "jaxmesh" / "xla"
 
 
+def untrusted(folder) -> str | None:
+    """Why ``folder`` (or its ``programs`` store) is not safe to load compiled code from, or None.
+
+    Unsafe: owned by another user, or writable by group or others (a ``chmod 1777`` folder included), or
+    a symbolic link. Another user who can write there could plant a program that jaxmesh would run.
+    """
+    folder = Path(folder)
+    uid = os.getuid() if hasattr(os, "getuid") else None
+    for f in (folder, folder / "programs"):
+        try:
+            st = f.lstat()
+        except FileNotFoundError:
+            continue
+        if stat.S_ISLNK(st.st_mode):
+            return f"{f} is a symbolic link"
+        if uid is not None and st.st_uid != uid:
+            return f"{f} belongs to another user (uid {st.st_uid})"
+        if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+            return f"{f} can be written by other users (mode {stat.S_IMODE(st.st_mode):o})"
+    return None
+
+
 def enable_compilation_cache(path=None) -> Path | None:
     """Turn on both stores at ``path`` (default :func:`cache_dir`): exported programs and XLA's executables.
 
-    Call it before the first compilation. Returns the folder, or None when the cache is off or the folder
-    cannot be made (a read-only home, say: jaxmesh then compiles as it would without a cache).
+    Call it before the first compilation. Returns the folder, or None when the cache is off, the folder
+    cannot be made (a read-only home, say: jaxmesh then compiles as it would without a cache), or it is
+    not safe to load code from (:func:`untrusted`; a one-line ``UserWarning`` says why and what to do).
     """
     import jax
 
@@ -56,6 +83,11 @@ def enable_compilation_cache(path=None) -> Path | None:
     try:
         folder.mkdir(parents=True, exist_ok=True, mode=0o700)
     except OSError:
+        return None
+    why = untrusted(folder)
+    if why is not None:
+        warnings.warn(f"compilation cache not used: {why}; run 'chmod go-w {folder}' if it is yours, or set "
+                      "JAXMESH_CACHE_DIR to a folder only you can write", UserWarning, stacklevel=2)
         return None
     jax.config.update("jax_compilation_cache_dir", str(folder))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)

@@ -570,7 +570,11 @@ def main(argv=None) -> int:
     if use_cache:
         from jaxmesh.cache import enable_compilation_cache
 
-        enable_compilation_cache()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            enable_compilation_cache()
+        for w in caught:
+            print(f"jaxmesh: warning: {w.message}", file=sys.stderr)
     else:
         os.environ["JAXMESH_CACHE_DIR"] = "off"  # for the processes this one starts too (cohort workers)
     if args.command != "bench" and rest:

@@ -159,3 +159,32 @@ def test_the_fit_through_programs_on_disk_equals_the_fit_without(program_dir, me
     for a, b in ((exported, loaded), (exported, cache_off)):
         np.testing.assert_array_equal(a[0], b[0])
         np.testing.assert_array_equal(a[1], b[1])
+
+
+def test_a_folder_other_users_can_write_is_refused(tmp_path):
+    """The cache runs what it loads, so a group- or world-writable folder is refused with one warning line,
+    and the command still works (it compiles as it would without a cache)."""
+    from jaxmesh.cache import untrusted
+
+    cache = tmp_path / "shared"
+    cache.mkdir()
+    assert untrusted(cache) is None
+    os.chmod(cache, 0o777)
+    assert "can be written by other users (mode 777)" in untrusted(cache)
+    os.chmod(cache, 0o700)
+    (cache / "programs").mkdir(mode=0o775)
+    os.chmod(cache / "programs", 0o775)
+    assert "programs can be written by other users" in untrusted(cache)
+    os.chmod(cache / "programs", 0o700)
+    link = tmp_path / "link"
+    link.symlink_to(cache)
+    assert "symbolic link" in untrusted(link)
+
+    os.chmod(cache, 0o1777)  # like /tmp
+    env = dict(os.environ, JAXMESH_CACHE_DIR=str(cache))
+    res = subprocess.run([sys.executable, "-m", "jaxmesh", "deform", "--op", "bulge at=0.5 radius=40 amplitude=1.5",
+                          "--steps", "200", "--out", str(tmp_path / "out")], env=env, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    warned = [line for line in res.stderr.splitlines() if "compilation cache not used" in line]
+    assert len(warned) == 1 and "chmod go-w" in warned[0] and warned[0].startswith("jaxmesh: warning:"), res.stderr
+    assert sorted(p.name for p in cache.iterdir()) == ["programs"]  # nothing compiled was written or read

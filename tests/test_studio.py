@@ -399,7 +399,7 @@ def test_refuses_paths_outside_its_folders_and_bad_requests(browser, image_studi
     page.wait_for_function("window.studio.errors.length > 0")
     assert "refused" in page.inner_text("#banner-text") and "outside the folders" in page.inner_text("#banner-text")
     with pytest.raises(urllib.error.HTTPError) as e:
-        urllib.request.urlopen(running.url + "static/..%2f..%2f..%2fcli.py")
+        urllib.request.urlopen(running.link("static/..%2f..%2f..%2fcli.py"))
     assert e.value.code == 404
     reply = page.evaluate("""() => new Promise((ok) => {
         const ws = new WebSocket(`ws://${location.host}/ws`);
@@ -413,14 +413,16 @@ def test_refuses_paths_outside_its_folders_and_bad_requests(browser, image_studi
 
 
 def test_other_sites_cannot_reach_the_studio(browser, image_studio):
-    """The trust boundary: a page of another site open in the same browser cannot open the websocket (its
-    Origin is refused before the handshake completes), and a request whose Host is not the studio's (DNS
-    rebinding) gets 403 and nothing of the subject; the studio's own page and a local script still work."""
+    """The trust boundary: a page of another site open in the same browser cannot open the websocket or
+    read the state (its Origin is refused, and it has no token); a request without this launch's token
+    gets 403 and nothing of the subject, as does one whose Host is not the studio's (DNS rebinding); the
+    studio's own page (opened by the printed URL) and a local script with the token still work."""
     import websockets
     from websockets.sync.client import connect
 
     studio, running = image_studio
     port = running.sock.getsockname()[1]
+    assert running.url == f"http://127.0.0.1:{port}/?token={running.token}" and len(running.token) >= 24
     page = browser.new_page(viewport=VIEWPORT)
     # another site on this machine: a server on another port is another origin
     import http.server
@@ -448,34 +450,54 @@ def test_other_sites_cannot_reach_the_studio(browser, image_studio):
         setTimeout(() => ok({timeout: true}), 20000);
     })""", port)
     assert got == {"closed": 1006}, got  # refused in the handshake: nothing received
+    read = page.evaluate("""(port) => fetch(`http://127.0.0.1:${port}/api/state`, {mode: 'no-cors'})
+        .then((r) => ({status: r.status, type: r.type})).catch((e) => ({failed: String(e)}))""", port)
+    assert read.get("type") == "opaque" or "failed" in read, read  # nothing of the subject reaches the page
     page.close()
     other.shutdown()
+    # the browser, on the studio's own origin but without the token: refused
+    page = browser.new_page(viewport=VIEWPORT)
+    answer = page.goto(running.base)
+    assert answer.status == 403 and "token" in page.inner_text("body")
+    page.close()
+    # opened by the printed URL, the page keeps the token in its cookie: the state and the websocket work
+    page = _page(browser, running.url)
+    assert page.evaluate("() => fetch('/api/state').then((r) => r.status)") == 200
+    page.close()
 
-    def first_message(headers):
-        with connect(f"ws://127.0.0.1:{port}/ws", additional_headers=headers, open_timeout=20) as ws:
+    def first_message(headers, query=f"?token={running.token}"):
+        with connect(f"ws://127.0.0.1:{port}/ws{query}", additional_headers=headers, open_timeout=20) as ws:
             return json.loads(ws.recv(timeout=20))["type"]
 
-    with pytest.raises(websockets.exceptions.InvalidStatus) as e:
-        first_message({"Origin": "http://evil.example"})
-    assert e.value.response.status_code == 403
+    for headers, query in (({"Origin": "http://evil.example"}, f"?token={running.token}"),
+                           ({}, ""), ({}, "?token=guessed-" + "x" * 24)):
+        with pytest.raises(websockets.exceptions.InvalidStatus) as e:
+            first_message(headers, query)
+        assert e.value.response.status_code == 403
     assert first_message({"Origin": f"http://127.0.0.1:{port}"}) == "state"
-    assert first_message({}) == "state"  # no Origin: not a browser, a script on this machine
+    assert first_message({}) == "state"  # no Origin: not a browser, a script on this machine with the token
+    assert first_message({"Authorization": f"token {running.token}"}, "") == "state"
 
-    rebound = urllib.request.Request(running.url + "api/state", headers={"Host": f"evil.example:{port}"})
-    with pytest.raises(urllib.error.HTTPError) as e:
-        urllib.request.urlopen(rebound)
-    assert e.value.code == 403 and b"nodes" not in e.value.read()
+    for url, headers in ((running.base + "api/state", {}),
+                         (running.base + "api/image.png", {}),
+                         (running.base + "static/studio.js", {}),
+                         (running.base + "api/state?token=wrong", {}),
+                         (running.link("api/state"), {"Host": f"evil.example:{port}"})):
+        with pytest.raises(urllib.error.HTTPError) as e:
+            urllib.request.urlopen(urllib.request.Request(url, headers=headers))
+        assert e.value.code == 403 and b"springs" not in e.value.read(), url
     for host in (f"localhost:{port}", f"127.0.0.1:{port}"):
-        ok = urllib.request.urlopen(urllib.request.Request(running.url + "api/state", headers={"Host": host}))
-        assert ok.status == 200
+        ok = urllib.request.urlopen(urllib.request.Request(running.link("api/state"), headers={"Host": host}))
+        assert ok.status == 200 and "springs" in json.loads(ok.read())["topology"]
 
 
 def test_trust_boundary_rules():
     from jaxmesh.studio.server import TrustBoundary
 
-    def scope(kind, host, origin=None):
+    def scope(kind, host, origin=None, query=b"", **extra):
         headers = [(b"host", host.encode())] + ([(b"origin", origin.encode())] if origin else [])
-        return {"type": kind, "headers": headers}
+        headers += [(k.encode(), v.encode()) for k, v in extra.items()]
+        return {"type": kind, "headers": headers, "query_string": query, "server": ("127.0.0.1", 8765)}
 
     local = TrustBoundary(None, "127.0.0.1")
     assert local.refusal(scope("http", "127.0.0.1:8765")) is None
@@ -491,6 +513,20 @@ def test_trust_boundary_rules():
     anywhere = TrustBoundary(None, "0.0.0.0")
     assert anywhere.refusal(scope("http", "my-workstation:8765")) is None
     assert anywhere.refusal(scope("websocket", "my-workstation:8765", "http://evil.example"))
+    assert "another site's" in local.refusal(scope("http", "localhost:8765", "http://evil.example"))
+    # the token: in the query, an Authorization header or the port's cookie; compared in constant time
+    secret = "s" * 32
+    guarded = TrustBoundary(None, "127.0.0.1", secret)
+    assert "no token" in guarded.refusal(scope("http", "127.0.0.1:8765"))
+    assert "wrong token" in guarded.refusal(scope("http", "127.0.0.1:8765", query=b"token=" + b"t" * 32))
+    assert guarded.refusal(scope("http", "127.0.0.1:8765", query=b"v=3&token=" + secret.encode())) is None
+    assert guarded.refusal(scope("websocket", "127.0.0.1:8765", authorization=f"token {secret}")) is None
+    assert guarded.refusal(scope("http", "127.0.0.1:8765", cookie=f"a=1; jaxmesh-studio-8765={secret}")) is None
+    assert "no token" in guarded.refusal(scope("http", "127.0.0.1:8765", cookie=f"jaxmesh-studio-9999={secret}"))
+    assert "Origin" in guarded.refusal(scope("websocket", "127.0.0.1:8765", "http://evil.example",
+                                             query=b"token=" + secret.encode()))
+    with pytest.raises(ValueError, match="too short"):
+        TrustBoundary(None, "127.0.0.1", "abc")
 
 
 # ------------------------------------------------------------------------------------------- result folders
@@ -726,9 +762,11 @@ def test_cli_serves_the_page(result_dir):
         url = line.split("serving ")[1].split()[0]
         page = urllib.request.urlopen(url).read().decode()
         assert "<title>jaxmesh studio</title>" in page
-        state = json.loads(urllib.request.urlopen(url + "api/state").read())
+        base, _, token = url.partition("?token=")
+        assert len(token) >= 24, url
+        state = json.loads(urllib.request.urlopen(f"{base}api/state?token={token}").read())
         assert state["doc"]["kind"] == "result" and len(state["x"]) == 90
-        png = urllib.request.urlopen(url + "api/image.png").read()
+        png = urllib.request.urlopen(f"{base}api/image.png?token={token}").read()
         assert png[:8] == b"\x89PNG\r\n\x1a\n"
     finally:
         proc.terminate()

@@ -10,6 +10,7 @@ is bound first, so that a port in use is reported at once, not after the fit.
 from __future__ import annotations
 
 import errno
+import secrets
 import socket
 import sys
 import threading
@@ -87,11 +88,19 @@ class Running:
         self.sock = sock
         host, port = sock.getsockname()[:2]
         shown = f"[{host}]" if ":" in host else host
-        self.url = f"http://{shown}:{port}/"
-        config = uvicorn.Config(create_app(studio, listen_host=host), log_level="warning", lifespan="off",
+        self.token = secrets.token_urlsafe(24)  # per launch: every request must carry it (server.TrustBoundary)
+        self.base = f"http://{shown}:{port}/"
+        self.url = self.link("")
+        config = uvicorn.Config(create_app(studio, listen_host=host, token=self.token), log_level="warning",
+                                lifespan="off",
                                 ws="websockets-sansio")
         self.server = uvicorn.Server(config)
         self.thread = None
+
+    def link(self, path: str = "") -> str:
+        """The URL of ``path`` (relative to the page, e.g. ``"api/state"``) with this launch's token."""
+        sep = "&" if "?" in path else "?"
+        return f"{self.base}{path}{sep}token={self.token}"
 
     def serve(self):
         """Serve until Ctrl+C (uvicorn handles the signal) or :meth:`stop`."""

@@ -17,17 +17,26 @@ outside the folders the studio was started with) are answered with an
 ``error`` message that the page shows; they never stop the server.
 
 The trust boundary (:class:`TrustBoundary`): any web page open in the user's browser can try to reach
-the studio's port, so every request must name the studio in its ``Host`` header (``localhost``,
-``127.0.0.1``, ``[::1]`` or the address it listens on; this stops DNS rebinding), and a websocket whose
-``Origin`` is another site's is refused before it is accepted (browsers always send ``Origin`` on a
-websocket; a client that sends none, a script on this machine, is let in). A refused request gets
-403 and nothing of the subject. Started with ``--host 0.0.0.0`` (or ``::``) the studio cannot know
-the names it is reached by, so only the ``Origin`` check holds there.
+the studio's port, so three rules hold for every request, and a refused one gets 403 and nothing of
+the subject:
+
+- **A per-launch token**, as Jupyter has. The studio prints ``serving
+  http://127.0.0.1:PORT/?token=...``; a request carries the token in its query (``?token=``), in an
+  ``Authorization: token ...`` header (scripts), or in the cookie that the page receives when it is
+  opened by that URL (``HttpOnly``, ``SameSite=Strict``, named after the port). Without it, even
+  ``GET /api/state`` is refused.
+- **Host**: the request names the studio in its ``Host`` header (``localhost``, ``127.0.0.1``,
+  ``[::1]`` or the address it listens on); this stops DNS rebinding. Started with ``--host 0.0.0.0``
+  (or ``::``) the studio cannot know the names it is reached by, so this rule is off there.
+- **Origin**: a request whose ``Origin`` is another site's (a page on another host or port) is refused;
+  a websocket before it is accepted. Browsers always send ``Origin`` on a websocket; a client that
+  sends none (a script on this machine) still needs the token.
 """
 
 from __future__ import annotations
 
 import asyncio
+import hmac
 import logging
 import time
 import traceback
@@ -248,17 +257,45 @@ def _host_name(netloc: str) -> str:
 
 
 class TrustBoundary:
-    """ASGI middleware that refuses requests from other sites (see the module docstring).
+    """ASGI middleware that refuses requests from other sites and requests without the token (see the
+    module docstring).
 
     ``listen_host`` is the address the server is bound to; its name is allowed in ``Host`` besides
     :data:`LOCAL_NAMES`, and a wildcard (``0.0.0.0``, ``::``, ``""``) turns the ``Host`` check off.
+    ``token`` is the launch's secret; None turns the token rule off (for tests of the other two rules).
     """
 
-    def __init__(self, app, listen_host: str = "127.0.0.1"):
+    def __init__(self, app, listen_host: str = "127.0.0.1", token: str | None = None):
+        if token is not None and (not isinstance(token, str) or len(token) < 16):
+            raise ValueError(f"token {token!r} is too short to be a secret; use secrets.token_urlsafe(24)")
         self.app = app
+        self.token = token
         host = _host_name(str(listen_host))
         self.any_host = host in ("", "0.0.0.0", "::")
         self.names = frozenset(LOCAL_NAMES + (host,))
+
+    @staticmethod
+    def cookie_name(scope) -> str:
+        """The token cookie's name: one per port, so that two studios on one host keep their own."""
+        server = scope.get("server") or ("", 0)
+        return f"jaxmesh-studio-{server[1]}"
+
+    def _given(self, scope, headers) -> tuple[str | None, bool]:
+        """The token a request carries, and whether it came in the query (the page's first load)."""
+        from urllib.parse import parse_qs
+
+        query = parse_qs(scope.get("query_string", b"").decode("latin-1")).get("token")
+        if query:
+            return query[-1], True
+        auth = headers.get("authorization", "")
+        if auth.lower().startswith("token "):
+            return auth[6:].strip(), False
+        name = self.cookie_name(scope)
+        for part in headers.get("cookie", "").split(";"):
+            key, _, value = part.strip().partition("=")
+            if key == name:
+                return value, False
+        return None, False
 
     def refusal(self, scope) -> str | None:
         """Why the request of ``scope`` is refused, or None."""
@@ -267,17 +304,34 @@ class TrustBoundary:
         if not self.any_host and _host_name(host) not in self.names:
             return f"Host {host!r} is not this studio's"
         origin = headers.get("origin")
-        if scope["type"] == "websocket" and origin is not None:
+        if origin is not None:
             scheme, sep, netloc = origin.partition("://")
             if not sep or scheme.lower() not in ("http", "https") or netloc.lower() != host.lower():
                 return f"Origin {origin!r} is another site's"
+        if self.token is not None:
+            given, _ = self._given(scope, headers)
+            if given is None:
+                return "no token: open the URL that 'jaxmesh studio' printed (it ends in ?token=...)"
+            if not hmac.compare_digest(given.encode("utf-8", "replace"), self.token.encode()):
+                return "wrong token: open the URL that 'jaxmesh studio' printed for this launch"
         return None
 
     async def __call__(self, scope, receive, send):
         why = self.refusal(scope) if scope["type"] in ("http", "websocket") else None
         if why is None:
+            if scope["type"] == "http" and self.token is not None:
+                headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", ())}
+                if self._given(scope, headers)[1]:  # opened by the printed URL: the page keeps the token
+                    cookie = (f"{self.cookie_name(scope)}={self.token}; Path=/; HttpOnly; SameSite=Strict").encode()
+
+                    async def send_with_cookie(message, send=send):
+                        if message["type"] == "http.response.start":
+                            message = {**message, "headers": [*message.get("headers", ()), (b"set-cookie", cookie)]}
+                        await send(message)
+
+                    return await self.app(scope, receive, send_with_cookie)
             return await self.app(scope, receive, send)
-        log.warning("studio refused a %s request: %s", scope["type"], why)
+        log.warning("studio refused a %s request to %s: %s", scope["type"], scope.get("path", "?"), why)
         if scope["type"] == "websocket":
             await send({"type": "websocket.close", "code": 1008})  # before accept: the handshake gets 403
             return
@@ -288,9 +342,9 @@ class TrustBoundary:
         await send({"type": "http.response.body", "body": body})
 
 
-def create_app(studio: Studio, *, listen_host: str = "127.0.0.1"):
+def create_app(studio: Studio, *, listen_host: str = "127.0.0.1", token: str | None = None):
     """The starlette application serving ``studio`` behind :class:`TrustBoundary` (``listen_host``: the
-    address the server is bound to)."""
+    address the server is bound to; ``token``: the launch's secret, which every request must carry)."""
     from starlette.applications import Starlette
     from starlette.responses import FileResponse, JSONResponse, Response
     from starlette.routing import Mount, Route, WebSocketRoute
@@ -345,5 +399,5 @@ def create_app(studio: Studio, *, listen_host: str = "127.0.0.1"):
 
     routes = [Route("/", index), Route("/api/image.png", image), Route("/api/state", state),
               WebSocketRoute("/ws", ws_endpoint), Mount("/static", StaticFiles(directory=STATIC), name="static")]
-    return TrustBoundary(Starlette(routes=routes), listen_host)
+    return TrustBoundary(Starlette(routes=routes), listen_host, token)
 
