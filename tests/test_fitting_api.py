@@ -232,3 +232,20 @@ def test_field_cache_shares_one_smoothing_and_equals_the_public_fields(small_rib
     assert fields.smoothed(1.0) is fields.smoothed(1.0)
     assert sorted(k for k in fields._cache if isinstance(k, tuple) and k[0] == "smoothed") == [
         ("smoothed", 1.0), ("smoothed", 2.5)]
+
+
+@pytest.mark.parametrize("anterior, start", [(None, "standard"), ("right", "standard"), ("right", "init")])
+def test_the_meshing_fallback_is_recorded_in_the_fits_info(anterior, start):
+    """An init with no elongated part (a square) is meshed along its principal axis: jm.segment warns, and
+    says so in info.meshing_fallback and info.warnings, whether it meshed the init itself (to infer the
+    anterior side, or for the standard-thickness start) or the fit did (the init's own thickness, anterior
+    given); an elongated init records nothing."""
+    rr, cc = np.mgrid[:128, :160]
+    image = np.where(((rr - 64) / 16.0) ** 2 + ((cc - 80) / 50.0) ** 2 <= 1, 1.0, 0.0)
+    square = (np.abs(rr - 64) <= 24) & (np.abs(cc - 80) <= 24)
+    with pytest.warns(UserWarning, match="no elongated part"):
+        _, _, info = jm.segment(image, square, anterior=anterior, n_medial=12, steps=20, start_thickness=start)
+    assert info.meshing_fallback and jm.meshing.FALLBACK_WARNING in info.warnings
+    ellipse = ((rr - 64) / 12.0) ** 2 + ((cc - 80) / 46.0) ** 2 <= 1
+    _, _, info = jm.segment(image, ellipse, anterior=anterior, n_medial=12, steps=20, start_thickness=start)
+    assert not info.meshing_fallback and jm.meshing.FALLBACK_WARNING not in info.warnings

@@ -159,6 +159,7 @@ def test_autoinit_and_fit_on_the_real_subject(tmp_path):
     assert m["plane"]["normal"][0] > 0.9 and m["fit_status"] == rec["fit_status"]
     # a good fit: a high confidence from its own evidence, and no QC flag
     assert 0.5 < m["confidence"] <= 1.0 and m["qc_flags"] == [] and m["evidence"]["edge_support"] > 0.8
+    assert m["meshing_fallback"] is False and isinstance(m["fit_warnings"], list)  # the template init is elongated
     mask_img = nibabel.load(str(tmp_path / "s" / "cc_mask.nii.gz"))
     mid = nibabel.load(str(tmp_path / "s" / "midsagittal.nii.gz"))
     np.testing.assert_allclose(mask_img.affine, mid.affine)

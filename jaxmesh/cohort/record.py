@@ -33,7 +33,7 @@ N_THICKNESS = 100
 
 # keys of the result dict / measures.json that are fit bookkeeping, not scalar measures
 _FIT_KEYS = {"fit_status", "qc_flags", "seconds", "confidence", "energy", "thickness_mm", "plane", "subdivisions",
-             "version", "method", "pixel_mm", "anterior", "status", "error"}
+             "version", "method", "pixel_mm", "anterior", "status", "error", "meshing_fallback", "fit_warnings"}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -411,7 +411,11 @@ class SegmentInfo:
         The pixel size the fit's lengths were converted with.
     warnings : list of str
         What the fit could not do as asked (e.g. an equilibrium that did not converge), and inputs it
-        doubts (an init mask whose length at the assumed pixel size is not a CC's, :func:`check_size`).
+        doubts (an init mask whose length at the assumed pixel size is not a CC's, :func:`check_size`;
+        an init with no elongated part).
+    meshing_fallback : bool
+        The init mask had no elongated part, so its mesh's medial axis is its principal axis
+        (:data:`jaxmesh.meshing.FALLBACK_WARNING`); False when an init mesh was given.
     """
 
     method: str
@@ -424,6 +428,7 @@ class SegmentInfo:
     orientation: Any = None
     pixel_mm: float | None = None
     warnings: list = dataclasses.field(default_factory=list)
+    meshing_fallback: bool = False
 
 
 def check_inputs(image, init_mask):

@@ -7,7 +7,7 @@ import warnings
 import numpy as np
 
 from ..mesh import Mesh
-from ..meshing import mesh_from_mask
+from ..meshing import FALLBACK_WARNING, mask_geometry, mesh_from_mask
 from .common import check_inputs, check_size
 from .dynamic import DynamicConfig, segment_dynamic
 from .gradient import fit_gradient
@@ -72,6 +72,9 @@ def segment(image, init_mask, *, method: str = "dynamic", model=None, config=Non
         When the init mask's length at the pixel size the fit assumes (``pixel_mm``, 1 mm when not
         given) is far from a corpus callosum's (:func:`jaxmesh.fitting.common.check_size`): most
         often a 2 mm slice fitted without ``pixel_mm=2``. The text is also in ``info.warnings``.
+        When the init mask has no elongated part, so that its medial axis is its principal axis
+        (:func:`jaxmesh.mesh_from_mask`'s fallback): ``info.meshing_fallback`` is then True and the
+        warning is in ``info.warnings``.
     """
     if method not in METHODS:
         raise ValueError(f"method={method!r} is unknown; use method='dynamic' or 'gradient'")
@@ -85,13 +88,21 @@ def segment(image, init_mask, *, method: str = "dynamic", model=None, config=Non
     n_medial = model.n_medial if model is not None else int(options.get(
         "n_medial", config.n_medial if config is not None else DynamicConfig.n_medial))
     mesh0 = mesh1 = None  # the init's mesh and (with a model) its mirror's: the fit reuses the one it fits
+    fallback = None  # whether the init's medial axis is its principal axis (meshing's fallback), once known
+
+    def meshed(a, **kw):
+        nonlocal fallback
+        out, minfo = mesh_from_mask(a, dtype=dtype, return_info=True, **kw)
+        fallback = bool(fallback) or minfo.geometry.fallback
+        return out
+
     if anterior is not None:
         orient = Orientation(anterior, "given")
     else:
         if init_mesh is None and model is None:
-            mesh0 = mesh_from_mask(m, n_medial=n_medial, start="max_col", dtype=dtype)
+            mesh0 = meshed(m, n_medial=n_medial, start="max_col")
         elif init_mesh is None and model.mesh_options()["start"] == "max_col":  # as the model's placement meshes
-            mesh0, mesh1 = (mesh_from_mask(a, **model.mesh_options(), dtype=dtype) for a in (m, m[:, ::-1]))
+            mesh0, mesh1 = (meshed(a, **model.mesh_options()) for a in (m, m[:, ::-1]))
         orient = infer_anterior(m, model=model, n_medial=n_medial, mesh=mesh0 if mesh0 is not None else init_mesh,
                                 mirrored_mesh=mesh1)
     width = img.shape[1]
@@ -104,8 +115,10 @@ def segment(image, init_mask, *, method: str = "dynamic", model=None, config=Non
     thickness = options.get("start_thickness", config.start_thickness if config is not None else "standard")
     if not given and model is None and thickness == "standard":
         if init_mesh is None:
-            init_mesh = mesh_from_mask(m, n_medial=n_medial, start="max_col", dtype=dtype)
+            init_mesh = meshed(m, n_medial=n_medial, start="max_col")
         init_mesh = with_standard_thickness(init_mesh)
+    if fallback is None and not given:  # the fit meshes the init itself: the same mask, the same skeleton
+        fallback = mask_geometry(m).fallback
     mask, mesh, info = _run(img, m, method, model, config, init_mesh, dtype, options)
     if orient.mirrored:
         mask = np.ascontiguousarray(mask[:, ::-1])
@@ -113,6 +126,9 @@ def segment(image, init_mask, *, method: str = "dynamic", model=None, config=Non
         if info.init_mesh is not None:
             info.init_mesh = mirror_mesh(info.init_mesh, width)
     info.orientation = orient
+    info.meshing_fallback = bool(fallback)
+    if fallback and FALLBACK_WARNING not in info.warnings:
+        info.warnings = [FALLBACK_WARNING, *info.warnings]
     if size_warning:
         info.warnings = [size_warning, *info.warnings]
     return mask, mesh, info

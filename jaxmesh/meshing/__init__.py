@@ -87,6 +87,7 @@ output (a :class:`~jaxmesh.mesh.Mesh` of fixed size for a given ``n_medial``)
 is what jitted code sees.
 """
 
+from .build import FALLBACK_WARNING as FALLBACK_WARNING
 from .build import MeshingInfo as MeshingInfo
 from .build import mesh_from_mask as mesh_from_mask
 from .medial import MaskGeometry as MaskGeometry

@@ -18,7 +18,13 @@ from ..templates import DEFAULT_KD, DEFAULT_KS, DEFAULT_MASS, check_n_medial, fr
 from .medial import POLY_SIGN, MaskGeometry, choose_start, mask_geometry
 from .sampling import SAMPLING_METHODS, sample_positions
 
-__all__ = ["MeshingInfo", "mesh_from_mask"]
+__all__ = ["FALLBACK_WARNING", "MeshingInfo", "mesh_from_mask"]
+
+#: What :func:`mesh_from_mask` warns (and :func:`jaxmesh.segment` records in ``info.warnings``) when a mask
+#: has no elongated part and its medial axis falls back to the principal axis.
+FALLBACK_WARNING = ("mask has no elongated part (its skeleton has no usable length, as for a disc or a square): "
+                    "the medial axis is its principal axis, a straight line through its centre; check that the "
+                    "mask is the object (MeshingInfo.geometry.fallback)")
 
 MIN_GAP = 0.1  # px, smallest spacing kept between boundary nodes along the contour
 
@@ -227,9 +233,7 @@ def mesh_from_mask(
             f"n_medial - 1 = {n - 1} px; use n_medial <= {max(int(np.floor(length)) + 1, 2)} or a larger object"
         )
     if geom.fallback:
-        warnings.warn("mask has no elongated part (its skeleton has no usable length, as for a disc or a square): "
-                      "the medial axis is its principal axis, a straight line through its centre; check that the "
-                      "mask is the object (MeshingInfo.geometry.fallback)", stacklevel=2)
+        warnings.warn(FALLBACK_WARNING, stacklevel=2)
     arc, pins = sample_positions(path, n, sampling)
     med = interp_path(path, s_path, arc)
     med[0], med[-1] = geom.tips[0], geom.tips[1]

@@ -258,6 +258,8 @@ def segment_volume(volume, *, model=None, method: str = "dynamic", preset: str =
     status = fit_status(info)
     if status != "ok":
         flags.append(status)
+    if info.meshing_fallback:
+        flags.append("init has no elongated part (meshed along its principal axis)")
     stamps = list(t.items())
     secs = {k: round(v - stamps[i - 1][1], 3) for i, (k, v) in enumerate(stamps) if i > 0}
     secs["total"] = round(t["measure"] - t["start"], 3)
@@ -391,6 +393,8 @@ def write_subject(res: VolumeResult, subject_dir, *, input_path=None, started=No
         "slice_shape": list(res.slice.shape),
         "init": ("automatic" if res.autoinit is not None else "given"),
         "init_score": None if res.autoinit is None else round(res.autoinit.score, 4),
+        "meshing_fallback": bool(res.info.meshing_fallback),
+        "fit_warnings": list(res.info.warnings),
         **measures,
     }
     fig = qc_figure(res, title=f"jaxmesh cc: {Path(str(input_path)).name}", measures=measures)
