@@ -107,12 +107,22 @@ def test_mirror_mesh_is_an_involution():
 
 
 def test_pixel_mm_converts_the_lengths():
-    from jaxmesh.fitting.common import MIN_SIGMA
+    import dataclasses
+
+    from jaxmesh.fitting.common import LENGTHS, MIN_SIGMA
 
     cfg = jm.DynamicConfig(pixel_mm=2.0, sigmas=(3.0, 2.0, 1.0))
     px = cfg.in_pixels()
     assert px.sigmas == (1.5, 1.0, max(0.5, MIN_SIGMA)) and px.pixel_mm is None
     assert px.shift == cfg.shift / 2 and px.shift_step == cfg.shift_step / 2
+    # the units contract: every length option, the boundary samples' spacing and the speeds included
+    assert px.spacing == cfg.spacing / 2 and px.speed_tol == cfg.speed_tol / 2 and px.grid_sigma == cfg.grid_sigma / 2
+    g = jm.GradientConfig(pixel_mm=0.5)
+    assert g.in_pixels().bptt_tol == g.bptt_tol * 2 and g.in_pixels().spacing == g.spacing * 2
+    assert jm.DynamicConfig(pixel_mm=8.0, spacing=2.0).in_pixels().spacing == 0.5  # floored at MIN_SPACING
+    others = {f.name for f in dataclasses.fields(jm.GradientConfig)} - set(LENGTHS) - {"pixel_mm"}
+    unchanged = jm.GradientConfig(pixel_mm=2.0).in_pixels()
+    assert all(getattr(unchanged, n) == getattr(jm.GradientConfig(), n) for n in others)  # dimensionless: as given
     assert px.in_pixels() == px and jm.DynamicConfig().in_pixels() == jm.DynamicConfig()
     assert min(jm.GradientConfig(pixel_mm=10.0).in_pixels().sigmas) == MIN_SIGMA  # floored
     with pytest.raises(ValueError, match="pixel_mm=0"):

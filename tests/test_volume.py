@@ -198,6 +198,25 @@ def test_the_slice_pixel_size_reaches_the_fit(itk):
         assert res.area_mm2 == pytest.approx(one.area_mm2, rel=0.06), pixel_mm
 
 
+def test_cc_pixel_mm_reaches_the_fit_through_the_cohort_path(tmp_path):
+    """``jaxmesh cc --pixel-mm``: the cohort path (the command, the runner, run_subject) fits the slice at the
+    pixel size asked, records it, and measures the same CC (the volume path's test above, at the command)."""
+    import json
+
+    from jaxmesh.cli import main
+
+    areas = {}
+    for pixel_mm in ("1", "0.7", "2"):
+        out = tmp_path / pixel_mm
+        assert main(["cc", str(itk_subject_path()), "--out", str(out), "--pixel-mm", pixel_mm, "--workers", "0"]) == 0
+        m = json.loads((out / "KmeansTest_T1UCharRaw" / "measures.json").read_text())
+        assert m["pixel_mm"] == float(pixel_mm) and not any("pixel size" in w for w in m["fit_warnings"]), m
+        areas[float(pixel_mm)] = m["area_mm2"]
+    # measured 6.8 % max - min over the 1 mm area (606-649 mm^2): a guard, not the library issue's 3 % target,
+    # which this head does not meet yet (the 2 mm fit is 3 % larger, the 0.7 mm one 4 % smaller)
+    assert max(areas.values()) - min(areas.values()) <= 0.08 * areas[1.0], areas
+
+
 def test_a_nifti_slice_is_read_as_the_slice_it_is(tmp_path):
     """2-D NIfTI and 3-D NIfTI with one axis of size 1: read superior up, anterior right, by the affine."""
     from jaxmesh.io import image_pixel_mm, image_to_nifti_slice, read_image

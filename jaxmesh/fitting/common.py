@@ -34,6 +34,15 @@ IMAGE_TERMS = ("polarity", "potential", "nodes")
 #: The smallest smoothing :meth:`FitConfig.in_pixels` converts a sigma to, px.
 MIN_SIGMA = 1.0
 
+#: The smallest boundary-sample spacing :meth:`FitConfig.in_pixels` converts ``spacing`` to, px.
+MIN_SPACING = 0.5
+
+#: The units contract: the options that are lengths, in mm when a fit is given ``pixel_mm`` (px at 1 mm/px
+#: otherwise, the pixel size they were tuned at), each with the least px value it is converted to. The speeds
+#: that end a stage are mm (px) per time unit. Every other option is dimensionless, a count or a time.
+LENGTHS = {"sigmas": MIN_SIGMA, "grid_sigma": MIN_SIGMA, "shift": 0.0, "shift_step": 0.0, "spacing": MIN_SPACING,
+           "speed_tol": 0.0, "bptt_tol": 0.0}
+
 #: The init-mask lengths, mm, outside which :func:`check_size` warns. An adult corpus callosum is about
 #: 65-80 mm long from genu to splenium (a child's or an atrophied one shorter); the bounds are wide so that
 #: only a wrong pixel size (e.g. a 2 mm slice fitted as 1 mm, half the length) trips them.
@@ -92,8 +101,8 @@ class ImageEnergyConfig(Options):
     k_reg : float
         Strength of the region term (:class:`jaxmesh.image.RegionForce`); 0 turns it off.
     spacing : float
-        About one boundary sample every ``spacing`` px of arc length (quantised per edge,
-        :func:`samples_per_edge`).
+        About one boundary sample every ``spacing`` px of arc length (mm with ``pixel_mm``; quantised per
+        edge, :func:`samples_per_edge`).
     """
 
     sigmas: tuple[float, ...] = (3.0, 2.0, 1.0)
@@ -203,10 +212,11 @@ class FitConfig(ImageEnergyConfig, PoseGridConfig):
         Mode weights are kept within ``+-mode_bound`` standard deviations
         (``|w| <= mode_bound sqrt(lambda)``).
     pixel_mm : float or None
-        Pixel size of the image, mm. The lengths of the image energy and the pose grid
-        (``sigmas``, ``shift``, ``shift_step``) are in px at 1 mm/px, the pixel size they were
-        tuned at; with ``pixel_mm`` they are read as mm and converted (:meth:`in_pixels`), so a
-        2 mm slice is smoothed and searched over the same anatomy as a 1 mm one. None: 1 mm/px.
+        Pixel size of the image, mm. The length options (:data:`LENGTHS`: ``sigmas``, ``grid_sigma``,
+        ``shift``, ``shift_step``, ``spacing``, ``speed_tol``, ``bptt_tol``) are in px at 1 mm/px, the
+        pixel size they were tuned at; with ``pixel_mm`` they are read as mm and converted once, at the
+        fit's entry (:meth:`in_pixels`), so a 2 mm slice is smoothed, sampled, searched and settled over
+        the same anatomy as a 1 mm one. None: 1 mm/px.
     start_thickness : {"standard", "init"}
         The thickness of the start built from the init mask: ``"standard"`` (default) keeps the init's
         medial axis only, with the standard thickness profile (:mod:`jaxmesh.fitting.start`), so that
@@ -242,17 +252,25 @@ class FitConfig(ImageEnergyConfig, PoseGridConfig):
     def in_pixels(self):
         """This configuration with its mm lengths in px of a ``pixel_mm`` image (and ``pixel_mm=None``).
 
-        ``sigmas`` and ``grid_sigma`` (at least :data:`MIN_SIGMA` px), ``shift`` and ``shift_step`` are
-        divided by ``pixel_mm``; idempotent, and the identity for ``pixel_mm`` None or 1.
+        Every option of :data:`LENGTHS` that the configuration has is divided by ``pixel_mm`` (with the
+        floor given there): the smoothing ``sigmas`` and ``grid_sigma``, the pose grid's ``shift`` and
+        ``shift_step``, the boundary samples' ``spacing``, and the speeds that end a stage, ``speed_tol``
+        and ``bptt_tol`` (mm per time unit). The one conversion of the units contract: the fits call it
+        once, at their entry. Idempotent, and the identity for ``pixel_mm`` None or 1.
         """
         p = self.pixel_mm
         if p is None:
             return self
         if p == 1.0:
             return dataclasses.replace(self, pixel_mm=None)
-        grid_sigma = None if self.grid_sigma is None else max(self.grid_sigma / p, MIN_SIGMA)
-        return dataclasses.replace(self, pixel_mm=None, sigmas=tuple(max(s / p, MIN_SIGMA) for s in self.sigmas),
-                                   grid_sigma=grid_sigma, shift=self.shift / p, shift_step=self.shift_step / p)
+        names = {f.name for f in dataclasses.fields(self)}
+        new = {}
+        for name, floor in LENGTHS.items():
+            v = getattr(self, name) if name in names else None
+            if v is None:
+                continue
+            new[name] = tuple(max(s / p, floor) for s in v) if isinstance(v, tuple) else max(v / p, floor)
+        return dataclasses.replace(self, pixel_mm=None, **new)
 
     def alias(self, old: str, new: str):
         """Map a deprecated field onto its new name (warns), then clear it (so ``replace`` keeps the new one)."""
@@ -272,7 +290,8 @@ class DynamicsConfig(Options):
     dt, kv, steps
         Time step (at most: each stage takes at most 90% of its scene's stability bound), drag, max steps per stage.
     speed_tol : float
-        A stage has converged when the largest node speed falls below this, px per time unit.
+        A stage has converged when the largest node speed falls below this, px (mm with ``pixel_mm``) per
+        time unit.
     integrator : str
         Integrator of the stages (``"euler"``, paper eq. 4, by default). ``kv`` may be 0 (no drag).
     relax_ks : float or None

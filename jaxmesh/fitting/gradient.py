@@ -109,7 +109,7 @@ class GradientConfig(FitConfig, DynamicsConfig):
         gradient is exact only at the equilibrium.
     bptt_steps, bptt_dt, bptt_kv, bptt_tol
         The eq. 4 path: at most ``bptt_steps`` steps of ``bptt_dt`` with drag ``bptt_kv``,
-        masked once the largest node speed is below ``bptt_tol`` (px per time unit).
+        masked once the largest node speed is below ``bptt_tol`` (px, or mm with ``pixel_mm``, per time unit).
     optimizer : str
         ``"adam"`` or ``"lbfgs"``.
     stages : tuple of (str, int)
