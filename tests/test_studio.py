@@ -798,3 +798,30 @@ def test_nifti_export_keeps_the_input_grid(files, tmp_path):
     back = read_image(res / "cc_mask_corrected.nii.gz", slice_index=0, axis=0, rot90=1) > 0
     np.testing.assert_array_equal(back, read_image(res / "mask_corrected.png") > 0)
     assert len(out["files"]) == 6
+
+
+def test_the_studio_fits_with_the_documents_pixel_size(tmp_path, monkeypatch):
+    """The units contract reaches the studio: opening an image and "fit from here" both pass the document's
+    pixel size to jm.segment, so the fit's lengths are in mm there too."""
+    import cv2
+
+    import jaxmesh as jm
+    from jaxmesh.studio.session import Session
+    from jaxmesh.studio.sources import open_image
+
+    img, ref, _ = data.load_mni_slice(0, resolution=2)
+    path = tmp_path / "slice2mm.png"
+    cv2.imwrite(str(path), np.clip(img / img.max() * 255, 0, 255).astype(np.uint8))
+    seen = []
+    real = jm.segment
+
+    def spy(*args, **kw):
+        seen.append(kw.get("pixel_mm"))
+        return real(*args, **kw)
+
+    monkeypatch.setattr(jm, "segment", spy)
+    doc = open_image(path, pixel_mm=2.0, progress=lambda text: None)
+    assert doc.pixel_mm == 2.0 and seen == [2.0]
+    session = Session(doc)
+    session.fit()
+    assert seen == [2.0, 2.0]

@@ -57,8 +57,8 @@ def local_fit_options() -> dict:
 
     The grid keeps its shape (as many shifts, angles and scales as the default,
     so the compiled grid search of the first fit is reused: a new grid shape
-    compiles for 20-40 s on 2 cores) but spans +-0.4 px, +-1 degree and scales
-    0.99-1.02, and the current shape is not stretched (``stretches=(1.0,)``: a correction stays
+    compiles for 20-40 s on 2 cores) but spans +-0.4 px (mm when the document's pixel size is known),
+    +-1 degree and scales 0.99-1.02, and the current shape is not stretched (``stretches=(1.0,)``: a correction stays
     the shape it is); the pose dynamics and the deformation stages are the default fit's.
     """
     import jaxmesh as jm
@@ -447,6 +447,8 @@ class Session:
             if not np.asarray(mask).any():
                 raise ValueError("the mesh covers no pixel of the image; undo the last edits before fitting")
             kw = local_fit_options()
+            if self.doc.pixel_mm is not None:  # the units contract: the fit's lengths in mm (its shift: 0.4 mm)
+                kw["pixel_mm"] = float(self.doc.pixel_mm)
             if use_model:
                 kw["model"] = self._need_modes().model
             _, fitted, info = jm.segment(self.doc.image, mask, init_mesh=mesh, **kw)

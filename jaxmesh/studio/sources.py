@@ -208,6 +208,8 @@ def open_image(path, *, init_mask=None, model=None, out=None, reference=None, pi
     start = initial_mask(image, init_mask=init, pixel_mm=pixel_mm)
     ref = read_mask(reference, shape=image.shape, **opts) if reference else None
     kw = {} if model is None else {"model": model}
+    if pixel_mm is not None:  # the units contract: the fit's lengths are in mm
+        kw["pixel_mm"] = float(pixel_mm)
     progress(f"jaxmesh studio: fitting the mesh on {path.name} ({image.shape[0]} x {image.shape[1]} px; the first "
              "fit compiles, about 20-40 s on 2 cores)")
     _, mesh, info = jm.segment(image, start, **kw)
