@@ -41,7 +41,7 @@ import numpy as np
 
 import jaxmesh as jm
 from jaxmesh import data
-from jaxmesh import shape_model as sm
+from jaxmesh import shape as sm
 from jaxmesh.io import atomic_write
 from jaxmesh.metrics import summary
 from jaxmesh.operators import medial_frame
@@ -221,7 +221,7 @@ def segmentation(model, quick):
     rows, results = [], {}
     methods = [("model (default)", dict(model=model)), ("no model", {})]
     if not quick:
-        methods.append(("model, levels 0 then 1", dict(model=model, schedule=jm.ModelSchedule(levels=(0, 1)))))
+        methods.append(("model, levels 0 then 1", dict(model=model, schedule=jm.ModelSchedule(), model_levels=(0, 1))))
         methods.append(("model, creep relaxation", dict(model=model, schedule=jm.ModelSchedule(relax="creep"))))
     for name, init in {**inits, **ring}.items():
         for method, kw in methods:
@@ -229,7 +229,8 @@ def segmentation(model, quick):
                 continue
             t0 = time.perf_counter()
             if "schedule" in kw:
-                mask, mesh, info = jm.segment_with_model(img, init, kw["model"], schedule=kw["schedule"])
+                opts = {k: v for k, v in kw.items() if k not in ("model", "schedule")}
+                mask, mesh, info = jm.segment_with_model(img, init, kw["model"], schedule=kw["schedule"], **opts)
             else:
                 mask, mesh, info = jm.segment(img, init, **kw)
             s = summary(mask, ref)

@@ -118,4 +118,3 @@ from .volume import run_subject as run_subject
 from .volume import save_nifti as save_nifti
 from .volume import segment_volume as segment_volume
 
-shape_model = shape  # the former module name of jaxmesh.shape, kept as an alias

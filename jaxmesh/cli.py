@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .fitting import PRESETS
+
 __all__ = ["build_parser", "main"]
 
 
@@ -119,14 +121,11 @@ def _progress(done, total, label, width=30):
           flush=True)
 
 
-PRESETS = ("default", "fast", "operators")
-
-
 def _preset(name):
-    """The gradient fit's configuration for ``--preset`` (jm.GradientConfig, .fast(), .with_operators())."""
-    from jaxmesh.fitting import GradientConfig
+    """The gradient fit's configuration for ``--preset`` (:data:`jaxmesh.fitting.PRESETS`)."""
+    from jaxmesh.fitting import preset_config
 
-    return {"default": GradientConfig, "fast": GradientConfig.fast, "operators": GradientConfig.with_operators}[name]()
+    return preset_config(name)
 
 
 def _cmd_batch(args) -> int:
@@ -457,7 +456,7 @@ def build_parser() -> argparse.ArgumentParser:
                                      "model-driven schedule (pose, projection onto the regional PCA, relaxation)")
     src.add_argument("--training-masks", metavar="DIR",
                      help="train a shape model on the fly from the masks in DIR (as 'jaxmesh train') and use it")
-    sg.add_argument("--preset", default="default", choices=PRESETS,
+    sg.add_argument("--preset", default="default", choices=tuple(PRESETS),
                     help="gradient fit schedule: default, fast (jm.GradientConfig.fast()), or operators "
                          "(adds a stage fitting the operator amplitudes)")
     sg.add_argument("--k-ext", type=float, default=None, help="image force strength (default: jm.DynamicConfig)")
@@ -495,7 +494,7 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--out", required=True, help="output folder")
     bt.add_argument("--model", help="shape model file from `jaxmesh train`")
     bt.add_argument("--training-masks", help="folder of reference masks: train a shape model on the fly")
-    bt.add_argument("--preset", default="default", choices=PRESETS,
+    bt.add_argument("--preset", default="default", choices=tuple(PRESETS),
                     help="gradient fit schedule: default, fast, or operators (see segment --help)")
     bt.add_argument("--n-medial", type=int, default=None,
                     help=f"medial nodes of the init meshes (default {DEFAULT_N_MEDIAL}, or the model's with "
@@ -504,7 +503,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from jaxmesh.cohort.command import add_cc_parser
 
-    add_cc_parser(sub, presets=PRESETS)
+    add_cc_parser(sub, presets=tuple(PRESETS))
 
     b = sub.add_parser("bench", help="dynamics speed/accuracy benchmark (tables to results/bench)", add_help=False)
     b.set_defaults(func=_cmd_bench)

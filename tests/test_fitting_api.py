@@ -1,5 +1,5 @@
-"""The fitting package's public surface: configs, renamed options (deprecated aliases that warn), typed
-records, the one binarisation rule, and the one similarity transform."""
+"""The fitting package's public surface: configs (no pre-1.0 aliases), typed records, the one binarisation
+rule, and the one similarity transform."""
 
 import dataclasses
 import warnings
@@ -40,47 +40,24 @@ def test_pose_grids_list_every_pose_in_nested_loop_order():
     np.testing.assert_allclose(cfg.fine_grid(q), fine, rtol=1e-12, atol=1e-15)
 
 
-@pytest.mark.parametrize("cls, old, new, value", [
-    (jm.DynamicConfig, "tol", "speed_tol", 0.05),
-    (jm.GradientConfig, "tol", "energy_rtol", 2e-3),
-    (jm.GradientConfig, "bound", "mode_bound", 2.0),
-])
-def test_renamed_options_warn_and_keep_working(cls, old, new, value):
-    with pytest.warns(DeprecationWarning, match=rf"{cls.__name__}\.{old} is deprecated; use {cls.__name__}\.{new}"):
-        cfg = cls(**{old: value})
-    assert getattr(cfg, new) == value
-    # replace() keeps the new value and does not warn again
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        cfg2 = dataclasses.replace(cfg, k_ext=10.0)
-    assert getattr(cfg2, new) == value and getattr(cfg2, old) is None
-
-
-def test_model_schedule_mode_options_moved_to_the_config():
-    sched = jm.ModelSchedule(levels=(0, 1), bound=2.0)
-    with pytest.warns(DeprecationWarning, match="ModelSchedule.levels is deprecated"):
-        over = sched.overrides()
-    assert over == {"model_levels": (0, 1), "mode_bound": 2.0}
-    assert jm.ModelSchedule().overrides() == {}
-    with pytest.raises(ValueError, match="bound=-1"):
-        jm.ModelSchedule(bound=-1.0)
+@pytest.mark.parametrize("cls, old", [(jm.DynamicConfig, "tol"), (jm.GradientConfig, "tol"),
+                                      (jm.GradientConfig, "bound")])
+def test_the_pre_1_0_option_names_are_gone(cls, old):
+    """This is 0.x: the renamed options (tol, bound) are not aliases any more; an old name is one clear error."""
+    with pytest.raises(TypeError, match=old):
+        cls(**{old: 0.05})
+    with pytest.raises(ValueError, match=rf"unknown .*'{old}'"):
+        cls.resolve(None, "segment option", **{old: 0.05})
+    assert not hasattr(jm.ModelSchedule(), "levels") and not hasattr(jm, "shape_model")
+    with pytest.raises(TypeError):
+        jm.Stage(name="deform", sigma=2.0, steps=10, status="OK", energy=0.0)["status"]  # attributes only
     with pytest.raises(ValueError, match="mode_bound=-1"):
         jm.DynamicConfig(mode_bound=-1.0)
 
 
-def test_stage_is_typed_and_reads_like_the_old_dict():
+def test_stage_is_typed():
     st = jm.Stage(name="deform", sigma=2.0, steps=10, status="CONVERGED", energy=-3.0, details=dict(modes=4))
-    assert st.name == "deform" and st.details["modes"] == 4
-    with pytest.warns(DeprecationWarning, match="Stage is a dataclass"):
-        assert st["stage"] == "deform" and st["modes"] == 4 and st["status"] == "CONVERGED"
-    with pytest.warns(DeprecationWarning):
-        assert st.get("missing", 7) == 7
-
-
-def test_shape_model_alias_is_the_shape_package():
-    assert jm.shape_model is jm.shape
-    assert jm.shape_model.rest_lengths is jm.shape.rest_lengths
-    assert jm.shape_model.similarity_fit is similarity_fit
+    assert st.name == "deform" and st.details["modes"] == 4 and st.status == "CONVERGED"
 
 
 def test_one_binarisation_rule():
@@ -249,3 +226,23 @@ def test_the_meshing_fallback_is_recorded_in_the_fits_info(anterior, start):
     ellipse = ((rr - 64) / 12.0) ** 2 + ((cc - 80) / 46.0) ** 2 <= 1
     _, _, info = jm.segment(image, ellipse, anterior=anterior, n_medial=12, steps=20, start_thickness=start)
     assert not info.meshing_fallback and jm.meshing.FALLBACK_WARNING not in info.warnings
+
+
+def test_the_presets_are_one_table():
+    """--preset, segment_volume(preset=) and GradientConfig.fast()/with_operators() all read PRESETS."""
+    from jaxmesh.cli import _preset, build_parser
+    from jaxmesh.fitting import PRESETS, preset_config
+    from jaxmesh.volume.pipeline import _preset_config
+
+    for name, options in PRESETS.items():
+        cfg = preset_config(name)
+        assert all(getattr(cfg, k) == v for k, v in options.items())
+        assert _preset(name) == cfg == _preset_config("gradient", name)
+    assert jm.GradientConfig.fast() == preset_config("fast") and preset_config("default") == jm.GradientConfig()
+    assert jm.GradientConfig.with_operators(energy_rtol=1e-2).energy_rtol == 1e-2
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    for cmd in ("segment", "batch", "cc"):
+        preset = next(a for a in sub.choices[cmd]._actions if a.dest == "preset")
+        assert tuple(preset.choices) == tuple(PRESETS), cmd
+    with pytest.raises(ValueError, match="preset='slow' is unknown"):
+        preset_config("slow")

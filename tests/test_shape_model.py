@@ -12,7 +12,7 @@ import pytest
 
 import jaxmesh as jm
 from jaxmesh import data
-from jaxmesh import shape_model as sm
+from jaxmesh import shape as sm
 from jaxmesh.cli import main
 from jaxmesh.io import read_mask, write_mask, write_png
 from jaxmesh.metrics import dice

@@ -20,9 +20,11 @@ from .common import PoseGridConfig as PoseGridConfig
 from .common import SegmentInfo as SegmentInfo
 from .common import Stage as Stage
 from .dynamic import DynamicConfig as DynamicConfig
+from .gradient import PRESETS as PRESETS
 from .gradient import GradientConfig as GradientConfig
 from .gradient import OperatorSpec as OperatorSpec
 from .gradient import fit_gradient as fit_gradient
+from .gradient import preset_config as preset_config
 from .model_dynamic import ModelSchedule as ModelSchedule
 from .model_dynamic import segment_with_model as segment_with_model
 from .segment import segment as segment

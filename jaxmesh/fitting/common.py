@@ -11,7 +11,6 @@ rotation and scale of the starting mesh at a wide sigma, for the polarity :func:
 from __future__ import annotations
 
 import dataclasses
-import warnings
 from typing import Any
 
 import jax
@@ -27,7 +26,7 @@ from .fields import FieldCache, TermSum
 __all__ = ["GRID_PER_EDGE", "IMAGE_TERMS", "MIN_SIGMA", "POLARITY_MARGIN", "DynamicsConfig", "FieldCache",
            "FitConfig", "GridResult", "ImageEnergyConfig", "Options", "PoseGridConfig", "SegmentInfo", "Stage",
            "TermSum", "boundary_energy", "boundary_energy_fn", "check_inputs", "check_size", "choose_polarity",
-           "grid_energies", "grid_search", "polarity_candidates", "pose_search", "samples_per_edge", "warn_renamed"]
+           "grid_energies", "grid_search", "polarity_candidates", "pose_search", "samples_per_edge"]
 
 IMAGE_TERMS = ("polarity", "potential", "nodes")
 
@@ -47,12 +46,6 @@ LENGTHS = {"sigmas": MIN_SIGMA, "grid_sigma": MIN_SIGMA, "shift": 0.0, "shift_st
 #: 65-80 mm long from genu to splenium (a child's or an atrophied one shorter); the bounds are wide so that
 #: only a wrong pixel size (e.g. a 2 mm slice fitted as 1 mm, half the length) trips them.
 CC_LENGTH_MM = (40.0, 130.0)
-
-
-def warn_renamed(owner: str, old: str, new: str):
-    """The DeprecationWarning of a renamed option (the old name keeps working); ``new`` may name another class."""
-    where = new if "." in new else f"{owner}.{new}"
-    warnings.warn(f"{owner}.{old} is deprecated; use {where} (same meaning)", DeprecationWarning, stacklevel=4)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -272,13 +265,6 @@ class FitConfig(ImageEnergyConfig, PoseGridConfig):
             new[name] = tuple(max(s / p, floor) for s in v) if isinstance(v, tuple) else max(v / p, floor)
         return dataclasses.replace(self, pixel_mm=None, **new)
 
-    def alias(self, old: str, new: str):
-        """Map a deprecated field onto its new name (warns), then clear it (so ``replace`` keeps the new one)."""
-        value = getattr(self, old)
-        if value is not None:
-            warn_renamed(type(self).__name__, old, new)
-            object.__setattr__(self, new, value)
-            object.__setattr__(self, old, None)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -383,25 +369,6 @@ class Stage:
     energy: float
     dt: float | None = None
     details: dict = dataclasses.field(default_factory=dict)
-
-    def __getitem__(self, key):
-        """Deprecated dict-style access (``stage["status"]``); use the attributes."""
-        warnings.warn("Stage is a dataclass now; use stage.name, stage.status, ... instead of stage[...]",
-                      DeprecationWarning, stacklevel=2)
-        if key == "stage":
-            return self.name
-        if key in self.details:
-            return self.details[key]
-        if key in {f.name for f in dataclasses.fields(self)}:
-            return getattr(self, key)
-        raise KeyError(key)
-
-    def get(self, key, default=None):
-        """Deprecated dict-style access with a default; use the attributes."""
-        try:
-            return self[key]
-        except KeyError:
-            return default
 
 
 @dataclasses.dataclass

@@ -85,8 +85,6 @@ class DynamicConfig(FitConfig, DynamicsConfig):
         The closing relaxation (:func:`jaxmesh.fitting.relax.relax`; ``relax_ks=None`` turns it off).
     splenium_scale : float or None
         The splenium refit (:class:`jaxmesh.fitting.common.DynamicsConfig`).
-    tol : float or None
-        Deprecated name of ``speed_tol``.
 
     Notes
     -----
@@ -97,11 +95,9 @@ class DynamicConfig(FitConfig, DynamicsConfig):
     """
 
     sigmas: tuple[float, ...] = (3.5, 2.0, 1.0)
-    tol: float | None = None
 
     def __post_init__(self):
         FitConfig.__post_init__(self)
-        self.alias("tol", "speed_tol")
         DynamicsConfig.__post_init__(self)
 
 

@@ -77,9 +77,10 @@ from .posing import find_pose
 from .relax import DeformContext, relax
 from .splenium import refit_genu, refit_splenium
 
-__all__ = ["DEFAULT_OPERATORS", "GradientConfig", "ModelShape", "OperatorSpec", "Prepared", "Problem",
+__all__ = ["DEFAULT_OPERATORS", "PRESETS", "GradientConfig", "ModelShape", "OperatorSpec", "Prepared", "Problem",
            "apply_operators", "fit_gradient", "fitted_mesh", "gradient_stage", "gradient_stages", "initial_theta",
-           "make_energy", "make_problem", "place_model", "posed_shape", "prepare", "runner", "solve_shape",
+           "make_energy", "make_problem", "place_model", "posed_shape", "preset_config", "prepare", "runner",
+           "solve_shape",
            "stage_learning_rates", "stage_warnings", "stalled"]
 
 
@@ -138,8 +139,6 @@ class GradientConfig(FitConfig, DynamicsConfig):
         misses (``relax_ks=None`` or ``relax_rounds=0`` turns it off). ``relax_shear_ks`` is None
         here (the shear springs softened as the others): the gradient stages already fit the shape,
         and the softer shear springs of the dynamic fit lowered its dev Dice (0.9558 -> 0.9545).
-    tol, bound
-        Deprecated names of ``energy_rtol`` and ``mode_bound``.
     """
 
     sigmas: tuple[float, ...] = (3.5, 2.0, 1.0)
@@ -161,13 +160,9 @@ class GradientConfig(FitConfig, DynamicsConfig):
     op_weight: float = 50.0
     energy_rtol: float = 1e-3
     relax_shear_ks: float | None = None
-    tol: float | None = None
-    bound: float | None = None
 
     def __post_init__(self):
         FitConfig.__post_init__(self)
-        self.alias("tol", "energy_rtol")
-        self.alias("bound", "mode_bound")
         DynamicsConfig.__post_init__(self)
         if self.equilibrium not in ("implicit", "bptt"):
             raise ValueError(f"equilibrium={self.equilibrium!r} is unknown; use 'implicit' or 'bptt'")
@@ -183,19 +178,14 @@ class GradientConfig(FitConfig, DynamicsConfig):
 
     @classmethod
     def fast(cls, **overrides) -> GradientConfig:
-        """The documented fast preset, for inits within about 10 px and 6 degrees (e.g. a fit carried
-        over from the neighbouring slice): a local pose grid (+-8 px, 3 angles, 2 scales instead of
-        +-16 px, 5 angles, 4 scales) without axial stretches, half the iterations and a looser
-        tolerance. The pose grid is most of the default's time. ``experiments/speed_accuracy.py``
-        measures it beside the default."""
-        return cls(**{**dict(shift=8.0, angles=(-5.0, 0.0, 5.0), scales=(0.95, 1.05),
-                             stages=(("shape", 15),), energy_rtol=3e-3, stretches=(1.0,)), **overrides})
+        """The documented fast preset (:data:`PRESETS` ``"fast"``), for inits within about 10 px and 6 degrees
+        (e.g. a fit carried over from the neighbouring slice)."""
+        return cls(**{**PRESETS["fast"], **overrides})
 
     @classmethod
     def with_operators(cls, **overrides) -> GradientConfig:
-        """The full schedule: the shape (the modes, or without a model the operators), then the shape
-        and the operator amplitudes (``operators``) together, with a tighter tolerance."""
-        return cls(**{**dict(stages=(("shape", 40), ("shape+ops", 30)), energy_rtol=3e-4), **overrides})
+        """The full schedule (:data:`PRESETS` ``"operators"``)."""
+        return cls(**{**PRESETS["operators"], **overrides})
 
     def active_operators(self, n_modes: int = 0) -> tuple:
         """The operators a fit with ``n_modes`` modes evaluates: ``operators`` if a stage names ``ops``
@@ -224,6 +214,31 @@ def gradient_stages(cfg: GradientConfig, n_modes: int, n_ops: int | None = None)
         out.append(("+".join(groups), int(iters), sig[min(k, len(sig) - 1)]))
     return out
 
+
+
+#: The gradient fit's presets, the one table (``jaxmesh segment/batch/cc --preset``, :func:`preset_config`,
+#: :meth:`GradientConfig.fast`, :meth:`GradientConfig.with_operators`): each the options it sets over the
+#: defaults.
+#:
+#: - ``"default"``: the defaults.
+#: - ``"fast"``: for inits within about 10 px and 6 degrees: a local pose grid (+-8 px, 3 angles, 2 scales
+#:   instead of +-16 px, 5 angles, 4 scales) without axial stretches, half the iterations and a looser
+#:   tolerance. The pose grid is most of the default's time; ``experiments/speed_accuracy.py`` measures it.
+#: - ``"operators"``: the full schedule: the shape (the modes, or without a model the operators), then the
+#:   shape and the operator amplitudes together, with a tighter tolerance.
+PRESETS = {
+    "default": {},
+    "fast": dict(shift=8.0, angles=(-5.0, 0.0, 5.0), scales=(0.95, 1.05), stages=(("shape", 15),), energy_rtol=3e-3,
+                 stretches=(1.0,)),
+    "operators": dict(stages=(("shape", 40), ("shape+ops", 30)), energy_rtol=3e-4),
+}
+
+
+def preset_config(preset: str = "default", **overrides) -> GradientConfig:
+    """The :class:`GradientConfig` of preset ``preset`` (:data:`PRESETS`), with single options overridden."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset={preset!r} is unknown; choose one of {sorted(PRESETS)}")
+    return GradientConfig(**{**PRESETS[preset], **overrides})
 
 def stalled(e, e_old, k, rtol):
     """The early-stop rule of every gradient stage (Adam and L-BFGS): after at least 5 iterations, the

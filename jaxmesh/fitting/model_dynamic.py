@@ -43,7 +43,7 @@ from ..shape import ShapeModel, clip_weights, load_model, mahalanobis, modelled_
 from ..shape.modes import turn_signs
 from ..simulate import simulate
 from ..stability import Status
-from .common import Stage, boundary_energy, check_inputs, warn_renamed
+from .common import Stage, boundary_energy, check_inputs
 from .dynamic import DynamicConfig, segment_dynamic
 from .relax import DeformContext, run_guarded, settle
 
@@ -82,17 +82,11 @@ class ModelSchedule:
         on dev (``experiments/splits.py``: MNI x = 0, 3, 6, phantoms 100..107, unperturbed, mirrored
         and warped) mean Dice 0.953 against 0.952 for ``"settle"``. ``"settle"``: the first part
         only (the shape stays within the model's span). ``"creep"``: the creep rounds only.
-    levels, modes, bound
-        Deprecated: set ``model_levels``, ``model_modes`` and ``mode_bound`` of the config
-        instead (given here, they override the config's, with a DeprecationWarning).
     """
 
     project_every: int = 40
     rounds: int = 4
     relax: str = "bounded"
-    levels: tuple[int, ...] | None = None
-    modes: object = None
-    bound: float | None = None
 
     def __post_init__(self):
         if self.relax not in RELAX_MODES:
@@ -101,19 +95,6 @@ class ModelSchedule:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"ModelSchedule {name}={v!r} must be a positive int")
-        if self.bound is not None and not (np.isfinite(self.bound) and self.bound >= 0):
-            raise ValueError(f"ModelSchedule bound={self.bound!r} must be a finite number >= 0")
-        if self.levels is not None and (not self.levels or any(int(v) < 0 for v in self.levels)):
-            raise ValueError(f"ModelSchedule levels={self.levels!r} must be a non-empty tuple of levels >= 0")
-
-    def overrides(self) -> dict:
-        """The config fields the deprecated ``levels``/``modes``/``bound`` set (each with a warning)."""
-        out = {}
-        for old, new in (("levels", "model_levels"), ("modes", "model_modes"), ("bound", "mode_bound")):
-            if getattr(self, old) is not None:
-                warn_renamed("ModelSchedule", old, f"DynamicConfig.{new}")
-                out[new] = getattr(self, old)
-        return out
 
 
 def as_model(model) -> ShapeModel:
@@ -245,7 +226,7 @@ def segment_with_model(image, init_mask, model, config=None, *, schedule: ModelS
     if "n_medial" in options and int(options["n_medial"]) != model.n_medial:
         raise ValueError(f"n_medial={options['n_medial']} does not match the shape model (n_medial="
                          f"{model.n_medial}); pass n_medial={model.n_medial} or retrain the model")
-    cfg = DynamicConfig.resolve(cfg, "segment option", **{**schedule.overrides(), **options})
+    cfg = DynamicConfig.resolve(cfg, "segment option", **options)
     if cfg.n_medial != model.n_medial:
         if config is not None and config.n_medial != model.n_medial:
             raise ValueError(f"config.n_medial={config.n_medial} does not match the shape model (n_medial="

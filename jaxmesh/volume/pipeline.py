@@ -25,7 +25,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from ..fitting import GradientConfig, segment
+from ..fitting import PRESETS, preset_config, segment
 from ..geometry import crop_window
 from ..io import atomic_write, save_mesh
 from ..meshing import rasterize
@@ -120,17 +120,15 @@ class VolumeResult:
 
 
 def _preset_config(method, preset):
-    presets = {"default": None, "fast": "fast", "operators": "with_operators"}
-    if preset not in presets:
-        raise ValueError(f"preset={preset!r} is unknown; choose one of {sorted(presets)}")
+    if preset not in PRESETS:
+        raise ValueError(f"preset={preset!r} is unknown; choose one of {sorted(PRESETS)}")
     if method == "dynamic":
         if preset != "default":
             raise ValueError(f"preset={preset!r} is a gradient-fit preset; use method='gradient' or preset='default'")
         return None
     if method != "gradient":
         raise ValueError(f"method={method!r} is unknown; use method='dynamic' or 'gradient'")
-    name = presets[preset]
-    return GradientConfig() if name is None else getattr(GradientConfig, name)()
+    return preset_config(preset)
 
 
 def _window(mask, shape, pixel_mm):
@@ -184,7 +182,7 @@ def segment_volume(volume, *, model=None, method: str = "dynamic", preset: str =
         Shape model for the fit (``jm.segment``'s ``model``).
     method : {"dynamic", "gradient"}
     preset : {"default", "fast", "operators"}
-        Gradient-fit schedule (``jm.GradientConfig``, ``.fast()``, ``.with_operators()``).
+        Gradient-fit schedule (:data:`jaxmesh.fitting.PRESETS`).
     pixel_mm : float
         Pixel size of the extracted slice, mm (default 1).
     init_mask : None, (H, W) array on the slice grid, 3-D mask Volume or NIfTI path
