@@ -138,7 +138,7 @@ def vmap_ratio(item, batch=64, crop=None):
         lo = np.maximum(np.floor(np.asarray(mesh.x).min(axis=0)).astype(int) - 8, 0)
         image = image[lo[0]:lo[0] + crop[0], lo[1]:lo[1] + crop[1]]
         init = np.asarray(init)[lo[0]:lo[0] + crop[0], lo[1]:lo[1] + crop[1]]
-        mesh = jm.transform_mesh(mesh, translation=(-float(lo[0]), -float(lo[1])))
+        mesh = jm.transforms.transform_mesh(mesh, translation=(-float(lo[0]), -float(lo[1])))
     fields = common.FieldCache(cfg, image, init, np.float32)
     term = fields.terms(cfg.sigmas[-1], mesh, polarity=1.0, per_edge=common.samples_per_edge(mesh, cfg.spacing))
     integ = get_integrator(cfg.integrator)

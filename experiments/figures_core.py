@@ -30,7 +30,7 @@ def fig1(out: Path):
         "full": "+ bend (hinge) springs",
     }
     for ax, name in zip(axes, ["thickness", "boundary", "shear", "full"]):
-        mesh = jm.arch(n_medial=9, length=160.0, width=40.0, bend=1.2, center=(100.0, 100.0), structure=name)
+        mesh = jm.templates.arch(n_medial=9, length=160.0, width=40.0, bend=1.2, center=(100.0, 100.0), structure=name)
         plot_mesh(ax, mesh, lw=1.2)
         ax.set_title(titles[name], fontsize=9)
         ax.set_xticks([])
@@ -38,12 +38,12 @@ def fig1(out: Path):
     handles = [plt.Line2D([], [], color=c, lw=2, label=k.name.lower().replace("_", " ")) for k, c in
                KIND_COLORS.items()]
     fig.legend(handles=handles, loc="lower center", ncol=6, frameon=False, fontsize=8)
-    fig.suptitle("Paper Fig. 1: spring-mass structures (jm.STRUCTURES)", fontsize=10)
+    fig.suptitle("Paper Fig. 1: spring-mass structures (jm.templates.STRUCTURES)", fontsize=10)
     return save_figure(fig, out / "fig1_structures.png")
 
 
 def fig9(out: Path):
-    mesh = jm.arch(n_medial=13, length=200.0, width=36.0, bend=np.pi / 2, angle=np.pi, center=(100.0, 120.0))
+    mesh = jm.templates.arch(n_medial=13, length=200.0, width=36.0, bend=np.pi / 2, angle=np.pi, center=(100.0, 120.0))
     groups = [
         ("stretch springs", [K.STRETCH]),
         ("bend (hinge) springs", [K.BEND]),
@@ -74,7 +74,7 @@ def fig3(out: Path, quick: bool):
     for ax, (title, node, path, fixed) in zip(axes, cases):
         start = np.asarray(mesh.x[node])
         pts = np.vstack([start, start + path])
-        drag = jm.user_force(node, pts, times=[0.0, 15.0, 25.0], stiffness=3.0)
+        drag = jm.forces.user_force(node, pts, times=[0.0, 15.0, 25.0], stiffness=3.0)
         final, info = jm.simulate(mesh, dt=0.05, steps=steps, kv=0.6, forces=(drag,), fixed=fixed,
                                   record_every=steps // 6, return_info=True)
         traj = np.asarray(info.trajectory)

@@ -96,7 +96,7 @@ def equilibrium_paths(quick: bool):
     rows = []
     for dtype in ("float64", "float32"):
         mesh = jm.mesh_from_mask(data.load_mni_slice(0)[1], n_medial=30, dtype=dtype)
-        c = jm.medial_point(mesh, 0.5)
+        c = jm.operators.medial_point(mesh, 0.5)
         rest = jm.bend(jm.local_scale(mesh, center=c, radius=15.0, amplitude=1.3), center=c, radius=20.0,
                        amplitude=1.2).rest
         w = jnp.asarray(np.random.default_rng(0).normal(size=mesh.x.shape), dtype)

@@ -75,8 +75,8 @@ def draw(ax, before, after, title, regions=(), view=None):
 def fig8(out: Path, quick: bool):
     """Paper Fig. 8 a-g on the synthetic object; f and g apply each operator to the previous equilibrium."""
     mesh = base_mesh(quick)
-    c0 = np.asarray(jm.medial_point(mesh, 0.5))
-    c1 = np.asarray(jm.medial_point(mesh, 0.8))
+    c0 = np.asarray(jm.operators.medial_point(mesh, 0.5))
+    c1 = np.asarray(jm.operators.medial_point(mesh, 0.8))
     panels = [("(a) initial synthetic object", mesh, [])]
     b = settle(mesh, jm.bulge(mesh, center=c0, radius=50.0, amplitude=2.0), quick)
     panels.append(("(b) bulge: K=2, R=50 at the middle", b, [(c0, 50.0)]))
@@ -86,10 +86,10 @@ def fig8(out: Path, quick: bool):
     panels.append(("(d) bend at another location: K=1/1.4, R=40", d, [(c1, 40.0)]))
     e = settle(mesh, jm.taper(mesh, center=c0, radius=110.0, amplitude=1.6), quick)
     panels.append(("(e) taper: K=1.6, R=110, D = medial tangent", e, [(c0, 110.0)]))
-    cf = np.asarray(jm.medial_point(e, 0.75))
+    cf = np.asarray(jm.operators.medial_point(e, 0.75))
     f = settle(e, jm.bulge(e, center=cf, radius=40.0, amplitude=1.8), quick)
     panels.append(("(f) taper, then bulge K=1.8, R=40", f, [(cf, 40.0)]))
-    cg = np.asarray(jm.medial_point(f, 0.3))
+    cg = np.asarray(jm.operators.medial_point(f, 0.3))
     g = settle(f, jm.bend(f, center=cg, radius=45.0, amplitude=1.35), quick)
     panels.append(("(g) taper, bulge, then bend K=1.35, R=45", g, [(cg, 45.0)]))
     view = limits([p[1] for p in panels], [r for p in panels for r in p[2] if r[1] < 100])
@@ -109,8 +109,8 @@ def fig8(out: Path, quick: bool):
 
 def fig8_more(out: Path, quick: bool):
     mesh = base_mesh(quick)
-    c0 = np.asarray(jm.medial_point(mesh, 0.5))
-    c1 = np.asarray(jm.medial_point(mesh, 0.75))
+    c0 = np.asarray(jm.operators.medial_point(mesh, 0.5))
+    c1 = np.asarray(jm.operators.medial_point(mesh, 0.75))
     cases = [
         ("stretch along the axis: K=1.8, R=60, D=(0, 1)",
          jm.stretch(mesh, center=c0, radius=60.0, amplitude=1.8, direction=(0.0, 1.0)), [(c0, 60.0)]),
@@ -157,7 +157,7 @@ def medial_curvature(mesh):
 
 def bend_curvature(out: Path, quick: bool):
     mesh = base_mesh(quick)
-    c0 = np.asarray(jm.medial_point(mesh, 0.5))
+    c0 = np.asarray(jm.operators.medial_point(mesh, 0.5))
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 3.6), gridspec_kw=dict(width_ratios=[1.3, 1]))
     rows = []
     s0, k0 = medial_curvature(mesh)
@@ -213,14 +213,14 @@ def fig5(out: Path):
 
 def cc_like(quick: bool):
     """A corpus-callosum-like arch (genu on the right, splenium on the left, thicker splenium)."""
-    return jm.arch(n_medial=11 if quick else 17, length=220.0, width=34.0, bend=2.2, angle=np.pi,
+    return jm.templates.arch(n_medial=11 if quick else 17, length=220.0, width=34.0, bend=2.2, angle=np.pi,
                    center=(120.0, 130.0))
 
 
 def fig10(out: Path, quick: bool):
     mesh = cc_like(quick)
     x = mesh.x.T
-    c = np.asarray(jm.center_of_mass(x, mesh.mass))[:, 0]
+    c = np.asarray(jm.forces.center_of_mass(x, mesh.mass))[:, 0]
     rot = jm.RotationForce(0.02)(x, np.zeros_like(x), 0.0, mesh)
     tr = jm.TranslationForce(np.array([0.0, 1.2]))(x, np.zeros_like(x), 0.0, mesh)
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
@@ -260,7 +260,7 @@ def fig11(out: Path, quick: bool):
          dict(angle=np.pi / 2, scale=1.5)),
     ]
     for ax, name, mesh, kw in jobs:
-        final, info = jm.transform_by_forces(mesh, record_every=40, return_info=True, **kw)
+        final, info = jm.pose.transform_by_forces(mesh, record_every=40, return_info=True, **kw)
         traj = np.asarray(info.trajectory)
         frames = np.linspace(0, len(traj) // 2, 5).astype(int)
         for i, k in enumerate(frames):
@@ -283,7 +283,7 @@ def fig11(out: Path, quick: bool):
         ax.set_aspect("equal")
         ax.set_xticks([])
         ax.set_yticks([])
-    fig.suptitle("Paper Fig. 11: affine transforms via external forces (jm.transform_by_forces); grey: frames "
+    fig.suptitle("Paper Fig. 11: affine transforms via external forces (jm.pose.transform_by_forces); grey: frames "
                  "during the turn, light to dark", fontsize=9)
     fig.tight_layout()
     return save_figure(fig, out / "fig11_affine.png", dpi=100), stats
@@ -315,7 +315,7 @@ def _simple(poly) -> bool:
 
 def safe_range(out: Path, quick: bool):
     mesh = base_mesh(quick)
-    c0 = np.asarray(jm.medial_point(mesh, 0.5))
+    c0 = np.asarray(jm.operators.medial_point(mesh, 0.5))
     ops = {
         "bulge (R=40)": lambda k: jm.bulge(mesh, center=c0, radius=40.0, amplitude=k),
         "stretch (R=50, D along the axis)": lambda k: jm.stretch(mesh, center=c0, radius=50.0, amplitude=k,

@@ -61,11 +61,11 @@ def figure_population(n, seed=1):
         mesh = jm.mesh_from_mask(ph.mask, n_medial=M)
         x = np.asarray(mesh.x)
         length = float(np.sum(np.linalg.norm(np.diff(x[:M], axis=0), axis=1)))
-        c = jm.medial_point(mesh, 0.88)
+        c = jm.operators.medial_point(mesh, 0.88)
         tangent = medial_frame(mesh, c[None])["tangent"][0]
         k_s, k_b = float(rng.uniform(0.75, 1.33)), float(rng.uniform(0.8, 1.25))
         target = jm.stretch(mesh, center=c, radius=0.16 * length, amplitude=k_s, direction=tangent)
-        target = jm.bend(dataclasses.replace(target, x=mesh.x), center=jm.medial_point(mesh, 0.12),
+        target = jm.bend(dataclasses.replace(target, x=mesh.x), center=jm.operators.medial_point(mesh, 0.12),
                          radius=0.14 * length, amplitude=k_b)
         out.append(jm.actuate(mesh, target, dt=0.1, steps=3000, kv=1.0, tol=None).at_rest())
         amps.append((k_s, k_b))
@@ -75,7 +75,7 @@ def figure_population(n, seed=1):
 def base_mesh(model, length=92.0):
     """The model's rest shape (the geometry of the mean lengths) at a medial length of ``length`` px."""
     x = length * model.rest_shape + np.array([60.0, 80.0])
-    sp = np.asarray(jm.from_medial(x[:M], x[M:2 * M], x[2 * M:]).springs)
+    sp = np.asarray(jm.templates.from_medial(x[:M], x[M:2 * M], x[2 * M:]).springs)
     return model.template_mesh(x, np.linalg.norm(x[sp[:, 0]] - x[sp[:, 1]], axis=1)), length
 
 
@@ -196,7 +196,7 @@ def mni_model(tmp):
         p = tmp / f"mni_cc_x{x}.png"
         write_mask(p, data.load_mni_slice(x)[1])
         files.append(p)
-    return jm.train_from_masks(files, n_medial=M)
+    return jm.shape.train_from_masks(files, n_medial=M)
 
 
 def segmentation(model, quick):
@@ -221,8 +221,9 @@ def segmentation(model, quick):
     rows, results = [], {}
     methods = [("model (default)", dict(model=model)), ("no model", {})]
     if not quick:
-        methods.append(("model, levels 0 then 1", dict(model=model, schedule=jm.ModelSchedule(), model_levels=(0, 1))))
-        methods.append(("model, creep relaxation", dict(model=model, schedule=jm.ModelSchedule(relax="creep"))))
+        methods.append(("model, levels 0 then 1",
+                        dict(model=model, schedule=jm.fitting.ModelSchedule(), model_levels=(0, 1))))
+        methods.append(("model, creep relaxation", dict(model=model, schedule=jm.fitting.ModelSchedule(relax="creep"))))
     for name, init in {**inits, **ring}.items():
         for method, kw in methods:
             if name.startswith("ring") and method == "model, creep relaxation":
@@ -230,7 +231,8 @@ def segmentation(model, quick):
             t0 = time.perf_counter()
             if "schedule" in kw:
                 opts = {k: v for k, v in kw.items() if k not in ("model", "schedule")}
-                mask, mesh, info = jm.segment_with_model(img, init, kw["model"], schedule=kw["schedule"], **opts)
+                mask, mesh, info = jm.fitting.segment_with_model(img, init, kw["model"], schedule=kw["schedule"],
+                                                                 **opts)
             else:
                 mask, mesh, info = jm.segment(img, init, **kw)
             s = summary(mask, ref)

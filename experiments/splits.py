@@ -29,7 +29,7 @@ on any pixel size). MNI: the reference of slice x = 3 mm (dev; x = 0 for the x =
 which lies where every bundled slice's CC lies; phantoms: the mean-shape phantom
 (``cc_phantom(seed, vary=False)``) at its default place, the image centre; an extra case: its
 own ``template``, or the mean-shape phantom at the image centre; the real subject: the automatic
-initialisation (``jm.locate_cc``, the MNI template's CC registered to the slice by intensity). A
+initialisation (``jm.volume.locate_cc``, the MNI template's CC registered to the slice by intensity). A
 geometric perturbation of the frame (rotation, scaling, mirroring) moves the template with the
 image; a warp of the anatomy and the intensity perturbations leave it. Near: (2, 2) mm, +3 degrees, 0.95x; far:
 (-4, -8) mm, +6 degrees, 0.9x. Each table reports the starts' own Dice.
@@ -361,7 +361,7 @@ def _extra_cases():
 
 @functools.cache
 def itk_case():
-    """The bundled real subject on its reference mid-sagittal plane (1 mm), its start from ``jm.locate_cc``."""
+    """The bundled real subject on its reference mid-sagittal plane (1 mm), its start from ``jm.volume.locate_cc``."""
     from jaxmesh import volume as jv
 
     vol = jv.load_volume(jv.itk_subject_path())

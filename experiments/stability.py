@@ -138,7 +138,7 @@ def scenes_mass(quick):
 
 
 def _operator(name, mesh, k):
-    c = np.asarray(jm.medial_point(mesh, 0.5))
+    c = np.asarray(jm.operators.medial_point(mesh, 0.5))
     if name == "bulge":
         return jm.bulge(mesh, center=c, radius=30.0, amplitude=k)
     if name == "stretch":
@@ -205,7 +205,7 @@ def five_nodes(d):
     ang = np.linspace(0, 2 * np.pi, 5, endpoint=False)
     x = np.stack([CENTER[0] + 10 * np.sin(ang), CENTER[1] + 10 * np.cos(ang)], 1)
     pairs = [(i, j) for i in range(5) for j in range(i + 1, 5)]
-    mesh = jm.make_mesh(x, pairs, kind=jm.SpringKind.STRETCH, ks=10.0, kd=1.0, medial=[0, 1, 2, 3, 4], dtype=d)
+    mesh = jm.mesh.make_mesh(x, pairs, kind=jm.SpringKind.STRETCH, ks=10.0, kd=1.0, medial=[0, 1, 2, 3, 4], dtype=d)
     return _jitter(mesh, 1.0)
 
 
@@ -286,7 +286,7 @@ def scenes_user_force(quick):
         def build(d, i, ku=ku):
             mesh = ribbon(d)
             target = np.asarray(mesh.x[0]) + np.array([0.0, -10.0])
-            return Spec(mesh, base_kw(forces=(jm.user_force(0, target, stiffness=ku, dtype=d),)))
+            return Spec(mesh, base_kw(forces=(jm.forces.user_force(0, target, stiffness=ku, dtype=d),)))
         yield Scene("user force (a fixed mouse spring on node 0)", f"stiffness = {ku:g}", build)
 
 
@@ -331,17 +331,17 @@ def energies(mesh, x, v, forces, integrator=None, dt=0.0):
     """
     m = dataclasses.replace(mesh.astype(jnp.float64), x=jnp.asarray(x, jnp.float64), v=jnp.asarray(v, jnp.float64))
     ext = sum(term_energy(t, m.x) for t in forces)
-    ke = float(jm.kinetic_energy(m))
+    ke = float(jm.forces.kinetic_energy(m))
     if integrator in ("euler", "verlet"):
         xt, zero = m.x.T, jnp.zeros_like(m.x.T)
-        f = jm.spring_forces(xt, zero, m.springs, m.rest, m.ks, jnp.zeros_like(m.kd))
+        f = jm.forces.spring_forces(xt, zero, m.springs, m.rest, m.ks, jnp.zeros_like(m.kd))
         for t in forces:
             f = f + jnp.asarray(t(xt, zero, 0.0, m), jnp.float64)
         if integrator == "euler":
             ke += float(0.5 * dt * jnp.sum(f * m.v.T))
         else:
             ke -= float(dt * dt / 8.0 * jnp.sum(f * f / m.mass[None, :]))
-    return float(jm.spring_energy(m)), ke, float(ext)
+    return float(jm.forces.spring_energy(m)), ke, float(ext)
 
 
 def judge(spec, out, info, integrator):
@@ -350,7 +350,7 @@ def judge(spec, out, info, integrator):
     x1, v1 = np.asarray(out.x, np.float64), np.asarray(out.v, np.float64)
     finite = bool(np.all(np.isfinite(x1)) and np.all(np.isfinite(v1)))
     traj = info.trajectory
-    res = dict(finite=finite, status=jm.Status(int(info.status)).name, max_speed=float(info.max_speed))
+    res = dict(finite=finite, status=jm.stability.Status(int(info.status)).name, max_speed=float(info.max_speed))
     if traj is not None:
         res["frames"] = int(traj.shape[0])
         res["trajectory_finite"] = bool(np.all(np.isfinite(np.asarray(traj))))
@@ -385,7 +385,7 @@ def run_cell(scene, integ, dtype):
         warnings.simplefilter("ignore", RuntimeWarning)
         try:
             result = jm.simulate(spec.mesh, **kw)
-            lib = jm.Status(int(result[1].status)).name
+            lib = jm.stability.Status(int(result[1].status)).name
         except jm.NonFiniteError as e:
             text = str(e)
             lib = "nonfinite" if "NaN/inf" in text else ("energy" if "energy grew" in text else "diverged")

@@ -69,7 +69,7 @@ def actuate(
         Record positions every ``record_every`` steps: the trajectory is
         ``info.trajectory`` (T, N, 2) at ``info.times``.
     return_info : bool
-        Also return the :class:`jaxmesh.SimulationInfo`.
+        Also return the :class:`jaxmesh.simulate.SimulationInfo`.
     **simulate_kwargs
         Passed to :func:`jaxmesh.simulate` (``check_stability``, ``checkpoint``, ...).
 

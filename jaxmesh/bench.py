@@ -223,7 +223,7 @@ def bench_scene_terms(quick):
     mesh = dataclasses.replace(mesh, x=mesh.x + 0.3)
     image = PolarityEdgeForce.create(intensity_field(img, 2.0), mesh, polarity=1.0, k_ext=5.0, per_edge=2)
     tip = int(mesh.medial[-1])
-    user = jm.user_force(tip, [np.asarray(mesh.x[tip]) + 5.0], stiffness=1.0)
+    user = jm.forces.user_force(tip, [np.asarray(mesh.x[tip]) + 5.0], stiffness=1.0)
     steps = 500 if quick else 4000
     scenes = [
         ("springs only (kv=None)", dict(kv=None, forces=())),
@@ -303,10 +303,11 @@ def bench_regional_subsets(quick):
 # ------------------------------------------------------------------------------------------
 def _scene(dtype):
     import jaxmesh as jm
+    from jaxmesh.simulate import RestRamp
 
     mesh = jm.ribbon(n_medial=21, length=200.0, width=40.0, center=(128.0, 128.0), dtype=dtype)
     bulged = jm.bulge(mesh, center=(128.0, 128.0), radius=60.0, amplitude=1.6)
-    ramp = jm.RestRamp(mesh.rest, bulged.rest, t0=0.0, t1=4.0)
+    ramp = RestRamp(mesh.rest, bulged.rest, t0=0.0, t1=4.0)
     return mesh, ramp
 
 

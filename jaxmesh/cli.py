@@ -383,7 +383,7 @@ def _cmd_deform(args) -> int:
         mesh = jm.ribbon(n_medial=args.n_medial, length=args.length, width=args.width)
         source = "the template ribbon"
     else:
-        mesh = jm.arch(n_medial=args.n_medial, length=args.length, width=args.width)
+        mesh = jm.templates.arch(n_medial=args.n_medial, length=args.length, width=args.width)
         source = "the template arch"
     if args.steps < 1:
         raise CLIError(f"--steps {args.steps} must be a positive int")
@@ -394,7 +394,7 @@ def _cmd_deform(args) -> int:
         kw = dict(params)
         geometry = target if args.compose else current
         if "at" in kw:
-            kw["center"] = np.asarray(jm.medial_point(geometry, kw.pop("at")))
+            kw["center"] = np.asarray(jm.operators.medial_point(geometry, kw.pop("at")))
         fn = getattr(jm, _DEFORM_OPS[name][0])
         if args.compose:
             # every operator on the initial geometry, one actuation at the end
@@ -462,7 +462,7 @@ def build_parser() -> argparse.ArgumentParser:
     sg.add_argument("--k-ext", type=float, default=None, help="image force strength (default: jm.DynamicConfig)")
     sg.add_argument("--pixel-mm", type=float, default=None,
                     help="pixel size in mm (default: a NIfTI's own, else 1): the fit's smoothing and search lengths "
-                         "are in mm (jm.FitConfig.pixel_mm); the measures (measures.json) and HD95 are also in mm")
+                         "are in mm (FitConfig.pixel_mm); the measures (measures.json) and HD95 are also in mm")
     sg.add_argument("--anterior", choices=["right", "left"], default=None,
                     help="the side of the image the anterior end (the genu) is on; default: inferred from the "
                          "init mask's shape and printed (a left slice is fitted mirrored, then mirrored back)")

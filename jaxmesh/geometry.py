@@ -164,7 +164,7 @@ def transform_points(points, *, angle=0.0, scale=1.0, translation=(0.0, 0.0), ce
     --------
     >>> import jaxmesh as jm
     >>> mesh = jm.ribbon(n_medial=11)
-    >>> x = jm.transform_points(mesh.x, angle=0.3, scale=1.2, translation=(5.0, -3.0))
+    >>> x = jm.geometry.transform_points(mesh.x, angle=0.3, scale=1.2, translation=(5.0, -3.0))
     """
     if concrete(points, angle, scale, translation, center):
         return to_device(_np_transform_points(points, angle, scale, translation, center))
@@ -260,7 +260,7 @@ def similarity_fit(src, dst, *, scale: bool = True):
     -------
     s : float
     rot : (2, 2) float
-        Acts on (row, col) column vectors; ``rot = jm.rotation_matrix(angle)``.
+        Acts on (row, col) column vectors; ``rot = jm.geometry.rotation_matrix(angle)``.
     t : (2,) float
     angle : float
         Radians, counterclockwise as displayed.

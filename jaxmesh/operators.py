@@ -345,7 +345,7 @@ def _half_widths(mesh, op):
     if not (nl == nr == m):
         raise ValueError(
             f"{op} needs one left and one right boundary node per medial node (got {m} medial, {nl} left, "
-            f"{nr} right); use a ladder mesh such as jm.ribbon or jm.from_medial"
+            f"{nr} right); use a ladder mesh such as jm.ribbon or jm.templates.from_medial"
         )
     med = mesh.x[mesh.medial]
     return safe_norm(mesh.x[mesh.left] - med, axis=-1), safe_norm(mesh.x[mesh.right] - med, axis=-1)

@@ -16,8 +16,8 @@ the angle reached, which corrects what an elastic mesh loses as it stretches
 under the centripetal load. No viscous drag is used (drag would resist the
 rigid motion); the springs' own damping ``kd`` settles the vibrations.
 
-Direct pose transforms (no dynamics) are :func:`jaxmesh.transform_points` and
-:func:`jaxmesh.transform_mesh` (:mod:`jaxmesh.geometry`, :mod:`jaxmesh.transforms`).
+Direct pose transforms (no dynamics) are :func:`jaxmesh.geometry.transform_points` and
+:func:`jaxmesh.transforms.transform_mesh` (:mod:`jaxmesh.geometry`, :mod:`jaxmesh.transforms`).
 
 Coordinates are ``(row, col)`` pixels; angles are radians, positive
 counterclockwise as displayed (from +col toward -row).
@@ -374,7 +374,7 @@ def transform_by_forces(
     record_every : int or None
         Record the trajectory (``info.trajectory``) every so many steps.
     return_info : bool
-        Also return the :class:`jaxmesh.SimulationInfo`.
+        Also return the :class:`jaxmesh.simulate.SimulationInfo`.
     **simulate_kwargs
         Passed to :func:`jaxmesh.simulate`.
 
@@ -387,7 +387,7 @@ def transform_by_forces(
     --------
     >>> import numpy as np, jaxmesh as jm
     >>> mesh = jm.ribbon(n_medial=11, length=100.0, width=20.0)
-    >>> turned = jm.transform_by_forces(mesh, angle=np.pi / 4, scale=1.2)
+    >>> turned = jm.pose.transform_by_forces(mesh, angle=np.pi / 4, scale=1.2)
     """
     op = "transform_by_forces"
     if not isinstance(mesh, Mesh):
@@ -476,7 +476,7 @@ def rotate_by_forces(mesh: Mesh, angle, **kwargs):
     Examples
     --------
     >>> import numpy as np, jaxmesh as jm
-    >>> turned = jm.rotate_by_forces(jm.ribbon(n_medial=11, length=100.0, width=20.0), np.pi / 3)
+    >>> turned = jm.pose.rotate_by_forces(jm.ribbon(n_medial=11, length=100.0, width=20.0), np.pi / 3)
     """
     return transform_by_forces(mesh, angle=angle, **kwargs)
 
@@ -490,6 +490,6 @@ def translate_by_forces(mesh: Mesh, offset, **kwargs):
     Examples
     --------
     >>> import jaxmesh as jm
-    >>> moved = jm.translate_by_forces(jm.ribbon(n_medial=11), (20.0, -35.0))
+    >>> moved = jm.pose.translate_by_forces(jm.ribbon(n_medial=11), (20.0, -35.0))
     """
     return transform_by_forces(mesh, translation=offset, **kwargs)

@@ -406,7 +406,8 @@ def simulate(
         )
     dtype = mesh.x.dtype
     if actuation is not None and not callable(getattr(actuation, "rest", None)):
-        raise ValueError(f"actuation={actuation!r} must have a rest(t) method, e.g. jm.RestRamp(start, end, t0, t1)")
+        raise ValueError(f"actuation={actuation!r} must have a rest(t) method, e.g. "
+                         "jaxmesh.simulate.RestRamp(start, end, t0, t1)")
     concrete = is_concrete(mesh, dt, kv, tuple(forces), fixed, tol, actuation)
     for name, val in (("dt", dt), ("kv", kv), ("tol", tol)):
         if val is None:

@@ -1,4 +1,4 @@
-"""Direct similarity transforms of meshes and masks (no dynamics), built on :func:`jaxmesh.transform_points`.
+"""Direct similarity transforms of meshes and masks (no dynamics), built on :func:`jaxmesh.geometry.transform_points`.
 
 For fitting a pose (:func:`transform_mesh` is differentiable) and for making perturbed starts
 (:func:`transform_mask`). The transform through forces, as the paper does it, is :mod:`jaxmesh.pose`.
@@ -65,7 +65,7 @@ def transform_mesh(mesh: Mesh, *, angle=0.0, scale=1.0, translation=(0.0, 0.0), 
 def transform_mask(mask, *, angle=0.0, scale=1.0, translation=(0.0, 0.0), center=None) -> np.ndarray:
     """A mask moved by a similarity transform about its centroid (or ``center``), nearest-neighbour.
 
-    The same transform as :func:`jaxmesh.transform_points` (``p' = c + scale R(angle) (p - c) +
+    The same transform as :func:`jaxmesh.geometry.transform_points` (``p' = c + scale R(angle) (p - c) +
     translation``) applied to the mask's pixels: each output pixel takes the value at the inverse
     transform of its centre. ``angle`` radians counterclockwise as displayed, ``translation``
     (row, col) px. Used to make perturbed initialisations; the input is not modified.

@@ -60,3 +60,26 @@ def test_cycle_and_private_use_are_detected(tmp_path):
     mods = {"a": a, "b": b}
     assert arch.cycles(mods, arch.imports(mods))
     assert arch.private_uses(mods) == ["b uses mod._hidden"]
+
+
+def test_the_public_surface_is_small_and_every_package_names_its_own():
+    """The top level is what a notebook learns first (at most 40 names); every other name lives in its
+    subpackage, each with an __all__ whose names all resolve; the names outside checks call are there."""
+    import importlib
+
+    import jaxmesh as jm
+
+    assert len(jm.__all__) <= 40 and len(set(jm.__all__)) == len(jm.__all__)
+    assert all(hasattr(jm, n) for n in jm.__all__)
+    for name in ("ribbon", "simulate", "bulge", "stretch", "local_scale", "bend", "taper", "scale", "mesh_from_mask",
+                 "rasterize", "save_mesh", "load_mesh", "segment", "ShapeModel", "load_model", "actuate",
+                 "image_potential", "image_force", "load_volume", "measure", "Mesh", "SpringKind", "data"):
+        assert name in jm.__all__, name
+    assert callable(jm.data.load_mni_slice)
+    for sub in ("actuation", "data", "fitting", "forces", "geometry", "image", "integrators", "io", "mesh", "meshing",
+                "metrics", "morphometry", "operators", "phantoms", "pose", "shape", "stability", "templates",
+                "transforms", "volume", "simulate", "cohort"):  # studio: an application, its modules name their own
+        mod = importlib.import_module(f"jaxmesh.{sub}")
+        assert isinstance(getattr(mod, "__all__", None), (list, tuple)) and mod.__all__, sub
+        missing = [n for n in mod.__all__ if not hasattr(mod, n)]
+        assert not missing, (sub, missing)

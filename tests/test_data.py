@@ -165,7 +165,7 @@ def test_phantom_is_seeded_and_well_formed():
     image, mask, mesh, params = a
     assert image.shape == mask.shape == (96, 144) and image.dtype == np.float32 and mask.dtype == bool
     assert 0.0 <= image.min() and image.max() <= 1.0 and np.isfinite(image).all()
-    assert mesh.layout == jm.Ladder(30, tuple(jm.SpringKind))
+    assert mesh.layout == jm.mesh.Ladder(30, tuple(jm.SpringKind))
     assert ndi.label(mask)[1] == 1 and not mask[[0, -1]].any() and not mask[:, [0, -1]].any()
     json.dumps(params.to_dict())
 

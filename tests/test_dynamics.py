@@ -9,7 +9,7 @@ import pytest
 from conftest import perturbed
 
 import jaxmesh as jm
-from jaxmesh.simulate import _simulate_core
+from jaxmesh.simulate import RestRamp, _simulate_core, internal_forces
 
 
 # ---------------------------------------------------------------------------------------------
@@ -51,7 +51,7 @@ def test_euler_matches_numpy_eq2_eq4(small_ribbon):
 def test_spring_forces_match_numpy_and_sum_to_zero(small_ribbon):
     mesh = perturbed(small_ribbon, 2.0)
     v = np.random.default_rng(1).normal(size=mesh.v.shape)
-    f = jm.spring_forces(mesh.x.T, jnp.asarray(v).T, mesh.springs, mesh.rest, mesh.ks, mesh.kd).T
+    f = jm.forces.spring_forces(mesh.x.T, jnp.asarray(v).T, mesh.springs, mesh.rest, mesh.ks, mesh.kd).T
     ref = np_forces(np.asarray(mesh.x), v, np.asarray(mesh.springs), np.asarray(mesh.rest),
                     np.asarray(mesh.ks), np.asarray(mesh.kd), 0.0)
     np.testing.assert_allclose(np.asarray(f), ref, rtol=1e-12, atol=1e-12)
@@ -63,17 +63,17 @@ def test_spring_forces_match_numpy_and_sum_to_zero(small_ribbon):
 
 
 def test_mesh_at_rest_stays_at_rest():
-    mesh = jm.arch(n_medial=9, dtype="float64")
+    mesh = jm.templates.arch(n_medial=9, dtype="float64")
     out = jm.simulate(mesh, dt=0.05, steps=500, kv=0.1)
     np.testing.assert_allclose(np.asarray(out.x), np.asarray(mesh.x), atol=1e-10)
 
 
 @pytest.mark.parametrize("structured", [True, False])
 def test_ladder_path_equals_scatter_path(structured):
-    mesh = perturbed(jm.arch(n_medial=11, dtype="float64"), 1.0)
+    mesh = perturbed(jm.templates.arch(n_medial=11, dtype="float64"), 1.0)
     v = jnp.asarray(np.random.default_rng(2).normal(size=mesh.v.shape))
-    f_lad = jm.internal_forces(mesh, mesh.x.T, v.T, structured=True)
-    f_gen = jm.internal_forces(mesh, mesh.x.T, v.T, structured=False)
+    f_lad = internal_forces(mesh, mesh.x.T, v.T, structured=True)
+    f_gen = internal_forces(mesh, mesh.x.T, v.T, structured=False)
     np.testing.assert_allclose(np.asarray(f_lad), np.asarray(f_gen), rtol=0, atol=1e-12)
     a = jm.simulate(mesh, dt=0.05, steps=300, kv=0.2, structured=structured)
     b = jm.simulate(mesh, dt=0.05, steps=300, kv=0.2, structured=not structured)
@@ -82,7 +82,7 @@ def test_ladder_path_equals_scatter_path(structured):
 
 def _energy(mesh, x, v):
     m = dataclasses.replace(mesh, x=x, v=v)
-    return float(jm.spring_energy(m) + jm.kinetic_energy(m))
+    return float(jm.forces.spring_energy(m) + jm.forces.kinetic_energy(m))
 
 
 def test_verlet_energy_bounded_without_damping_and_decreasing_with_damping(small_ribbon):
@@ -141,10 +141,10 @@ def test_rotation_force_rotates_preserving_lengths(sign):
 def test_user_force_two_springs_in_series():
     # one spring, node 0 fixed; a mouse spring of stiffness ku pulls node 1 toward p.
     ks, ku, r = 4.0, 1.0, 10.0
-    mesh = jm.make_mesh([[0.0, 0.0], [0.0, r]], [[0, 1]], kind=jm.SpringKind.STRETCH, ks=ks, kd=0.5,
+    mesh = jm.mesh.make_mesh([[0.0, 0.0], [0.0, r]], [[0, 1]], kind=jm.SpringKind.STRETCH, ks=ks, kd=0.5,
                         medial=[0, 1], dtype="float64")
     p = np.array([0.0, 30.0])
-    drag = jm.user_force(1, p, stiffness=ku, dtype="float64")
+    drag = jm.forces.user_force(1, p, stiffness=ku, dtype="float64")
     out = jm.simulate(mesh, dt=0.05, steps=4000, kv=0.5, fixed=[0], forces=(drag,))
     # series springs: ks (x - r) = ku (p - x)  ->  x = (ks r + ku p) / (ks + ku)
     expect = (ks * r + ku * p[1]) / (ks + ku)
@@ -152,7 +152,7 @@ def test_user_force_two_springs_in_series():
 
 
 def test_user_force_follows_trajectory():
-    drag = jm.user_force(0, [[0.0, 0.0], [10.0, 20.0]], times=[0.0, 2.0], stiffness=1.0, dtype="float64")
+    drag = jm.forces.user_force(0, [[0.0, 0.0], [10.0, 20.0]], times=[0.0, 2.0], stiffness=1.0, dtype="float64")
     np.testing.assert_allclose(np.asarray(drag.target(1.0)), [5.0, 10.0])
     np.testing.assert_allclose(np.asarray(drag.target(5.0)), [10.0, 20.0])  # held at the end
 
@@ -167,7 +167,7 @@ def test_user_force_follows_trajectory():
         ("forward_euler", 1, [0.02, 0.01, 0.005, 0.0025]),
         ("verlet", 2, [0.04, 0.02, 0.01, 0.005]),
         ("rk4", 4, [0.08, 0.04, 0.02, 0.01]),
-        (jm.ImplicitEuler(solver="dense"), 1, [0.02, 0.01, 0.005, 0.0025]),
+        (jm.integrators.ImplicitEuler(solver="dense"), 1, [0.02, 0.01, 0.005, 0.0025]),
     ],
 )
 def test_convergence_order(name, order, dts):
@@ -252,17 +252,17 @@ def test_no_recompile_on_new_values(small_ribbon):
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_dtype_is_kept(dtype):
     mesh = perturbed(jm.ribbon(n_medial=5, dtype=dtype), 0.5)
-    drag = jm.user_force(0, [[100.0, 100.0]], stiffness=1.0, dtype=dtype)
-    for integ in jm.INTEGRATORS:
+    drag = jm.forces.user_force(0, [[100.0, 100.0]], stiffness=1.0, dtype=dtype)
+    for integ in jm.integrators.INTEGRATORS:
         out = jm.simulate(mesh, dt=0.02, steps=20, integrator=integ, kv=0.1, forces=(drag,))
         assert out.x.dtype == out.v.dtype == jnp.dtype(dtype), integ
 
 
 def test_zero_length_spring_finite_forces_and_gradients():
     x = np.array([[0.0, 0.0], [0.0, 0.0], [0.0, 5.0]])
-    mesh = jm.make_mesh(x, [[0, 1], [1, 2], [0, 2]], kind=0, rest=[1.0, 5.0, 5.0], ks=1.0, kd=0.1,
+    mesh = jm.mesh.make_mesh(x, [[0, 1], [1, 2], [0, 2]], kind=0, rest=[1.0, 5.0, 5.0], ks=1.0, kd=0.1,
                         medial=[0, 1, 2], dtype="float64")
-    f = jm.spring_forces(mesh.x.T, mesh.v.T, mesh.springs, mesh.rest, mesh.ks, mesh.kd)
+    f = jm.forces.spring_forces(mesh.x.T, mesh.v.T, mesh.springs, mesh.rest, mesh.ks, mesh.kd)
     assert bool(jnp.all(jnp.isfinite(f)))
 
     def loss(x0, rest):
@@ -270,7 +270,7 @@ def test_zero_length_spring_finite_forces_and_gradients():
 
     gx, gr = jax.grad(loss, argnums=(0, 1))(mesh.x, mesh.rest)
     assert bool(jnp.all(jnp.isfinite(gx))) and bool(jnp.all(jnp.isfinite(gr)))
-    w2, g = jm.stiffness_mode(mesh)
+    w2, g = jm.stability.stiffness_mode(mesh)
     assert np.isfinite(float(w2)) and np.isfinite(float(g))
 
 
@@ -278,18 +278,18 @@ def test_zero_length_spring_finite_forces_and_gradients():
 # Stability guard
 # ---------------------------------------------------------------------------------------------
 def test_stability_bound_closed_form_for_eq4(small_ribbon):
-    w2, g = jm.stiffness_mode(small_ribbon, kv=0.3)
-    bound = float(jm.stability_bound("euler", w2, g))
+    w2, g = jm.stability.stiffness_mode(small_ribbon, kv=0.3)
+    bound = float(jm.stability.stability_bound("euler", w2, g))
     w2, g = float(w2), float(g)
     np.testing.assert_allclose(bound, (np.sqrt(g * g + 4 * w2) - g) / w2, rtol=1e-9)
     # forward Euler (underdamped): dt < g / w2; undamped forward Euler is never stable
-    np.testing.assert_allclose(float(jm.stability_bound("forward_euler", w2, g)), g / w2, rtol=1e-6)
-    assert float(jm.stability_bound("forward_euler", w2, 0.0)) < 1e-5 / np.sqrt(w2)
-    assert float(jm.stability_bound("implicit_euler", w2, g)) == np.inf
+    np.testing.assert_allclose(float(jm.stability.stability_bound("forward_euler", w2, g)), g / w2, rtol=1e-6)
+    assert float(jm.stability.stability_bound("forward_euler", w2, 0.0)) < 1e-5 / np.sqrt(w2)
+    assert float(jm.stability.stability_bound("implicit_euler", w2, g)) == np.inf
 
 
 def test_power_iteration_matches_dense_eigenvalue():
-    mesh = perturbed(jm.arch(n_medial=12, dtype="float64"), 0.5)
+    mesh = perturbed(jm.templates.arch(n_medial=12, dtype="float64"), 0.5)
     mass = np.random.default_rng(0).uniform(0.5, 2.0, mesh.n_nodes)
     mesh = dataclasses.replace(mesh, mass=jnp.asarray(mass))
     x, sp, ks = np.asarray(mesh.x), np.asarray(mesh.springs), np.asarray(mesh.ks)
@@ -302,7 +302,7 @@ def test_power_iteration_matches_dense_eigenvalue():
             kmat[2 * a:2 * a + 2, 2 * b:2 * b + 2] += s * blk
     minv = np.repeat(1 / np.sqrt(mass), 2)
     top = np.linalg.eigvalsh(minv[:, None] * kmat * minv[None, :]).max()
-    w2, _ = jm.stiffness_mode(mesh)
+    w2, _ = jm.stability.stiffness_mode(mesh)
     np.testing.assert_allclose(float(w2), top, rtol=0.02)
 
 
@@ -311,7 +311,7 @@ def _diverges(base, mesh, integ, dt):
                             raise_on_nonfinite=False, return_info=True)
     amp0 = np.max(np.abs(np.asarray(mesh.x) - np.asarray(base.x)))
     amp = np.max(np.abs(np.asarray(out.x) - np.asarray(base.x)))
-    return int(info.status) == jm.Status.NONFINITE or not amp < 10 * amp0
+    return int(info.status) == jm.stability.Status.NONFINITE or not amp < 10 * amp0
 
 
 @pytest.mark.parametrize("integ", ["euler", "verlet", "rk4", "forward_euler"])
@@ -341,23 +341,23 @@ def test_guard_is_a_status_under_jit(small_ribbon):
         return jm.simulate(m, dt=1.0, steps=10, return_info=True)[1]
 
     info = run(small_ribbon)
-    assert int(info.status) == jm.Status.UNSTABLE_DT
+    assert int(info.status) == jm.stability.Status.UNSTABLE_DT
     assert float(info.dt_bound) < 1.0
     ok = jax.jit(lambda m: jm.simulate(m, dt=0.01, steps=10, return_info=True)[1])(small_ribbon)
-    assert int(ok.status) == jm.Status.OK
+    assert int(ok.status) == jm.stability.Status.OK
 
 
 def test_nonfinite_status_under_jit(small_ribbon):
     info = jax.jit(
         lambda m: jm.simulate(m, dt=1.0, steps=3000, check_stability=False, return_info=True)[1]
     )(perturbed(small_ribbon, 0.5))
-    assert int(info.status) == jm.Status.NONFINITE and int(info.first_nonfinite_step) > 0
+    assert int(info.status) == jm.stability.Status.NONFINITE and int(info.first_nonfinite_step) > 0
 
 
 def test_early_stop_on_tolerance(small_ribbon):
     out, info = jm.simulate(perturbed(small_ribbon, 1.0), dt=0.05, steps=5000, kv=0.5, tol=1e-4,
                             return_info=True)
-    assert int(info.status) == jm.Status.CONVERGED
+    assert int(info.status) == jm.stability.Status.CONVERGED
     assert 0 < int(info.steps_taken) < 5000
     assert float(info.max_speed) < 1e-4
 
@@ -389,7 +389,7 @@ def test_bad_options(small_ribbon, kw, match):
 
 
 def test_rest_ramp_actuation_reaches_scaled_equilibrium(small_ribbon):
-    ramp = jm.RestRamp(small_ribbon.rest, 1.2 * small_ribbon.rest, t0=0.0, t1=5.0)
+    ramp = RestRamp(small_ribbon.rest, 1.2 * small_ribbon.rest, t0=0.0, t1=5.0)
     np.testing.assert_allclose(np.asarray(ramp.rest(0.0)), np.asarray(small_ribbon.rest))
     np.testing.assert_allclose(np.asarray(ramp.rest(2.5)), 1.1 * np.asarray(small_ribbon.rest))  # smoothstep(1/2)
     np.testing.assert_allclose(np.asarray(ramp.rest(9.0)), 1.2 * np.asarray(small_ribbon.rest))
@@ -400,14 +400,14 @@ def test_rest_ramp_actuation_reaches_scaled_equilibrium(small_ribbon):
 
 def test_finite_divergence_is_caught(small_ribbon):
     # a huge, bounded pull flings one node away: the state stays finite but the mesh is torn
-    drag = jm.user_force(0, [[1e7, 1e7]], stiffness=1e3, dtype="float64")
+    drag = jm.forces.user_force(0, [[1e7, 1e7]], stiffness=1e3, dtype="float64")
     with pytest.raises(jm.NonFiniteError, match="diverged"):
         jm.simulate(small_ribbon, dt=0.001, steps=2000, forces=(drag,))
     _, info = jm.simulate(small_ribbon, dt=0.001, steps=2000, forces=(drag,), return_info=True,
                           raise_on_nonfinite=False)
-    assert int(info.status) == jm.Status.DIVERGED
+    assert int(info.status) == jm.stability.Status.DIVERGED
     _, ok = jm.simulate(perturbed(small_ribbon, 1.0), dt=0.05, steps=200, kv=0.5, return_info=True)
-    assert int(ok.status) == jm.Status.OK
+    assert int(ok.status) == jm.stability.Status.OK
 
 
 def test_integrator_base_class_is_abstract():
@@ -416,10 +416,10 @@ def test_integrator_base_class_is_abstract():
     from jaxmesh.integrators import State
 
     with pytest.raises(TypeError, match="abstract"):
-        jm.Integrator()
+        jm.integrators.Integrator()
 
     @dc.dataclass(frozen=True)
-    class NoBound(jm.Integrator):
+    class NoBound(jm.integrators.Integrator):
         def step(self, accel, state, t, dt):
             return state
 
@@ -427,7 +427,7 @@ def test_integrator_base_class_is_abstract():
         NoBound()
 
     @dc.dataclass(frozen=True)
-    class MyEuler(jm.Integrator):  # a user's own integrator: eq. 4 written again
+    class MyEuler(jm.integrators.Integrator):  # a user's own integrator: eq. 4 written again
         name = "my_euler"
 
         def step(self, accel, state, t, dt):
@@ -435,7 +435,7 @@ def test_integrator_base_class_is_abstract():
             return State(state.x + v * dt, v)
 
         def amplification(self, w2, g, dt):
-            return jm.Euler().amplification(w2, g, dt)
+            return jm.integrators.Euler().amplification(w2, g, dt)
 
     mesh = jm.ribbon(n_medial=5, length=40.0, width=10.0)
     mesh = dataclasses.replace(mesh, rest=mesh.rest * 1.1)

@@ -17,9 +17,9 @@ from jaxmesh.metrics import dice
 
 def test_configs_share_the_image_energy_and_pose_grid():
     for cls in (jm.DynamicConfig, jm.GradientConfig):
-        assert issubclass(cls, jm.ImageEnergyConfig) and issubclass(cls, jm.PoseGridConfig)
-        assert issubclass(cls, jm.FitConfig)
-    names = {f.name for f in dataclasses.fields(jm.ImageEnergyConfig)}
+        assert issubclass(cls, jm.fitting.ImageEnergyConfig) and issubclass(cls, jm.fitting.PoseGridConfig)
+        assert issubclass(cls, jm.fitting.FitConfig)
+    names = {f.name for f in dataclasses.fields(jm.fitting.ImageEnergyConfig)}
     assert "n_medial" not in names and "shift" not in names  # the image energy holds only the image energy
     grid = jm.DynamicConfig(shift=4.0, shift_step=4.0, angles=(0.0, 5.0), scales=(1.0,)).coarse_grid()
     assert grid.shape == (3 * 3 * 2 * 1, 4)
@@ -48,15 +48,15 @@ def test_the_pre_1_0_option_names_are_gone(cls, old):
         cls(**{old: 0.05})
     with pytest.raises(ValueError, match=rf"unknown .*'{old}'"):
         cls.resolve(None, "segment option", **{old: 0.05})
-    assert not hasattr(jm.ModelSchedule(), "levels") and not hasattr(jm, "shape_model")
+    assert not hasattr(jm.fitting.ModelSchedule(), "levels") and not hasattr(jm, "shape_model")
     with pytest.raises(TypeError):
-        jm.Stage(name="deform", sigma=2.0, steps=10, status="OK", energy=0.0)["status"]  # attributes only
+        jm.fitting.Stage(name="deform", sigma=2.0, steps=10, status="OK", energy=0.0)["status"]  # attributes only
     with pytest.raises(ValueError, match="mode_bound=-1"):
         jm.DynamicConfig(mode_bound=-1.0)
 
 
 def test_stage_is_typed():
-    st = jm.Stage(name="deform", sigma=2.0, steps=10, status="CONVERGED", energy=-3.0, details=dict(modes=4))
+    st = jm.fitting.Stage(name="deform", sigma=2.0, steps=10, status="CONVERGED", energy=-3.0, details=dict(modes=4))
     assert st.name == "deform" and st.details["modes"] == 4 and st.status == "CONVERGED"
 
 

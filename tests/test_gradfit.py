@@ -16,9 +16,9 @@ from jaxmesh.metrics import dice
 
 
 def _deformed_rest(mesh):
-    c = jm.medial_point(mesh, 0.5)
+    c = jm.operators.medial_point(mesh, 0.5)
     m = jm.bulge(mesh, center=c, radius=30.0, amplitude=1.4)
-    return jm.bend(m, center=jm.medial_point(mesh, 0.3), radius=30.0, amplitude=1.25).rest
+    return jm.bend(m, center=jm.operators.medial_point(mesh, 0.3), radius=30.0, amplitude=1.25).rest
 
 
 @pytest.fixture(scope="module")

@@ -283,7 +283,7 @@ def test_flip_and_anterior_leave_every_number_unchanged(mni):
     # a mirrored mesh with the mirrored anterior: the same numbers (to rounding)
     mesh = jm.mesh_from_mask(ref, n_medial=30)
     x = np.asarray(mesh.x)
-    mirrored = jm.from_medial(*(np.stack([x[i][:, 0], w - 1 - x[i][:, 1]], 1) for i in
+    mirrored = jm.templates.from_medial(*(np.stack([x[i][:, 0], w - 1 - x[i][:, 1]], 1) for i in
                                 (np.asarray(mesh.medial), np.asarray(mesh.right), np.asarray(mesh.left))))
     ma, mb = measure(mesh, pixel_mm=1.0).csv_row(), measure(mirrored, pixel_mm=1.0, anterior="left").csv_row()
     for k, v in ma.items():

@@ -51,7 +51,7 @@ def test_angle_zero_left_is_above():
 
 
 def test_arch_curves_toward_left_and_cc_orientation():
-    m = jm.arch(n_medial=15, bend=np.pi / 2, angle=np.pi, dtype="float64")
+    m = jm.templates.arch(n_medial=15, bend=np.pi / 2, angle=np.pi, dtype="float64")
     x = np.asarray(m.x)
     med = x[np.asarray(m.medial)]
     # angle = pi: axis runs toward -col and arches up (midpoint above the ends: smaller row)
@@ -63,11 +63,11 @@ def test_arch_curves_toward_left_and_cc_orientation():
     np.testing.assert_allclose(np.sum(np.linalg.norm(np.diff(med, axis=0), axis=1)), 200.0, rtol=2e-3)
 
 
-@pytest.mark.parametrize("name", sorted(jm.STRUCTURES))
+@pytest.mark.parametrize("name", sorted(jm.templates.STRUCTURES))
 def test_structures_of_fig1(name):
     m = jm.ribbon(n_medial=6, structure=name)
     present = set(np.unique(np.asarray(m.kind)).tolist())
-    assert present == {int(k) for k in jm.STRUCTURES[name]}
+    assert present == {int(k) for k in jm.templates.STRUCTURES[name]}
 
 
 def test_template_defaults_documented():
@@ -106,7 +106,7 @@ def _fields(m):
     ],
 )
 def test_validation_names_the_field(change, match):
-    base = jm.make_mesh(np.array([[0.0, 0.0], [0.0, 1.0], [1.0, 1.0]]), [[0, 1], [1, 2]], kind=0,
+    base = jm.mesh.make_mesh(np.array([[0.0, 0.0], [0.0, 1.0], [1.0, 1.0]]), [[0, 1], [1, 2]], kind=0,
                         medial=[0, 1, 2])
     with pytest.raises(ValueError, match=match):
         dataclasses.replace(base, **change)
@@ -152,7 +152,7 @@ def test_jax_rebuilds_a_mesh_without_checks_but_construction_still_checks():
 
 
 def test_mesh_json_roundtrip(tmp_path):
-    m = jm.arch(n_medial=8, dtype="float64")
+    m = jm.templates.arch(n_medial=8, dtype="float64")
     p = jm.save_mesh(tmp_path / "mesh.json", m, meta={"source": "test"})
     obj = json.loads(p.read_text())
     assert obj["version"] == 1 and obj["format"] == "jaxmesh.mesh"

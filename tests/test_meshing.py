@@ -66,7 +66,7 @@ def ellipse(shape=(64, 96), center=(32.0, 48.0), axes=(12.0, 36.0), angle=0.0):
 
 
 def arch_mask(n=41, shape=(96, 128)):
-    m = jm.arch(n_medial=n, length=120.0, width=14.0, bend=np.pi * 0.8, center=(50.0, 64.0), dtype="float64")
+    m = jm.templates.arch(n_medial=n, length=120.0, width=14.0, bend=np.pi * 0.8, center=(50.0, 64.0), dtype="float64")
     return jm.rasterize(m, shape)
 
 
@@ -95,10 +95,10 @@ def mni0():
 def test_rasterize_matches_pnpoly_reference():
     rng = np.random.default_rng(0)
     for k in range(4):
-        mesh = jm.arch(n_medial=9 + 4 * k, length=60.0 + 10 * k, width=12.0, bend=1.0 + 0.5 * k,
+        mesh = jm.templates.arch(n_medial=9 + 4 * k, length=60.0 + 10 * k, width=12.0, bend=1.0 + 0.5 * k,
                        center=(40.3, 50.7), angle=0.3 * k, dtype="float64")
         x = np.asarray(mesh.x) + rng.normal(scale=0.7, size=mesh.x.shape)
-        mesh = jm.make_mesh(x, mesh.springs, kind=mesh.kind, medial=mesh.medial, left=mesh.left, right=mesh.right,
+        mesh = jm.mesh.make_mesh(x, mesh.springs, kind=mesh.kind, medial=mesh.medial, left=mesh.left, right=mesh.right,
                             dtype="float64")
         shape = (80, 100)
         got = jm.rasterize(mesh, shape)
@@ -160,7 +160,7 @@ def test_2mm_mni_cc_meshes_at_30_nodes():
         mask = load_mni_slice(x, resolution=2)[1]
         mesh, info = jm.mesh_from_mask(mask, n_medial=30, return_info=True)
         assert 30 <= info.geometry.length <= 60  # about 35-50 px: the CC is ~75-95 mm along its axis
-        assert mesh.layout == jm.Ladder(30, tuple(jm.SpringKind))
+        assert mesh.layout == jm.mesh.Ladder(30, tuple(jm.SpringKind))
 
 
 def test_boundary_nodes_on_the_half_iso_contour(mni0):

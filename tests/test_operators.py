@@ -11,6 +11,8 @@ import pytest
 from conftest import perturbed
 
 import jaxmesh as jm
+from jaxmesh.simulate import internal_forces
+from jaxmesh.templates import arch
 
 C = (50.0, 50.0)
 STEPS = 2000  # one compiled actuation program for every geometry test below
@@ -28,7 +30,7 @@ def random_mesh(seed=0, n=24, s=70):
     pairs = np.array(list(itertools.combinations(range(n), 2)))
     springs = pairs[rng.choice(len(pairs), size=s, replace=False)]
     rest = rng.uniform(2.0, 30.0, size=s)
-    return jm.make_mesh(x, springs, kind=0, rest=rest, medial=np.arange(n), dtype="float64")
+    return jm.mesh.make_mesh(x, springs, kind=0, rest=rest, medial=np.arange(n), dtype="float64")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -152,7 +154,7 @@ def test_eq6_local_scale_and_scale_match_numpy(seed):
 @pytest.mark.parametrize("k", [0.6, 1.7])
 def test_eq7_8_bend_matches_numpy(k):
     # a curved, jittered ladder: no ties in the closest medial segment, both sides populated
-    mesh = perturbed(jm.arch(n_medial=9, length=90.0, width=20.0, bend=1.0, center=C, dtype="float64"), 0.7, 3)
+    mesh = perturbed(arch(n_medial=9, length=90.0, width=20.0, bend=1.0, center=C, dtype="float64"), 0.7, 3)
     c = np.asarray(mesh.x[4]) + np.array([3.0, -2.0])
     got = jm.bend(mesh, center=c, radius=30.0, amplitude=k).rest
     want = np_eq7_8(mesh, c, 30.0, k)
@@ -162,7 +164,7 @@ def test_eq7_8_bend_matches_numpy(k):
 
 
 def test_eq9_10_taper_matches_numpy():
-    mesh = perturbed(jm.arch(n_medial=9, length=90.0, width=20.0, bend=0.8, center=C, dtype="float64"), 0.7, 4)
+    mesh = perturbed(arch(n_medial=9, length=90.0, width=20.0, bend=0.8, center=C, dtype="float64"), 0.7, 4)
     c, d = np.array([49.0, 52.0]), np.array([0.3, 1.0])
     got = jm.taper(mesh, center=c, radius=35.0, amplitude=1.8, direction=d).rest
     np.testing.assert_allclose(np.asarray(got), np_eq9_10(mesh, c, 35.0, 1.8, d), rtol=1e-12)
@@ -187,7 +189,7 @@ def _ops(c, r=20.0):
 def test_springs_outside_every_region_are_untouched(rib, name):
     c = np.asarray(rib.x[rib.medial[2]])
     out = _ops(c, 12.0)[name](rib, 1.7)
-    inside = np.asarray(jm.region_mask(rib, c, 12.0))
+    inside = np.asarray(jm.operators.region_mask(rib, c, 12.0))
     assert 0 < inside.sum() < len(inside)
     np.testing.assert_array_equal(np.asarray(out.rest)[~inside], np.asarray(rib.rest)[~inside])  # bit for bit
     assert np.any(np.asarray(out.rest)[inside] != np.asarray(rib.rest)[inside])
@@ -200,9 +202,9 @@ def test_region_rule_one_endpoint_inside_and_clamp_beyond_r():
     # spring 0: node 0 inside the region, midpoint outside R -> affected, but (1 - d/R) clamps to 0;
     # spring 1: both nodes outside -> untouched; spring 2: midpoint inside -> changed.
     x = [[0.0, 9.0], [0.0, 30.0], [0.0, 40.0], [0.0, 60.0], [0.0, -3.0], [0.0, 5.0]]
-    mesh = jm.make_mesh(x, [[0, 1], [2, 3], [4, 5]], kind=0, medial=range(6), dtype="float64")
+    mesh = jm.mesh.make_mesh(x, [[0, 1], [2, 3], [4, 5]], kind=0, medial=range(6), dtype="float64")
     out = jm.bulge(mesh, center=(0.0, 0.0), radius=10.0, amplitude=2.0)
-    assert np.asarray(jm.region_mask(mesh, (0.0, 0.0), 10.0)).tolist() == [True, False, True]
+    assert np.asarray(jm.operators.region_mask(mesh, (0.0, 0.0), 10.0)).tolist() == [True, False, True]
     np.testing.assert_array_equal(np.asarray(out.rest)[:2], np.asarray(mesh.rest)[:2])
     # spring 2: midpoint at d = 1, pointing radially (theta = 0): factor (1 - 1/10)(2 - 1) + 1
     np.testing.assert_allclose(float(out.rest[2]), 1.9 * 8.0, rtol=1e-12)
@@ -356,7 +358,7 @@ def test_extreme_bend_and_taper_reach_finite_equilibrium(rib, name, k):
     out = _equilibrium(rib, target)
     assert np.all(np.isfinite(np.asarray(out.x)))
     # an equilibrium: the internal forces (eq. 2) nearly vanish
-    f = jm.internal_forces(out, out.x.T, jnp.zeros_like(out.x.T))
+    f = internal_forces(out, out.x.T, jnp.zeros_like(out.x.T))
     assert float(jnp.max(jnp.abs(f))) < 1e-2
     assert np.max(np.abs(np.asarray(out.x) - np.asarray(rib.x))) > 1.0  # it did deform
 

@@ -505,7 +505,7 @@ def test_relax_k_reg_sets_the_region_term_of_the_relaxation_only(monkeypatch):
     real = rx.settle
 
     def spy(mesh, term, cfg, **kw):
-        region = [t for t in term.terms if isinstance(t, jm.RegionForce)]
+        region = [t for t in term.terms if isinstance(t, jm.image.RegionForce)]
         seen.append((kw["name"], abs(float(region[0].k_reg))))  # k_reg times the polarity
         return real(mesh, term, cfg, **kw)
 

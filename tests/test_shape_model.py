@@ -194,14 +194,14 @@ def test_known_regional_variations_land_in_the_right_models():
 
 def test_scale_alignment_removes_a_pure_global_scaling(mni_meshes):
     one = mni_meshes[0]
-    scaled = [jm.transform_mesh(one, scale=s, translation=(3.0 * s, -2.0)) for s in (0.5, 0.8, 1.0, 1.7)]
+    scaled = [jm.transforms.transform_mesh(one, scale=s, translation=(3.0 * s, -2.0)) for s in (0.5, 0.8, 1.0, 1.7)]
     model = jm.ShapeModel.fit(scaled)
     assert all(mdl.n_modes == 0 for mdl in model.models.values())  # no variance at all
     np.testing.assert_allclose(model.mean_lengths, np_normalised(one, M), rtol=1e-12)
     # and a population with random per-sample scales gives the model of the unscaled population
     rng = np.random.default_rng(3)
     a = jm.ShapeModel.fit(mni_meshes)
-    b = jm.ShapeModel.fit([jm.transform_mesh(mh, scale=float(rng.uniform(0.5, 2.0))) for mh in mni_meshes])
+    b = jm.ShapeModel.fit([jm.transforms.transform_mesh(mh, scale=float(rng.uniform(0.5, 2.0))) for mh in mni_meshes])
     np.testing.assert_allclose(b.mean_lengths, a.mean_lengths, rtol=1e-10)
     np.testing.assert_allclose(b.mean_shape, a.mean_shape, atol=1e-10)
     for key in a.models:
@@ -211,11 +211,11 @@ def test_scale_alignment_removes_a_pure_global_scaling(mni_meshes):
 def test_model_unchanged_by_rigid_motions_of_meshes_exactly(mni_meshes):
     a = jm.ShapeModel.fit(mni_meshes)
     ang = np.deg2rad(25.0)
-    b = jm.ShapeModel.fit([jm.transform_mesh(mh, angle=ang, translation=(7.0, -4.0)) for mh in mni_meshes])
+    b = jm.ShapeModel.fit([jm.transforms.transform_mesh(mh, angle=ang, translation=(7.0, -4.0)) for mh in mni_meshes])
     np.testing.assert_allclose(b.mean_lengths, a.mean_lengths, rtol=1e-10)
     for key in a.models:
         np.testing.assert_allclose(b[key].eigenvalues, a[key].eigenvalues, rtol=1e-6, atol=1e-18)
-    rot = np.asarray(jm.rotation_matrix(ang))
+    rot = np.asarray(jm.geometry.rotation_matrix(ang))
     np.testing.assert_allclose(b.mean_shape, a.mean_shape @ rot.T, atol=1e-9)  # the mean follows the rotation
 
 
@@ -244,7 +244,7 @@ def test_model_unchanged_when_the_masks_are_rotated_and_translated(angle, shift)
         assert abs(ka.modes[:, 0] @ kb.modes[:, 0]) > 0.95
     s, _, _, ang = sm.similarity_fit(a.mean_shape, b.mean_shape)  # the mean shape turns with the masks
     assert abs(np.rad2deg(ang) - angle) < 1.0 and abs(s - 1) < 0.01
-    x = s * a.mean_shape @ np.asarray(jm.rotation_matrix(ang)).T
+    x = s * a.mean_shape @ np.asarray(jm.geometry.rotation_matrix(ang)).T
     assert np.sqrt(np.mean(np.sum((x - b.mean_shape) ** 2, axis=1))) < 0.01  # of the unit medial length
 
 
@@ -274,7 +274,7 @@ def test_degenerate_modes_dropped_and_prior_never_divides_by_zero():
 def test_implied_geometry_matches_a_plain_numpy_construction(mni_model):
     sign, phl, phr = mni_model.reference_angles
     ms = mni_model.mean_shape
-    sp = np.asarray(jm.from_medial(ms[:M], ms[M:2 * M], ms[2 * M:]).springs)
+    sp = np.asarray(jm.templates.from_medial(ms[:M], ms[M:2 * M], ms[2 * M:]).springs)
     r = np.linalg.norm(ms[sp[:, 0]] - ms[sp[:, 1]], axis=1)[: 4 * M - 3]  # lengths (not aligned)
     x = np.asarray(sm.implied_positions(jnp.asarray(r), jnp.asarray(sign), jnp.asarray(phl), jnp.asarray(phr)))
     # plain numpy, node by node: the law of cosines gives each turn (tau = pi - alpha = 2 arcsin sqrt(h),
@@ -357,7 +357,7 @@ def test_mode_one_at_plus_two_sigma_changes_only_that_models_springs(mni_model, 
 
 
 def _springs():
-    return np.asarray(jm.from_medial(np.zeros((M, 2)) + np.arange(M)[:, None], np.zeros((M, 2)),
+    return np.asarray(jm.templates.from_medial(np.zeros((M, 2)) + np.arange(M)[:, None], np.zeros((M, 2)),
                                      np.ones((M, 2))).springs)
 
 
@@ -390,7 +390,7 @@ def test_rest_lengths_is_pure_jittable_and_differentiable(mni_model):
     sl = sm.def_slices(M)
     arches = []
     for t, wd in ((3.0, 20.0), (3.3, 22.0), (2.7, 19.0), (3.1, 18.0), (2.9, 23.0), (3.2, 21.0)):
-        a = jm.arch(n_medial=M, length=120.0, width=wd, bend=t, dtype="float64")
+        a = jm.templates.arch(n_medial=M, length=120.0, width=wd, bend=t, dtype="float64")
         r = np.asarray(a.rest).copy()
         ratio = r[sl["B"]] / (r[sl["S"]][:-1] + r[sl["S"]][1:])
         for d in ("S", "TL", "TR"):
@@ -633,7 +633,8 @@ def test_projected_dynamics_projects_clips_and_sets_rest_lengths(mni_model):
     placed = mni_model.place(mni_model.template_mesh(95.0 * mni_model.mean_shape, np.ones(len(_springs())),
                                                      dtype="float64"))
     tip = np.asarray(placed.mesh.x)[M - 1]
-    pull = jm.user_force(M - 1, [tip + np.array([0.0, -25.0])], stiffness=2.0, dtype="float64")  # stretch it hard
+    pull = jm.forces.user_force(M - 1, [tip + np.array([0.0, -25.0])], stiffness=2.0,
+                                dtype="float64")  # stretch it hard
     # level 1 active, level 0's deviation (of the placed shape) frozen in the offset, as the fit does
     w0 = mni_model.encode(np.asarray(placed.mesh.lengths()))
     offset = mni_model.decode({k: v for k, v in w0.items() if mni_model[k].level == 0})
@@ -653,9 +654,9 @@ def test_projected_dynamics_projects_clips_and_sets_rest_lengths(mni_model):
 
 def test_model_schedule_errors(mni0, mni_model):
     with pytest.raises(ValueError, match="project_every=0"):
-        jm.ModelSchedule(project_every=0)
+        jm.fitting.ModelSchedule(project_every=0)
     with pytest.raises(ValueError, match="relax='soft'"):
-        jm.ModelSchedule(relax="soft")
+        jm.fitting.ModelSchedule(relax="soft")
     with pytest.raises(ValueError, match="model=3"):
         segment(mni0[0], mni0[1], model=3)
 

@@ -93,7 +93,7 @@ def test_study_covers_the_axes_and_writes_tables(quick_study):
     for word in ("stiffness", "time step", "mass", "operator", "degenerate", "mesh size", "images", "image force",
                  "rollouts"):
         assert any(word in a for a in axes), word
-    for integ in jm.INTEGRATORS:
+    for integ in jm.integrators.INTEGRATORS:
         assert integ in md
     assert "| k_ext \\ sigma (px) |" in md and "**Messages**" in md
     roll = [c for r, i, d, c in _cells(data) if "rollout" in r["axis"]]
@@ -111,7 +111,7 @@ def _well(k_ext, b=0.01, a=12.0, shape=(40, 64), c0=32.0):
     field = image_potential(img, sigma=0.0, normalize=False, dtype="float64")
     # a two-node mesh joined by a negligible spring; both nodes feel the image force
     x = np.array([[20.0, c0 + 2.0], [20.0, c0 - 3.0]])
-    mesh = jm.make_mesh(x, [[0, 1]], kind=jm.SpringKind.STRETCH, ks=1e-9, kd=0.0, medial=[0, 1], dtype="float64")
+    mesh = jm.mesh.make_mesh(x, [[0, 1]], kind=jm.SpringKind.STRETCH, ks=1e-9, kd=0.0, medial=[0, 1], dtype="float64")
     return mesh, EdgeForce.create(field, mesh, k_ext=k_ext, nodes=[0, 1])
 
 
@@ -264,7 +264,7 @@ def _bar_scene(k_ext, sigma, dtype="float64"):
 
 
 def _total_energy(mesh, term):
-    return float(jm.spring_energy(mesh) + jm.kinetic_energy(mesh) + term.energy(mesh.x.T))
+    return float(jm.forces.spring_energy(mesh) + jm.forces.kinetic_energy(mesh) + term.energy(mesh.x.T))
 
 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
@@ -275,18 +275,18 @@ def test_stiff_image_force_is_refused_not_silent(dtype):
     out, info = jm.simulate(mesh, dt=0.05, steps=2000, kv=1.0, forces=(term,), return_info=True,
                             check_stability=False, raise_on_nonfinite=False)
     assert _total_energy(out, term) > _total_energy(mesh, term) + 100.0
-    assert int(info.status) == jm.Status.ENERGY_GAIN
+    assert int(info.status) == jm.stability.Status.ENERGY_GAIN
     with pytest.raises(ValueError, match=r"dt=0\.05 exceeds the stability bound .* the force terms add stiffness"):
         jm.simulate(mesh, dt=0.05, steps=2000, kv=1.0, forces=(term,))
     # under a transformation the bound (with the image stiffness) is computed in the graph, and the
     # status says so (or, when the energy has already grown, that symptom, as NONFINITE would be)
     info = jax.jit(lambda m: jm.simulate(m, dt=0.05, steps=20, kv=1.0, forces=(term,), return_info=True)[1])(mesh)
     assert float(info.dt_bound) < 0.05
-    assert int(info.status) in (jm.Status.UNSTABLE_DT, jm.Status.ENERGY_GAIN)
+    assert int(info.status) in (jm.stability.Status.UNSTABLE_DT, jm.stability.Status.ENERGY_GAIN)
     # a moderate k_ext is accepted, and settles
     mesh, term = _bar_scene(10.0, 2.0, dtype)
     out, info = jm.simulate(mesh, dt=0.05, steps=2000, kv=1.0, forces=(term,), return_info=True)
-    assert int(info.status) == jm.Status.OK and float(info.max_speed) < 1e-3
+    assert int(info.status) == jm.stability.Status.OK and float(info.max_speed) < 1e-3
 
 
 def test_composite_terms_contribute_their_parts():
@@ -308,9 +308,9 @@ def test_composite_terms_contribute_their_parts():
 
 def test_user_force_stiffness_enters_the_bound():
     ks, ku = 4.0, 50.0
-    mesh = jm.make_mesh([[0.0, 0.0], [0.0, 10.0]], [[0, 1]], kind=jm.SpringKind.STRETCH, ks=ks, kd=0.0,
+    mesh = jm.mesh.make_mesh([[0.0, 0.0], [0.0, 10.0]], [[0, 1]], kind=jm.SpringKind.STRETCH, ks=ks, kd=0.0,
                         medial=[0, 1], dtype="float64")
-    drag = jm.user_force(1, [0.0, 30.0], stiffness=ku, dtype="float64")
+    drag = jm.forces.user_force(1, [0.0, 30.0], stiffness=ku, dtype="float64")
     _, info = jm.simulate(mesh, dt=1e-3, steps=1, fixed=[0], forces=(drag,), return_info=True)
     # node 1 alone (node 0 fixed): w^2 = (ks + ku) / m along the spring; eq. 4 undamped: dt < 2 / w
     np.testing.assert_allclose(float(info.dt_bound), 2.0 / np.sqrt(ks + ku), rtol=1e-4)
@@ -331,16 +331,17 @@ def test_implicit_euler_energy_gain_is_reported():
     _, info = jm.simulate(mesh, dt=0.05, steps=50, kv=1.0, forces=(term,), integrator="implicit_euler",
                           return_info=True, raise_on_nonfinite=False)
     e0, e1 = np.asarray(info.energy)
-    assert int(info.status) == jm.Status.ENERGY_GAIN and e1 > e0
+    assert int(info.status) == jm.stability.Status.ENERGY_GAIN and e1 > e0
     # an independent count of the energies agrees with the reported ones
     np.testing.assert_allclose(e0, _total_energy(mesh, term), rtol=1e-9)
     # a spring scene at a large step stays quiet, its energy reported and falling
     shaken = dataclasses.replace(mesh, x=mesh.x + 1.0)
     _, ok = jm.simulate(jm.bulge(shaken, center=(64.0, 64.0), radius=30.0, amplitude=2.0), dt=1.0, steps=50,
                         kv=0.5, integrator="implicit_euler", return_info=True)
-    assert int(ok.status) == jm.Status.OK and np.asarray(ok.energy)[1] < np.asarray(ok.energy)[0]
+    assert int(ok.status) == jm.stability.Status.OK and np.asarray(ok.energy)[1] < np.asarray(ok.energy)[0]
     # a scene with a force that has no energy (a user force) is not energy-checked
-    _, ex = jm.simulate(mesh, dt=0.05, steps=5, kv=1.0, forces=(jm.user_force(0, [60.0, 20.0]),), return_info=True)
+    _, ex = jm.simulate(mesh, dt=0.05, steps=5, kv=1.0, forces=(jm.forces.user_force(0, [60.0, 20.0]),),
+                        return_info=True)
     assert ex.energy is None
 
 
@@ -348,11 +349,11 @@ def test_divergence_check_is_relative_to_the_starting_size():
     mesh = jm.ribbon(n_medial=7, length=60.0, width=16.0, dtype="float64")
     tiny = jm.scale(mesh, factor=0.01)  # rest lengths 1% of the lengths: far from rest, not diverged
     out, info = jm.simulate(tiny, dt=0.05, steps=1, kv=0.5, return_info=True)
-    assert int(info.status) == jm.Status.OK
+    assert int(info.status) == jm.stability.Status.OK
     # it shrinks toward its rest lengths (crumpling, as any 100x shrink does), and is not flagged on the way
     out, info = jm.simulate(tiny, dt=0.05, steps=3000, kv=0.5, return_info=True)
-    assert int(info.status) == jm.Status.OK
-    assert float(jm.spring_energy(out)) < 1e-3 * float(jm.spring_energy(tiny))
+    assert int(info.status) == jm.stability.Status.OK
+    assert float(jm.forces.spring_energy(out)) < 1e-3 * float(jm.forces.spring_energy(tiny))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -431,4 +432,4 @@ def test_energy_check_ignores_rounding_noise_at_rest():
     mesh = dataclasses.replace(mesh, x=mesh.x + 0.3)
     for kv in (None, 0.0, 0.5):
         _, info = jm.simulate(mesh, dt=0.05, steps=2000, kv=kv, return_info=True)
-        assert int(info.status) in (jm.Status.OK, jm.Status.CONVERGED)
+        assert int(info.status) in (jm.stability.Status.OK, jm.stability.Status.CONVERGED)

@@ -47,7 +47,7 @@ def _short():
     """A 60 x 14 px ribbon in the middle of a 90 x 140 image."""
     mesh = jm.ribbon(n_medial=12, length=60.0, width=14.0, dtype="float64")
     shift = np.array([45.0, 70.0]) - np.asarray(mesh.x).mean(axis=0)
-    return jm.transform_mesh(mesh, translation=tuple(shift))
+    return jm.transforms.transform_mesh(mesh, translation=tuple(shift))
 
 
 def _long_object(short):

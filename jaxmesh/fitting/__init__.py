@@ -28,3 +28,9 @@ from .gradient import preset_config as preset_config
 from .model_dynamic import ModelSchedule as ModelSchedule
 from .model_dynamic import segment_with_model as segment_with_model
 from .segment import segment as segment
+
+__all__ = [
+    "DynamicConfig", "FitConfig", "GradientConfig", "ImageEnergyConfig", "ModelSchedule", "OperatorSpec", "PRESETS",
+    "PoseGridConfig", "SegmentInfo", "Stage", "fit_batch", "fit_gradient", "preset_config", "segment",
+    "segment_with_model",
+]

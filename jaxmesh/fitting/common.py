@@ -493,7 +493,7 @@ def grid_energies(term, x0, c0, qs):
     return jax.vmap(lambda q: energy(pose_transform(x0, c0, q)))(qs)
 
 
-#: The init's own contrast (:func:`jaxmesh.estimate_polarity`) decides the polarity unless the
+#: The init's own contrast (:func:`jaxmesh.image.estimate_polarity`) decides the polarity unless the
 #: opposite polarity's best grid energy is lower by more than this fraction of it. Near ties
 #: happen where a dark band borders the bright object (the CC's lower edge is also the upper edge
 #: of the dark band below it). Tuned on dev (every dev case and start of ``experiments/splits.py``,

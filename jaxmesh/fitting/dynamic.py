@@ -78,7 +78,7 @@ class DynamicConfig(FitConfig, DynamicsConfig):
     n_medial, sigmas, image_term, polarity, k_ext, k_reg, spacing, shift, shift_step, angles, scales, pixel_mm
         The mesh, the image energy and the pose grid (:class:`jaxmesh.fitting.common.FitConfig`).
     model_levels, model_modes, mode_bound
-        The shape model's active modes, when a model is given (:func:`jaxmesh.segment_with_model`).
+        The shape model's active modes, when a model is given (:func:`jaxmesh.fitting.segment_with_model`).
     dt, kv, steps, speed_tol, integrator
         The guarded dynamics of the deformation stages (:class:`jaxmesh.fitting.common.DynamicsConfig`).
     relax_ks, relax_shear_ks, relax_rounds, relax_bound, relax_k_reg

@@ -123,7 +123,7 @@ def projected_dynamics(mesh, term, basis, dt, kv, bound, *, project_every, round
         Clipped weights after each round.
     log_scale : (rounds,) float
     status : (rounds,) int
-        :class:`jaxmesh.Status` of each round's simulation.
+        :class:`jaxmesh.stability.Status` of each round's simulation.
     """
     m = basis.n_medial
 

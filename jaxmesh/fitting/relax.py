@@ -68,7 +68,7 @@ def guard_dt(mesh, term, cfg) -> float:
 def run_guarded(run: Callable[[float], tuple], mesh, term, cfg, *, name: str, sigma, dt: float | None = None):
     """Run ``run(dt) -> (mesh, status, steps)`` under the stability guard, halving dt on a caught step.
 
-    ``status`` is the :class:`jaxmesh.Status` code of the run (the worst of its parts). ``dt``: the
+    ``status`` is the :class:`jaxmesh.stability.Status` code of the run (the worst of its parts). ``dt``: the
     first try's time step when the caller knows the scene's bound (default :func:`guard_dt`).
     Returns ``(mesh, dt, status name, steps)``; the name says how often dt was halved. An energy gain
     that persists through every halving, in a run that stays finite and bounded, is not a

@@ -34,10 +34,10 @@ def segment(image, init_mask, *, method: str = "dynamic", model=None, config=Non
     method : str
         ``"dynamic"``: the physics of the paper (:mod:`jaxmesh.fitting.dynamic`);
         ``"gradient"``: autodiff of the boundary energy with optax
-        (:func:`jaxmesh.fit_gradient`; ``config`` is then a :class:`jaxmesh.GradientConfig`).
+        (:func:`jaxmesh.fitting.fit_gradient`; ``config`` is then a :class:`jaxmesh.GradientConfig`).
     model : jm.ShapeModel, path or None
         A statistical shape model (or its file). With ``method="dynamic"`` the fit follows
-        the paper's model-driven schedule (:func:`jaxmesh.segment_with_model`); with
+        the paper's model-driven schedule (:func:`jaxmesh.fitting.segment_with_model`); with
         ``"gradient"`` its modes are fitted. ``n_medial`` is the model's.
     config : DynamicConfig, GradientConfig or None
         All options; ``**options`` override single fields (e.g. ``k_ext=30``, ``pixel_mm=2.0``).

@@ -89,7 +89,7 @@ def with_standard_thickness(mesh: Mesh, profile=None) -> Mesh:
     Mesh
         The same medial nodes; each boundary node at ``origin +- h * length`` along the chain's normal (central
         differences; the origin is the node, the end ones half-way to their neighbour), ``h`` the profile
-        interpolated at the node's arc fraction; springs, stiffness and masses of :func:`jaxmesh.from_medial`
+        interpolated at the node's arc fraction; springs, stiffness and masses of :func:`jaxmesh.templates.from_medial`
         (those of :func:`jaxmesh.mesh_from_mask`).
     """
     s0, left0, right0 = standard_profile() if profile is None else (np.asarray(p, np.float64) for p in profile)

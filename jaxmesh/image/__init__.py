@@ -64,3 +64,10 @@ from .terms import PolygonEdgeForce as PolygonEdgeForce
 from .terms import RegionForce as RegionForce
 from .terms import boundary_nodes as boundary_nodes
 from .terms import polygon_samples as polygon_samples
+
+__all__ = [
+    "EdgeForce", "FIELD_BUCKET", "ImageField", "MedialRidgeForce", "PolarityEdgeForce", "PolygonEdgeForce",
+    "RegionForce", "STIFFNESS_REACH", "as_image", "binarize", "boundary_nodes", "bucket_size", "estimate_polarity",
+    "image_force", "image_potential", "intensity_field", "intensity_from_smoothed", "normalize_image",
+    "polygon_samples", "region_field", "region_from_smoothed", "smooth",
+]

@@ -63,7 +63,7 @@
    a tight bend), the nodes are kept in order along the boundary (isotonic
    repair of their contour positions, at least ``0.1`` px apart); the number
    of repaired nodes is reported in :class:`MeshingInfo`.
-7. **Topology** (Fig. 16e-f). The mesh is built by :func:`jaxmesh.from_medial`:
+7. **Topology** (Fig. 16e-f). The mesh is built by :func:`jaxmesh.templates.from_medial`:
    the fixed template connectivity of paper Fig. 9 (stretch, bend, thickness
    left/right, boundary, shear), the same for every mask with the same
    ``n_medial``, so meshes from different masks correspond node for node.
@@ -96,3 +96,8 @@ from .raster import rasterize as rasterize
 from .sampling import CRITICAL_ANGLE as CRITICAL_ANGLE
 from .sampling import DP_TOLERANCE as DP_TOLERANCE
 from .sampling import SAMPLING_METHODS as SAMPLING_METHODS
+
+__all__ = [
+    "CRITICAL_ANGLE", "DP_TOLERANCE", "FALLBACK_WARNING", "MaskGeometry", "MeshingInfo", "SAMPLING_METHODS",
+    "mask_geometry", "mesh_from_mask", "rasterize",
+]

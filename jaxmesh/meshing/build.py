@@ -183,7 +183,7 @@ def mesh_from_mask(
     threshold : float or None
         Binarization threshold for non-binary input (``mask > threshold``).
     structure, ks, kd, mass, dtype
-        Passed to :func:`jaxmesh.from_medial` (defaults: the full Fig. 9
+        Passed to :func:`jaxmesh.templates.from_medial` (defaults: the full Fig. 9
         structure, ks = 10, kd = 1, mass = 1).
     return_info : bool
         Also return a :class:`MeshingInfo`.

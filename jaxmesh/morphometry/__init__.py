@@ -25,3 +25,9 @@ from .measures import Measures as Measures
 from .measures import measure as measure
 from .subdivisions import SCHEMES as SCHEMES
 from .thickness import THICKNESS_METHODS as THICKNESS_METHODS
+
+__all__ = [
+    "ANTERIOR", "AnatomicalFrame", "MAX_THICKNESS_MM", "MeasureGeometry", "Measures", "SCALAR_COLUMNS", "SCHEMES",
+    "SHAPE_SIGMA_MM", "THICKNESS_COLUMNS", "THICKNESS_METHODS", "anatomical_frame", "cohort_profile_figure",
+    "measure", "qc_figure", "read_cohort", "thickness_profile_figure", "write_measures", "write_report",
+]

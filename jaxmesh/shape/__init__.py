@@ -144,3 +144,11 @@ from .pca import hierarchy as hierarchy
 from .pca import normalise_lengths as normalise_lengths
 from .pca import unit_lengths as unit_lengths
 from .placement import Placement as Placement
+
+__all__ = [
+    "DEFAULT_BOUND", "DEFS", "DEF_KINDS", "HINGE_H0", "MODEL_FORMAT", "MODEL_FORMAT_VERSION", "ModeBasis",
+    "Placement", "RegionalModel", "ShapeModel", "clip_weights", "def_sizes", "def_slices", "hierarchy",
+    "hinge_sqrt", "implied_positions", "load_model", "mahalanobis", "mask_files", "medial_log_scale",
+    "modelled_lengths", "normalise_lengths", "project", "rest_lengths", "similarity_fit", "train_from_masks",
+    "turn_signs", "unit_lengths",
+]

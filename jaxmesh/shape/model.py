@@ -465,7 +465,7 @@ def check_training_mesh(mesh, i, m_ref):
     lay = mesh.layout
     if mesh.x.ndim != 2 or lay is None or tuple(lay.kinds) != FULL_KINDS:
         raise ValueError(f"training mesh {i} is not a single ladder mesh with the full spring structure; "
-                         "build it with jm.mesh_from_mask or jm.from_medial(structure='full')")
+                         "build it with jm.mesh_from_mask or jm.templates.from_medial(structure='full')")
     if m_ref is not None and lay.n_medial != m_ref:
         raise ValueError(f"training mesh {i} has n_medial={lay.n_medial} but mesh 0 has {m_ref}; corresponding "
                          "meshes need the same n_medial")

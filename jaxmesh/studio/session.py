@@ -5,7 +5,7 @@ eq. 1, 2 and 4, ``integrator="euler"``), and the page only draws. No spring is
 integrated in JavaScript, so there is one implementation of the model.
 
 - **Drag** (sec. 3.1, Fig. 3): each update runs ``steps_per_update`` steps of
-  ``jm.simulate`` with one ``jm.user_force`` (a zero-rest-length spring of
+  ``jm.simulate`` with one ``jm.forces.user_force`` (a zero-rest-length spring of
   stiffness ``mouse_k`` from the node to the mouse point), drag ``kv``, and the
   anchor of :mod:`jaxmesh.studio.anchor` that holds the mesh beyond the drag's
   reach where it was (a free mesh under one force would follow it bodily). The
@@ -149,7 +149,7 @@ class Session:
         with self.lock:
             mesh = doc.mesh.at_rest()
             p = self.physics
-            probe = jm.user_force(0, [[0.0, 0.0]], stiffness=p.mouse_k, dtype=mesh.x.dtype)
+            probe = jm.forces.user_force(0, [[0.0, 0.0]], stiffness=p.mouse_k, dtype=mesh.x.dtype)
             hold = anchor(mesh.x, 0, reach=1e-3, k=p.anchor_k)
             self.dt = p.dt_fraction * float(jm.max_stable_dt(mesh, kv=p.kv, forces=(probe, hold)))
             self.doc = doc
@@ -197,7 +197,7 @@ class Session:
         import jaxmesh as jm
 
         if force is None:
-            force = jm.user_force(int(node), [np.asarray(point, np.float64)], stiffness=stiffness,
+            force = jm.forces.user_force(int(node), [np.asarray(point, np.float64)], stiffness=stiffness,
                                   dtype=mesh.x.dtype)
         out = mesh
         for _ in range(steps or 1):
@@ -291,7 +291,7 @@ class Session:
             reach = self.physics.reach if reach is None else float(reach)
             hold = anchor(base.x, int(node), reach=reach, k=self.physics.anchor_k)
             free = dataclasses.replace(hold, stiffness=jnp.zeros_like(hold.stiffness))
-            force = jm.user_force(int(node), [np.asarray(base.x[int(node)], np.float64)],
+            force = jm.forces.user_force(int(node), [np.asarray(base.x[int(node)], np.float64)],
                                   stiffness=self.physics.mouse_k, dtype=base.x.dtype)
             self.drag = dict(node=int(node), base=base, mesh=base, start=_xy(base.x[int(node)]), to=None,
                              updates=0, hold=hold, free=free, reach=reach, force=force)
@@ -381,11 +381,11 @@ class Session:
             f = num.get("factor", 1.0)
             return fn(base, factor=f), dict(op=name, factor=f), None
         at = min(max(num.get("at", 0.5), 0.0), 1.0)
-        center = np.asarray(jm.medial_point(base, at), np.float64)
+        center = np.asarray(jm.operators.medial_point(base, at), np.float64)
         kw = dict(center=center, radius=num.get("radius", 30.0), amplitude=num.get("amplitude", 1.0))
         edit = dict(op=name, at=at, center=_xy(center), radius=kw["radius"], amplitude=kw["amplitude"])
         if name in ("stretch", "taper"):
-            lo, hi = (np.asarray(jm.medial_point(base, min(max(at + s, 0.0), 1.0)), np.float64)
+            lo, hi = (np.asarray(jm.operators.medial_point(base, min(max(at + s, 0.0), 1.0)), np.float64)
                       for s in (-0.02, 0.02))
             t = (hi - lo) / max(float(np.linalg.norm(hi - lo)), 1e-9)
             a = math.radians(num.get("angle", 0.0))

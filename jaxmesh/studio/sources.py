@@ -99,7 +99,7 @@ def initial_mask(image, *, init_mask=None, pixel_mm: float | None = None) -> np.
     """The start of the first fit on an image.
 
     With ``init_mask`` (a user's rough outline) that mask is used. Otherwise the automatic
-    initialisation of :func:`jaxmesh.locate_cc` (the bundled MNI152 slice registered to the image,
+    initialisation of :func:`jaxmesh.volume.locate_cc` (the bundled MNI152 slice registered to the image,
     its CC carried over; the image is then read as a mid-sagittal T1 slice, superior up, anterior
     right). Where that finds no CC (a slice that is not a T1 head, a small synthetic image), a
     start blind to the answer: the mean corpus callosum of the bundled MNI152
@@ -133,7 +133,8 @@ def initial_mask(image, *, init_mask=None, pixel_mm: float | None = None) -> np.
     import jaxmesh as jm
 
     try:
-        return jm.locate_cc(np.asarray(image, np.float64), 1.0 if pixel_mm is None else float(pixel_mm)).init_mask
+        pix = 1.0 if pixel_mm is None else float(pixel_mm)
+        return jm.volume.locate_cc(np.asarray(image, np.float64), pix).init_mask
     except ValueError:
         pass  # no CC found by registration: the centred template below
     tmpl = _template_mask()

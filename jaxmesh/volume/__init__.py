@@ -30,3 +30,11 @@ from .subject import itk_reference_plane as itk_reference_plane
 from .subject import itk_subject_info as itk_subject_info
 from .subject import itk_subject_path as itk_subject_path
 from .subject import mni_cc_reference as mni_cc_reference
+
+__all__ = [
+    "AutoInit", "Plane", "Slice", "Volume", "VolumeResult", "detect_midsagittal_plane", "extract_slice",
+    "itk_brain_mask", "itk_cc_reference", "itk_landmark_plane", "itk_landmarks", "itk_reference_plane",
+    "itk_subject_info", "itk_subject_path", "load_volume", "locate_cc", "mni_cc_reference", "plane_angle_deg",
+    "plane_offset_mm", "qc_figure", "resample_mask", "run_subject", "save_nifti", "segment_volume",
+    "subject_measures", "synth", "volume_from_array",
+]
