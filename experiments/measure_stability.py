@@ -20,7 +20,7 @@
 The targets (the issue "Measures a study can publish"): pose CV <= 2 % for area, perimeter, both lengths and
 the mean thickness; <= 4 % for the thickness min and max and each Witelson and Hofer-Frahm region; bending
 angle SD <= 3 deg; profile r >= 0.95 between any two poses; start spread <= 4 % with Dice >= 0.90 each.
-Writes DIR/stability.{md,json} and DIR/profiles.png (default results/stability). ``--quick``: 2 poses of the
+Writes DIR/stability.{md,json} and DIR/profiles.png (default results/measure_stability). ``--quick``: 2 poses of the
 real subject only, one start case.
 """
 
@@ -244,7 +244,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--poses", type=int, default=20)
     ap.add_argument("--mni-resolutions", default="1,2")
-    ap.add_argument("--out", default=str(ROOT / "results" / "stability"))
+    ap.add_argument("--out", default=str(ROOT / "results" / "measure_stability"))
     ap.add_argument("--skip-starts", action="store_true")
     args = ap.parse_args(argv)
     out = Path(args.out)

@@ -13,7 +13,7 @@ alternately, after a compiling fit each; every time is the median of ``--repeats
 profile times the current default's stages on MNI x = 2 mm (each stage blocked until its result is ready).
 
 Writes ``dynamic_speedup.md`` and ``dynamic_speedup.json`` (which records the fits' defaults, so that
-``experiments/update_readme.py`` can say when the table is stale).
+``experiments/update_docs.py`` can say when the table is stale).
 """
 
 from __future__ import annotations

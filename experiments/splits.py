@@ -5,7 +5,7 @@ Usage::
     from splits import cases, start_mask, model_for
 
 Every experiment that reports a number builds its cases here, and every tuned constant of
-jaxmesh names the dev data it was tuned on (:data:`TUNED`, copied into the README). Nothing in
+jaxmesh names the dev data it was tuned on (:data:`TUNED`, copied into docs/results.md). Nothing in
 the test split has been looked at while choosing a default.
 
 **Dev** (may tune a default): the MNI152 slices x = 0, 3, 6 mm (the slices the defaults of

@@ -1,13 +1,13 @@
-"""Copy the result tables and figures into the README, between its RESULTS markers.
+"""Copy the result tables and figures into the docs' pages and the README's headline block.
 
 Usage::
 
-    python experiments/update_readme.py [--check]
+    python experiments/update_docs.py [--check]
 
-Every table in the README's results section comes from a file under
-``results/`` that an experiment script wrote; this script only assembles them
-(it computes nothing). ``--check`` exits with status 1 when the README is out
-of date (the test suite runs it).
+It writes ``docs/results.md`` whole, the blocks between the markers of ``docs/guide/volume.md``,
+``docs/guide/morphometry.md`` and ``docs/architecture.md``, and the README's headline numbers. Every table
+comes from a file under ``results/`` that an experiment script wrote; this script only assembles them (it
+computes nothing). ``--check`` exits with status 1 when a page is out of date (the test suite runs it).
 """
 
 from __future__ import annotations
@@ -20,8 +20,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
-BEGIN, END = "<!-- RESULTS:BEGIN (written by experiments/update_readme.py) -->", "<!-- RESULTS:END -->"
-ARCH_BEGIN = "<!-- ARCHITECTURE:BEGIN (written by experiments/update_readme.py) -->"
+DOCS = ROOT / "docs"
+RESULTS_PAGE = DOCS / "results.md"
+ARCH_BEGIN = "<!-- ARCHITECTURE:BEGIN (written by experiments/update_docs.py) -->"
 ARCH_END = "<!-- ARCHITECTURE:END -->"
 
 
@@ -91,8 +92,14 @@ def _lines_with(text, prefix):
     return "\n".join(line for line in text.splitlines() if line.startswith(prefix))
 
 
+#: How a page reaches the repository's root (where results/ is), by the page being written.
+UP = {"results": "../", "guide": "../../", "readme": ""}
+_up = "../"
+
+
 def _img(rel, alt, width=None):
-    return f'<img src="{rel}" alt="{alt}" width="{width}">' if width else f"![{alt}]({rel})"
+    """A figure in MyST Markdown (``rel`` from the repository's root), as seen from the page being written."""
+    return f"![{alt}]({_up}{rel})" + (f"{{width={width}px}}" if width else "")
 
 
 def _details(summary, body):
@@ -100,13 +107,16 @@ def _details(summary, body):
 
 
 def build() -> str:
-    parts = ["## Results", "",
+    global _up
+    _up = UP["results"]
+    parts = ["<!-- written by experiments/update_docs.py from the files under results/; do not edit -->", "",
+             "# Results", "",
              "Every figure and table here was made by the script named with it, on the machine named in its "
-             "file (CPU unless stated), and copied in by `python experiments/update_readme.py`. Times are "
+             "file (CPU unless stated), and copied in by `python experiments/update_docs.py`. Times are "
              "medians of repeated runs measured side by side in one process.", ""]
 
     # gallery ------------------------------------------------------------------------------
-    parts += ["### The paper's figures, reproduced", "",
+    parts += ["## The paper's figures, reproduced", "",
               "`python experiments/figures_core.py` (results/core), `python experiments/figures_operators.py` "
               "(results/operators), `python experiments/figures_meshing.py` (results/meshing), "
               "`python experiments/figures_pca.py` (results/pca).", "",
@@ -128,7 +138,7 @@ def build() -> str:
     sys.path.insert(0, str(ROOT / "experiments"))
     import splits
 
-    parts += ["### Dev and test", "",
+    parts += ["## Dev and test", "",
               "`experiments/splits.py` declares which images may tune a default (dev) and which are only reported "
               "(test); every table below says which split it is on, and the recommended method is picked on test. "
               "**Dev** "
@@ -148,7 +158,7 @@ def build() -> str:
     test_part = seg.split("## Test", 1)[1].split("## Dev", 1)[0]
     dev_part = seg.split("## Dev", 1)[1].split("## Targets", 1)[0]
     tt, dt = _tables(test_part), _tables(dev_part)
-    parts += ["### Corpus callosum segmentation: test", "",
+    parts += ["## Corpus callosum segmentation: test", "",
               "`python experiments/cc_segmentation.py` (results/segmentation/cc_segmentation.md): jaxmesh's four fits "
               "(`dynamic` = `jm.segment(image, init, pixel_mm=...)`, the default; `+ model` with a shape model of the "
               "dev references, `--training-masks DIR`; `gradient` = `method=\"gradient\"`) and three scikit-image "
@@ -161,7 +171,7 @@ def build() -> str:
               f"| {_img('results/segmentation/overlay_typical.png', 'typical', 300)} | "
               f"{_img('results/segmentation/overlay_worst.png', 'worst', 300)} | "
               f"{_img('results/segmentation/overlay_worst_gradient_model.png', 'worst gradient + model', 300)} |", "",
-              "### Corpus callosum segmentation: dev", "",
+              "## Corpus callosum segmentation: dev", "",
               "The same fits on the dev split (the images the defaults were tuned on):", "", dt[1], "",
               _details("dev, by dataset", dt[0]), "", _details("dev, by perturbation (mean Dice)", dt[2]), ""]
     pca = _read("results/pca/segment.md")
@@ -175,7 +185,7 @@ def build() -> str:
     stale = _stale_defaults(ROOT / "results/speed_accuracy/speed_accuracy.json", splits.fit_defaults())
     sd_stale = _stale_defaults(ROOT / "results/speed_accuracy/dynamic_speedup.json", splits.fit_defaults(),
                                "speed_dynamic.py")
-    parts += ["### Speed / accuracy (test)", "",
+    parts += ["## Speed / accuracy (test)", "",
               "`python experiments/speed_accuracy.py` (results/speed_accuracy/speed_accuracy.md), on the unperturbed "
               "test images. The recommendation is the line below the table, picked on test by the rule it states.",
               "", _lines_with(sa, "Command").strip(), "", *([stale, ""] if stale else []), _tables(sa)[0], "",
@@ -194,7 +204,7 @@ def build() -> str:
 
     # dynamics benchmark -------------------------------------------------------------------------
     b = _read("results/bench/dynamics.md")
-    parts += ["### Dynamics benchmark", "",
+    parts += ["## Dynamics benchmark", "",
               "`jaxmesh bench` (= `python experiments/bench_dynamics.py --out results/bench`; "
               "results/bench/dynamics.md). One eq. 4 step is the full eq. 2 spring force with damping, drag "
               "and the update; numpy and numba run the same equations.", "",
@@ -214,7 +224,7 @@ def build() -> str:
     s = _read("results/stability/stability.md")
     body = s.split("\n", 1)[1].strip()
     totals = _lines_with(s, "**Totals**").strip()
-    parts += ["### Numerical stability at the extremes", "",
+    parts += ["## Numerical stability at the extremes", "",
               "`python experiments/stability.py` (results/stability/stability.md): every integrator, float32 "
               "and float64, across stiffness, dt, mass, operator amplitude, degenerate geometry, mesh size, "
               "images, image-force strength × σ, user forces and 1e5-step rollouts. No `SILENT` cell: every "
@@ -223,7 +233,7 @@ def build() -> str:
 
     # morphometry -------------------------------------------------------------------------------
     ma = _read("results/measure/accuracy.md")
-    parts += ["### Morphometry accuracy", "",
+    parts += ["## Morphometry accuracy", "",
               "`python experiments/measure_accuracy.py` (results/measure/accuracy.md): area, length and mean "
               "thickness of jaxmesh's fitted mesh (`jm.segment` from starts that never read the reference, then "
               "`jm.measure`) against the same numbers measured on the reference mask.", "",
@@ -235,7 +245,7 @@ def build() -> str:
 
     # throughput: cold start and batches --------------------------------------------------------
     cs = _read("results/cold_start/cold_start.md")
-    parts += ["### Cold start", "",
+    parts += ["## Cold start", "",
               "`python experiments/cold_start.py` (results/cold_start/cold_start.md): fresh `python -m jaxmesh` "
               "processes timed from outside. What a second process reuses (`jaxmesh.cache`; folder "
               "`JAXMESH_CACHE_DIR`, off with `--no-cache`): the traced programs of the fit's compiled stages, "
@@ -251,7 +261,7 @@ def build() -> str:
               "\n".join(line for line in cg.splitlines() if line.startswith("Command")), "", _tables(cg)[0], "",
               "\n".join(line for line in cg.splitlines() if line.startswith("A second process")), ""]
     bt = _read("results/batch/batch.md")
-    parts += ["### Batches", "",
+    parts += ["## Batches", "",
               "`python experiments/batch_throughput.py` (results/batch/batch.md): `jm.fit_batch` mapped "
               "(`lax.map`, the default) and vectorised (`vmap`) against `jm.segment(..., method=\"gradient\")` one "
               "slice after another, side by side in one run.", "",
@@ -283,7 +293,7 @@ def build() -> str:
     # cohorts on Dask ---------------------------------------------------------------------------
     c = _read("results/cohort/cohort_scale.md")
     ct = _tables(c)
-    parts += ["### Many subjects on Dask", "",
+    parts += ["## Many subjects on Dask", "",
               "`python experiments/cohort_scale.py` (results/cohort/cohort_scale.md): `jaxmesh cc`'s runner "
               "(`jaxmesh.cohort.run_cohort`) on LocalClusters of 1 and 2 worker processes, side by side.", "",
               _lines_with(c, "Machine:").strip(), "", ct[0], "", _lines_with(c, "2 workers / 1 worker").strip(), "",
@@ -299,12 +309,14 @@ def build_architecture() -> str:
     return _details("every module, by layer (from its docstring)", table) + "\n"
 
 
-VOLUME_BEGIN = "<!-- VOLUME:BEGIN (written by experiments/update_readme.py) -->"
+VOLUME_BEGIN = "<!-- VOLUME:BEGIN (written by experiments/update_docs.py) -->"
 VOLUME_END = "<!-- VOLUME:END -->"
 
 
 def build_volume() -> str:
     """The pose study's table (``python experiments/volume_poses.py`` writes results/volume/poses.md)."""
+    global _up
+    _up = UP["guide"]
     vp = _read("results/volume/poses.md")
     return ("\n".join(line for line in vp.splitlines() if line.startswith("Command")) + "\n\n"
             + _tables(vp)[0] + "\n\n"
@@ -313,20 +325,23 @@ def build_volume() -> str:
             + f"{_img('results/volume/worst_pose_dev.png', 'worst dev pose', 400)} |\n")
 
 
-STABILITY_BEGIN = "<!-- STABILITY:BEGIN (written by experiments/update_readme.py) -->"
+STABILITY_BEGIN = "<!-- STABILITY:BEGIN (written by experiments/update_docs.py) -->"
 STABILITY_END = "<!-- STABILITY:END -->"
 
 
 def build_stability() -> str:
     """The measures under pose and start (``python experiments/measure_stability.py``, results/stability) and the
     confidence's validation (``python experiments/confidence.py``, results/confidence)."""
-    st = _read("results/stability/stability.md")
+    global _up
+    _up = UP["guide"]
+    st = _read("results/measure_stability/stability.md")
     conf = _read("results/confidence/confidence.md")
     tables = _tables(st)
     body = "\n".join(line for line in st.splitlines() if line.startswith("Command")) + "\n\n"
     body += tables[0] + "\n\n" + tables[1] + "\n\n"
     if len(tables) > 2:
-        body += _details("the six starts on every start case (results/stability/stability.md)", tables[2]) + "\n"
+        body += _details("the six starts on every start case (results/measure_stability/stability.md)",
+                         tables[2]) + "\n"
     body += "\n" + "\n".join(line for line in conf.splitlines() if line.startswith("Command")) + "\n\n"
     body += _tables(conf)[0] + "\n\n"
     body += _img("results/confidence/reliability.png", "reliability of the confidence", 360) + "\n"
@@ -341,24 +356,60 @@ def _replace(text, begin, end, body):
     return head + begin + "\n" + body + end + tail
 
 
+HEADLINE_BEGIN = "<!-- HEADLINE:BEGIN (written by experiments/update_docs.py) -->"
+HEADLINE_END = "<!-- HEADLINE:END -->"
+
+
+def build_headline() -> str:
+    """The README's headline numbers: the segmentation targets on test and the whole job under head pose."""
+    global _up
+    _up = UP["readme"]
+    targets = _read("results/segmentation/targets.md").strip()
+    vp = _read("results/volume/poses.md")
+    return ("Segmentation of the test slices (`python experiments/cc_segmentation.py`; mean Dice against the "
+            "references, from starts that never read them, and seconds per slice after compilation on a "
+            "2-core CPU):\n\n" + targets + "\n\n"
+            + "The whole job, `jaxmesh cc`, on a head under 20 random rigid poses (`python "
+            "experiments/volume_poses.py`; MNI152 is dev, the ITK subject test):\n\n"
+            + _tables(vp)[0] + "\n")
+
+
+def pages() -> dict[Path, str]:
+    """Every page this script writes, with its new text."""
+    def marked(path, *blocks):
+        text = path.read_text()
+        for begin, end, body in blocks:
+            text = _replace(text, begin, end, body)
+        return text
+
+    return {
+        RESULTS_PAGE: build(),
+        DOCS / "architecture.md": marked(DOCS / "architecture.md", (ARCH_BEGIN, ARCH_END, build_architecture())),
+        DOCS / "guide" / "volume.md": marked(DOCS / "guide" / "volume.md", (VOLUME_BEGIN, VOLUME_END, build_volume())),
+        DOCS / "guide" / "morphometry.md": marked(DOCS / "guide" / "morphometry.md",
+                                                  (STABILITY_BEGIN, STABILITY_END, build_stability())),
+        README: marked(README, (HEADLINE_BEGIN, HEADLINE_END, build_headline())),
+    }
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--check", action="store_true", help="exit 1 if the README is out of date")
+    p.add_argument("--check", action="store_true", help="exit 1 if a page is out of date")
     a = p.parse_args(argv)
-    text = README.read_text()
-    new = _replace(_replace(text, BEGIN, END, build()), ARCH_BEGIN, ARCH_END, build_architecture())
-    new = _replace(new, VOLUME_BEGIN, VOLUME_END, build_volume())
-    new = _replace(new, STABILITY_BEGIN, STABILITY_END, build_stability())
+    new = pages()
+    stale = [path for path, text in new.items() if not path.exists() or path.read_text() != text]
     if a.check:
-        if new != text:
-            print("README.md's results section is out of date; run python experiments/update_readme.py")
+        if stale:
+            names = ", ".join(str(path.relative_to(ROOT)) for path in stale)
+            print(f"out of date: {names}; run python experiments/update_docs.py")
             sys.exit(1)
         return
-    if new != text:
-        tmp = README.with_suffix(".md.tmp")
-        tmp.write_text(new)
-        tmp.replace(README)
-    print(f"README.md results section: {len(build().splitlines())} lines")
+    for path in stale:
+        tmp = path.with_suffix(".md.tmp")
+        tmp.write_text(new[path])
+        tmp.replace(path)
+    print(f"wrote {len(stale)} of {len(new)} pages ({RESULTS_PAGE.relative_to(ROOT)}: "
+          f"{len(new[RESULTS_PAGE].splitlines())} lines)")
 
 
 if __name__ == "__main__":

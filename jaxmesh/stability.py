@@ -31,7 +31,7 @@ class Status(enum.IntEnum):
     """Outcome of a simulation, as returned in :class:`SimulationInfo`."""
 
     OK = 0  #: all steps taken, state finite
-    CONVERGED = 1  #: stopped early: max |v| fell below ``tol``
+    CONVERGED = 1  #: stopped early: the largest speed, max ``|v|``, fell below ``tol``
     NONFINITE = 2  #: the state became NaN or inf (see ``first_nonfinite_step``)
     UNSTABLE_DT = 3  #: dt exceeds the stability bound (in-graph check under a transformation)
     DIVERGED = 4  #: finite, but a spring ended stretched past ``DIVERGENCE_FACTOR`` x the mesh's size

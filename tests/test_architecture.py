@@ -36,10 +36,10 @@ def test_violation_is_detected(tmp_path, monkeypatch):
 
 
 def test_module_table_is_current():
-    """results/architecture/modules.md (copied into the README) lists exactly today's modules."""
+    """results/architecture/modules.md (copied into docs/architecture.md) lists exactly today's modules."""
     arch = _architecture()
     assert (ROOT / "results" / "architecture" / "modules.md").read_text() == arch.module_table(arch.modules()), (
-        "run python experiments/architecture.py and python experiments/update_readme.py")
+        "run python experiments/architecture.py and python experiments/update_docs.py")
 
 
 def test_no_cycles_private_names_or_long_modules():

@@ -194,7 +194,7 @@ def test_model_stage_is_guarded_and_reports_the_runs_status(mni0, mni_model, mon
 def test_a_model_never_makes_a_warped_shape_worse(mni0, mni_model):
     """A subject-like CC outside the model's span (the slice warped smoothly): the gradient fit with the model is
     no worse than without. (The model-driven dynamic fit is not held to this: on this slice it ends at 0.912
-    against 0.924 without the model; the README's test tables report the gap.)"""
+    against 0.924 without the model; the docs' test tables report the gap.)"""
     method = "gradient"
     from scipy import ndimage as ndi
 

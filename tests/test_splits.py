@@ -100,21 +100,21 @@ def test_targets_table_passes_and_fails_on_the_numbers():
 
 
 def test_a_table_with_other_fit_defaults_is_marked_stale(tmp_path):
-    import update_readme
+    import update_docs
 
     now = splits.fit_defaults()
     assert now["dynamic"]["sigmas"] == list(jm.DynamicConfig().sigmas)
     rec = tmp_path / "speed_accuracy.json"
     rec.write_text(json.dumps(dict(rows=[], defaults=now)))
-    assert update_readme._stale_defaults(rec, now) == ""
+    assert update_docs._stale_defaults(rec, now) == ""
     then = json.loads(json.dumps(now))
     then["dynamic"]["relax_rounds"] = now["dynamic"]["relax_rounds"] + 1
     rec.write_text(json.dumps(dict(rows=[], defaults=then)))
-    line = update_readme._stale_defaults(rec, now)
+    line = update_docs._stale_defaults(rec, now)
     assert line.startswith("**Stale:**") and "dynamic.relax_rounds" in line and "sigmas" not in line
     assert "speed_accuracy.py" in line
     rec.write_text(json.dumps(dict(rows=[])))  # a run that did not record them
-    line = update_readme._stale_defaults(rec, now, "speed_dynamic.py")
+    line = update_docs._stale_defaults(rec, now, "speed_dynamic.py")
     assert line.startswith("**Stale:**") and "experiments/speed_dynamic.py" in line
 
 

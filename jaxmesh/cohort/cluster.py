@@ -6,7 +6,7 @@
 - ``workers=0``: one worker thread inside this process (no process start-up: the quickest for one
   subject; a crash of the fit takes the command down with it).
 - ``scheduler="tcp://HOST:PORT"``: connect to a running scheduler (``dask scheduler`` plus
-  ``dask worker`` processes, or dask-jobqueue's ``SLURMCluster``/``PBSCluster``; see the README).
+  ``dask worker`` processes, or dask-jobqueue's ``SLURMCluster``/``PBSCluster``; see docs/guide/cohort.md).
   Its workers must import the same jaxmesh and read the inputs and ``--out`` at the same paths.
 
 ``distributed`` is imported here, when a client is opened, so ``jaxmesh --help`` does not pay it.

@@ -26,7 +26,7 @@ the wrong sign.
 reference is at least 0.90, by a logistic model whose coefficients (``jaxmesh/data/confidence.json``,
 :func:`load_model`) ``experiments/confidence.py`` fits on dev data with induced failures (bad starts,
 noise, bias, blur, a wrong pixel size, a cropped field of view) and validates there by cross-validation;
-its AUROC and reliability are in the README.
+its AUROC and reliability are in docs/guide/morphometry.md.
 """
 
 from __future__ import annotations
