@@ -76,7 +76,7 @@ def numpy_part(img, init, keys, mesh):
     """Seconds of the per-image numpy work: meshing the init, the fields in ``keys``, rasterising ``mesh``."""
     cfg = jm.DynamicConfig().in_pixels()
     t0 = time.perf_counter()
-    mesh_from_mask(init, n_medial=cfg.n_medial, start="max_col", dtype="float32")
+    mesh_from_mask(init, n_medial=cfg.model.n_medial, start="max_col", dtype="float32")
     t1 = time.perf_counter()
     fields = common.FieldCache(cfg, np.asarray(img, np.float32), init, np.float32)
     for kind, sigma in keys:
@@ -132,7 +132,7 @@ def vmap_ratio(item, batch=64, crop=None):
 
     img, init, _ = item
     cfg = jm.DynamicConfig().in_pixels()
-    mesh = mesh_from_mask(init, n_medial=cfg.n_medial, dtype="float32")
+    mesh = mesh_from_mask(init, n_medial=cfg.model.n_medial, dtype="float32")
     image = np.asarray(img, np.float32)
     if crop is not None:  # a window around the mesh, the mesh moved into it
         lo = np.maximum(np.floor(np.asarray(mesh.x).min(axis=0)).astype(int) - 8, 0)
@@ -140,10 +140,11 @@ def vmap_ratio(item, batch=64, crop=None):
         init = np.asarray(init)[lo[0]:lo[0] + crop[0], lo[1]:lo[1] + crop[1]]
         mesh = jm.transforms.transform_mesh(mesh, translation=(-float(lo[0]), -float(lo[1])))
     fields = common.FieldCache(cfg, image, init, np.float32)
-    term = fields.terms(cfg.sigmas[-1], mesh, polarity=1.0, per_edge=common.samples_per_edge(mesh, cfg.spacing))
-    integ = get_integrator(cfg.integrator)
+    per_edge = common.samples_per_edge(mesh, cfg.energy.spacing)
+    term = fields.terms(cfg.energy.sigmas[-1], mesh, polarity=1.0, per_edge=per_edge)
+    integ = get_integrator(cfg.dynamics.integrator)
     inv_mass = 1.0 / mesh.mass
-    dt = 0.9 * jm.max_stable_dt(mesh, integrator=cfg.integrator, kv=cfg.kv, forces=(term,))
+    dt = 0.9 * jm.max_stable_dt(mesh, integrator=cfg.dynamics.integrator, kv=cfg.dynamics.kv, forces=(term,))
 
     def core(m, terms):
         return _simulate_core._fun(m, dt, terms, inv_mass, 1e-9, None, None, integ=integ, steps=STEPS,

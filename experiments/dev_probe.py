@@ -29,7 +29,6 @@ bias, the phantoms' mean Dice, the median seconds per fit after the first) and t
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -53,7 +52,7 @@ CONFIGS = {"dynamic": jm.DynamicConfig, "gradient": jm.GradientConfig}
 def parse_override(text: str, method: str) -> tuple[str, object]:
     """``NAME=VALUE`` -> ``(name, value)``: VALUE parsed as JSON (lists become tuples); NAME checked."""
     name, sep, raw = text.partition("=")
-    fields = {f.name for f in dataclasses.fields(CONFIGS[method])}
+    fields = set(CONFIGS[method]().flat())
     if not sep or name not in fields:
         raise ValueError(f"--override {text!r}: expected NAME=VALUE with NAME an option of "
                          f"{CONFIGS[method].__name__} (e.g. relax_k_reg=0.8)")
@@ -92,7 +91,7 @@ def run(cases, *, method="dynamic", model=False, overrides=None, limit=None, aga
     and ``time_ratio`` (the median over fits of the overrides' seconds over the defaults').
     """
     overrides = dict(overrides or {})
-    CONFIGS[method](**overrides)  # a bad value fails here, before any fit
+    CONFIGS[method].of(**overrides)  # a bad value fails here, before any fit
     configs = {"overrides": overrides, **({"defaults": {}} if against_defaults else {})}
     rows = {k: [] for k in configs}
     seconds = {k: [] for k in configs}

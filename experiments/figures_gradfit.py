@@ -57,8 +57,8 @@ def energy_lines(out: Path, quick: bool):
     cfg = GradientConfig()
     # the energy landscape around the answer (an analysis, not a fit: no start is built from it)
     prep = prepare(img, ref, cfg, model=model, dtype="float64")
-    energy = make_energy(cfg, tuple(cfg.operators))
-    theta = initial_theta(prep, tuple(cfg.operators))
+    energy = make_energy(cfg, tuple(cfg.optim.operators))
+    theta = initial_theta(prep, tuple(cfg.optim.operators))
     theta = {**theta, "pose": jnp.zeros(4)}  # the model's mean placed on the reference: the answer is pose 0
     x0 = prep.base.x
     n = 17 if quick else 41
@@ -70,7 +70,7 @@ def energy_lines(out: Path, quick: bool):
     }
     fig, axes = plt.subplots(1, 4, figsize=(15, 3.4))
     minima = {}
-    for sigma in cfg.sigmas:
+    for sigma in cfg.energy.sigmas:
         prob = make_problem(prep, sigma)
         f = jax.jit(lambda th: energy(th, prob, x0)[0])
         for ax, (label, (vals, k)) in zip(axes, lines.items()):

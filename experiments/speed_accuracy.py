@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
-import dataclasses
 import json
 import multiprocessing
 import sys
@@ -53,9 +52,9 @@ from jaxmesh.viz import save_figure  # noqa: E402
 
 
 def _preset(cfg):
-    """The fields in which a preset differs from the default GradientConfig."""
-    return {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)
-            if getattr(cfg, f.name) != getattr(jm.GradientConfig(), f.name)}
+    """The options (flat names) in which a preset differs from the default GradientConfig."""
+    default = jm.GradientConfig().flat()
+    return {k: v for k, v in cfg.flat().items() if v != default[k]}
 
 
 FAST = _preset(jm.GradientConfig.fast())

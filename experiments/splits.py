@@ -92,43 +92,43 @@ TUNED = {
                                                   "right (other polarity never lower) and wrong (>= 31% lower)",
     "GRID_PER_EDGE = 1 (fitting/common.py)": "every dev case and start: the same grid pose as at 2 per edge on "
                                              "114 of 116",
-    "ImageEnergyConfig.k_reg = 0.2 (was 0.05)": "dev small: dynamic mean Dice 0.933 -> 0.954 (0.1, 0.2, 0.3, 0.5 "
+    "EnergyConfig.k_reg = 0.2 (was 0.05)": "dev small: dynamic mean Dice 0.933 -> 0.954 (0.1, 0.2, 0.3, 0.5 "
                                                 "tried on the hard cases); 0.35 for the dynamic fit, on every "
                                                 "dev case and start: mean Dice 0.9519 -> 0.9540, worst 0.822 -> "
                                                 "0.843, but the MNI x = 0, 3, 6 area bias (near starts, "
                                                 "experiments/measure_accuracy.py) +11.5 / +11.8 / +7.9 % -> "
                                                 "+12.0 / +13.8 / +9.2 %, so not taken (the trial compared with "
                                                 "+10.8 / +9.6 / +6.2 %, a table left from older code)",
-    "ImageEnergyConfig.spacing = 2.0 (was 1.0)": "dev small: the same Dice (dynamic 0.9535 / 0.9538, gradient "
+    "EnergyConfig.spacing = 2.0 (was 1.0)": "dev small: the same Dice (dynamic 0.9535 / 0.9538, gradient "
                                                  "0.9194 / 0.9193), fewer samples",
-    "ImageEnergyConfig sigmas, k_ext": "MNI x = 0..6 (issues 4-5, before this split)",
-    "MIN_SIGMA = 1.0 px (fitting/common.py)": "dev MNI x = 0, 3 at 2 mm: at 0.5 px the relaxation gained energy "
+    "EnergyConfig sigmas, k_ext": "MNI x = 0..6 (issues 4-5, before this split)",
+    "MIN_SIGMA = 1.0 px (fitting/config.py)": "dev MNI x = 0, 3 at 2 mm: at 0.5 px the relaxation gained energy "
                                               "at every dt",
-    "PoseGridConfig shift, shift_step, angles, scales, pose_steps": "MNI x = 0, 3, 6 (earlier issues); pose_steps "
+    "PoseConfig shift, shift_step, angles, scales, pose_steps": "MNI x = 0, 3, 6 (earlier issues); pose_steps "
                                                                     "= 0 lowered dev small 0.9535 -> 0.9488",
-    "PoseGridConfig.grid_sigma = 4.0 (coarse pose grid; was sigmas[0] = 3)": "every dev case and start, mean / "
+    "PoseConfig.grid_sigma = 4.0 (coarse pose grid; was sigmas[0] = 3)": "every dev case and start, mean / "
         "worst Dice: dynamic 0.9519 / 0.822 -> 0.9538 / 0.850, + model 0.9566 / 0.878 -> 0.9578 / 0.919, gradient "
         "0.9475 / 0.824 -> 0.9491 / 0.838, + model 0.9545 / 0.798 -> 0.9566 / 0.877; the MNI Dice and area bias "
         "unchanged (+6.78 -> +6.79 %); 5 and 6 px lost MNI x = 3 at 2 mm (0.28); the whole pose at 4 px (sigmas "
         "(4, 2, 1)) lowered the MNI mean 0.9388 -> 0.9364 and lost MNI x = 6 at 4.5 px (0.66)",
-    "PoseGridConfig.stretches = (1.0, 1.3) (axial stretches of the start the pose grid tries)": "every dev case "
+    "PoseConfig.stretches = (1.0, 1.3) (axial stretches of the start the pose grid tries)": "every dev case "
         "and start, mean / worst Dice: dynamic 0.9538 / 0.850 -> 0.9576 / 0.909, gradient 0.9491 / 0.838 -> 0.9559 "
         "/ 0.895 (the phantoms' genu hooks, longer than the start's); picked from full fits of every dev case at "
         "stretches 1.0, 1.1, 1.2 and 1.3 (the grid's energy choosing among (1.0, 1.1, 1.2, 1.3): 0.9580 / 0.907, "
         "(1.0, 1.2): 0.9575 / 0.907, (1.0, 1.3): 0.9581 / 0.909), one more grid per fit (about +0.03 s); more "
         "relaxation rounds (5, 8) or a first relaxation round at 2 px instead gained the phantoms 0.003-0.005 and "
         "lost the MNI slices up to 0.004",
-    "DynamicsConfig steps = 150, relax_bound = 0.3, relax_ks, relax_rounds": "dev small (steps 150 / 250 / 400: "
+    "DynamicsConfig.steps = 150, RelaxConfig bound = 0.3, ks, rounds": "dev small (steps 150 / 250 / 400: "
                                                                              "0.9538 / 0.9539 / 0.9540; bound 0.2 / "
                                                                              "0.3 / none; 2 or 3 rounds)",
-    "DynamicsConfig.relax_shear_ks = 0.1 (the dynamic fit's; None for the gradient fit)": "the warp probe "
+    "RelaxConfig.shear_ks = 0.1 (the dynamic fit's; None for the gradient fit)": "the warp probe "
         "(phantoms 108..171 warped, near and far, 128 fits), mean / worst Dice: relax_ks 0.3 for every spring "
         "0.9505 / 0.829; shear 0.1 0.9567 / 0.836, shear 0.03 0.9580 / 0.822, every spring 0.15 0.9568 / 0.832, "
         "thickness 0.15 0.9521 / 0.832, axial springs 0.15 0.9505 / 0.828, 5 rounds 0.9539 / 0.836; every dev "
         "case and start (116 fits): dynamic 0.9576 / 0.910 -> 0.9582 / 0.904 (MNI 0.9382 -> 0.9354, MNI area "
         "+8.2 -> +8.5 %, phantoms 0.9694 -> 0.9721), + model 0.9579 / 0.921 -> 0.9581 / 0.922, gradient 0.9558 / "
         "0.897 -> 0.9545 / 0.897 (so not for the gradient fit)",
-    "DynamicConfig.sigmas = (3.5, 2.0, 1.0) (was (3, 2, 1); the gradient fit keeps (3, 2, 1))": "mean / worst "
+    "EnergyConfig.sigmas = (3.5, 2.0, 1.0) (was (3, 2, 1); the gradient fit keeps (3, 2, 1))": "mean / worst "
         "Dice, sigmas (3, 2, 1) / (3.5, 2, 1) / (4, 2, 1): every dev case and start (116 fits) 0.9582 / 0.904, "
         "0.9586 / 0.924, 0.9574 / 0.901 (MNI 0.9354, 0.9364, 0.9339); warp probe 1 (128 fits) 0.9567 / 0.836, "
         "0.9580 / 0.867, 0.9587 / 0.875; warp probe 2 (phantoms 172..299 warped, 256 fits) 0.9571 / 0.662, "
@@ -136,7 +136,7 @@ TUNED = {
         "the arch and missed the splenium; its final energy was lower than the right fit's); no pose dynamics "
         "(pose_steps 0) 0.9570 / 0.883, 0.9573 / 0.838, 0.9584 / 0.837; + model at (4, 2, 1) 0.9581 / 0.921 "
         "(0.9581 / 0.922 at (3, 2, 1))",
-    "DynamicsConfig.relax_k_reg = None (the closing relaxation's region strength: k_reg)": "the thick-splenium "
+    "RelaxConfig.k_reg = None (the closing relaxation's region strength: k_reg)": "the thick-splenium "
         "probe (phantoms 108..147 with 16 and 19 px splenia, warped, 160 fits) and every dev case and start (116 "
         "fits), mean / worst Dice, `python experiments/dev_probe.py --set thick --override relax_k_reg=V` (and "
         "`--set dev`): None (0.2) 0.9467 / 0.779 and 0.9586 / 0.924 (MNI 0.9364, area +8.6 %); 0.8: 0.9608 / "
@@ -158,7 +158,7 @@ TUNED = {
         "warp probe 1 0.9580 / 0.867, 0.9573 / 0.872; warp probe 2 0.9609 / 0.840, 0.9603 / 0.842; the thick "
         "probe 0.9467 / 0.779, 0.9477 / 0.788; + model on dev 0.9581 / 0.922, 0.9582 / 0.921; the gradient fit's "
         "relaxation on dev 0.9558 / 0.897, 0.9553 / 0.894. No column moves by more than 0.01, so not changed",
-    "DynamicConfig.splenium_scale = 1.4 (the splenium refit, jaxmesh/fitting/splenium.py)":
+    "EndsConfig.splenium_scale = 1.4 (the splenium refit, jaxmesh/fitting/splenium.py)":
         "the thick-splenium probe (160 fits) and every dev case and start (116 fits), mean / worst Dice, `python "
         "experiments/dev_probe.py --set thick --override splenium_scale=V` (and `--set dev`): None 0.9467 / 0.779 and"
         " 0.9586 / 0.924 (MNI 0.9364, phantoms 0.9722); 1.25 0.9628 / 0.779 (thick only); 1.4 0.9665 / 0.920 and "
@@ -175,11 +175,11 @@ TUNED = {
         "the outline's median: 0.46-1.02 on the thick probe, 0.84-1.13 on dev MNI, no threshold separates the "
         "failures); the start with either end enlarged as more pose-grid candidates, the lowest grid energy kept "
         "(thick 0.9624 / 0.875, dev MNI 0.9149: the grid chose them on MNI x = 6)",
-    "GradientConfig.stages = (('shape', 30),)": "dev small: pose from the grid and pose dynamics, then the shape "
+    "OptimConfig.stages = (('shape', 30),)": "dev small: pose from the grid and pose dynamics, then the shape "
                                                 "(0.953 with a model, 0.950 without; re-fitting the pose at finer "
                                                 "sigma: 0.928 / 0.919)",
-    "GradientConfig lr_*, energy_rtol, prior_weight, eps": "MNI x = 0, 3, 6 (earlier issues)",
-    "GradientConfig.newton_tol = 1e-3, newton_iters = 8": "float32 force residuals of the MNI x = 0 mesh "
+    "OptimConfig lr_*, energy_rtol, prior_weight; EquilibriumConfig.eps": "MNI x = 0, 3, 6 (earlier issues)",
+    "EquilibriumConfig.newton_tol = 1e-3, newton_iters = 8": "float32 force residuals of the MNI x = 0 mesh "
                                                           "(3e-4 to 9e-4 after warm-started Newton)",
     "ModelSchedule.relax = 'bounded'": "dev small: 0.9528 against 0.9517 for 'settle'",
     "ModelSchedule project_every, model_levels = (0,)": "MNI x = 0 with the model of x = 1..6 "
@@ -194,7 +194,7 @@ TUNED = {
     "ANTERIOR_MARGIN = 0.1 (fitting/orientation.py)": "dev references and starts (1 and 2 mm, as given and "
                                                       "mirrored): end-thickness ratios 1.21-2.1 at 1 mm, 0.98-1.02 "
                                                       "on the 2 mm far starts",
-    "FitConfig.start_thickness = 'standard' (fitting/start.py: the init's axis, the MNI x = 0 CC's thickness)":
+    "ModelConfig.start_thickness = 'standard' (fitting/start.py: the init's axis, the MNI x = 0 CC's thickness)":
         "every dev case and start (116 fits, `python experiments/dev_probe.py --set dev --override "
         "start_thickness=...`), mean / worst Dice: dynamic 'init' 0.9582 / 0.924 (MNI 0.9364, phantoms 0.9715), "
         "'standard' 0.9504 / 0.923 (MNI 0.9340, phantoms 0.9604: the phantoms' near and far starts are their own "
@@ -204,7 +204,8 @@ TUNED = {
         "5.6 % / 0.918 (one case over 4 %). Tried and not kept: the init's thickness clipped to within 1.3x of the "
         "standard (dynamic 0.9562 on dev, but a 1.3x thick start leaked at MNI x = 6: Dice 0.469); relax_bound 0.5 "
         "(0.9518), relax_rounds 5 (0.9496) with the standard start",
-    "GradientConfig.sigmas = (3.5, 2, 1) and the gradient fit's splenium refit": "with the standard start, every "
+    "EnergyConfig.sigmas = (3.5, 2, 1) for the gradient fit too, and its splenium refit": "with the standard start, "
+        "every "
         "dev case and start: gradient 0.9292 / 0.794 (9 fits below 0.85) -> sigmas (3.5, 2, 1) and the refit "
         "0.9417 / 0.829 (1 below 0.85); bulge operators at 4 stations, a deformation stage before the relaxation, "
         "relax_shear_ks 0.1, relax_rounds 6 and relax_bound 0.6 did not help (six failing phantom and MNI cases)",
@@ -214,7 +215,7 @@ TUNED = {
         "profile r min 0.887 / 0.920 / 0.971 / 0.981 / 0.968, straight length CV 0.54 / 0.41 / 0.28 / 0.20 / 0.24 "
         "%; 2 mm (the spacing of a fitted mesh's boundary nodes): the ends move smoothly, and the cap of a 6 mm "
         "end is rounded by 0.3 mm",
-    "DynamicsConfig.genu_scale = None (fitting/splenium.py: refit_genu, off)": "every dev case and start (116 "
+    "EndsConfig.genu_scale = None (fitting/splenium.py: refit_genu, off)": "every dev case and start (116 "
         "fits, `python experiments/dev_probe.py --set dev --override genu_scale=...`), mean / worst Dice: dynamic "
         "None 0.9504 / 0.923, 1.4 0.9539 / 0.923 (phantoms 0.9604 -> 0.9661, MNI 0.9340 both), 1.7 0.9530; "
         "gradient None 0.9417 / 0.829, 1.4 0.9426 / 0.862. Seconds per fit, median over the first 12 cases' 24 "
@@ -422,7 +423,12 @@ def test_split(quick: bool = False) -> list[Case]:
 
 def fit_defaults() -> dict:
     """The fits' default configs (JSON-ready): a table records them, so a reader can tell when it is stale."""
-    return json.loads(json.dumps({name: dataclasses.asdict(cls()) for name, cls in
+    def plain(v):  # an option's value as JSON reads it (the operators as dicts)
+        if isinstance(v, tuple):
+            return [plain(x) for x in v]
+        return dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v
+
+    return json.loads(json.dumps({name: {k: plain(v) for k, v in cls().flat().items()} for name, cls in
                                   (("dynamic", jm.DynamicConfig), ("gradient", jm.GradientConfig))}, default=str))
 
 

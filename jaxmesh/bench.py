@@ -269,7 +269,7 @@ def bench_regional_subsets(quick):
     subsets = [("1 model (S, whole axis)", None), ("level 0 (4 models)", (0,)), ("levels 0-1", (0, 1)),
                ("all levels", tuple(range(model.n_levels)))]
     for name, levels in subsets:
-        cfg = GradientConfig(model_levels=levels or (0,), operators=())
+        cfg = GradientConfig.of(model_levels=levels or (0,), operators=())
         prep = prepare(img, init, cfg, model=model)
         if levels is None:  # only the whole-axis stretch model
             basis = model.basis([model.whole("S")], dtype=prep.base.x.dtype)
@@ -283,7 +283,7 @@ def bench_regional_subsets(quick):
         row = dict(active=name, models=len(prep.shape.basis.keys), modes=prep.shape.n_modes,
                    ms_per_value_and_grad=1e3 * t)
         if levels is not None:  # the whole fit (pose and modes), with its early stop
-            fcfg = dataclasses.replace(cfg, stages=(("pose", 30), ("pose+modes", 60)))
+            fcfg = cfg.replace(stages=(("pose", 30), ("pose+modes", 60)))
             fit_gradient(img, init, model=model, config=fcfg)
             t0 = time.perf_counter()
             mask, _, info = fit_gradient(img, init, model=model, config=fcfg)

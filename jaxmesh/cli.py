@@ -149,7 +149,7 @@ def _cmd_batch(args) -> int:
     model = _segment_model(args)
     cfg = _preset(args.preset)
     n_medial = model.n_medial if model is not None else (args.n_medial or DEFAULT_N_MEDIAL)
-    cfg = dataclasses.replace(cfg, n_medial=n_medial)
+    cfg = cfg.replace(n_medial=n_medial)
     t0 = time.perf_counter()
     results = fit_batch([a for _, a, _ in pairs], [b for _, _, b in pairs], model=model, progress=_progress,
                         config=cfg)
@@ -364,7 +364,6 @@ def _parse_op(text: str):
 
 
 def _cmd_deform(args) -> int:
-    import dataclasses
 
     import matplotlib.pyplot as plt
     import numpy as np
@@ -462,7 +461,7 @@ def build_parser() -> argparse.ArgumentParser:
     sg.add_argument("--k-ext", type=float, default=None, help="image force strength (default: jm.DynamicConfig)")
     sg.add_argument("--pixel-mm", type=float, default=None,
                     help="pixel size in mm (default: a NIfTI's own, else 1): the fit's smoothing and search lengths "
-                         "are in mm (FitConfig.pixel_mm); the measures (measures.json) and HD95 are also in mm")
+                         "are in mm (DynamicConfig.pixel_mm); the measures (measures.json) and HD95 are also in mm")
     sg.add_argument("--anterior", choices=["right", "left"], default=None,
                     help="the side of the image the anterior end (the genu) is on; default: inferred from the "
                          "init mask's shape and printed (a left slice is fitted mirrored, then mirrored back)")

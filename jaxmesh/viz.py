@@ -19,7 +19,7 @@ from matplotlib.figure import Figure  # noqa: E402  (not pyplot: a command's imp
 from .io import atomic_write  # noqa: E402
 from .mesh import SpringKind  # noqa: E402
 
-__all__ = ["KIND_COLORS", "plot_mesh", "save_figure"]
+__all__ = ["KIND_COLORS", "overlay_figure", "plot_mesh", "save_figure"]
 
 #: Colour of each spring kind.
 KIND_COLORS = {

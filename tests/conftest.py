@@ -1,4 +1,5 @@
-"""Test configuration: float64 available, strict rank promotion, headless matplotlib."""
+"""Test configuration: float32, as users run jaxmesh, with float64 only where a test asks for it (the
+``x64`` marker, on a module or a test), strict rank promotion, headless matplotlib."""
 
 import os
 
@@ -9,13 +10,48 @@ os.environ.setdefault("JAXMESH_CACHE_DIR", "off")
 
 import jax  # noqa: E402
 
-jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 import jaxmesh as jm  # noqa: E402
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "x64: run with jax_enable_x64 on (float64 available), set for this test only")
+
+
+def _x64(node):
+    """A context that turns jax_enable_x64 on for a node marked ``x64`` (and back after), else nothing."""
+    import contextlib
+
+    @contextlib.contextmanager
+    def on():
+        prev = jax.config.jax_enable_x64
+        jax.config.update("jax_enable_x64", True)
+        try:
+            yield
+        finally:
+            jax.config.update("jax_enable_x64", prev)
+
+    return on() if node.get_closest_marker("x64") is not None else contextlib.nullcontext()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _x64_module(request):
+    """float64 for a module marked ``x64`` (``pytestmark``), its module-scoped fixtures included: an autouse
+    fixture of the module's scope is set up before them."""
+    with _x64(request.node):
+        yield
+
+
+@pytest.fixture(autouse=True)
+def _x64_test(request):
+    """float64 for a single test marked ``x64``. Every other test runs in float32, the dtype of jaxmesh's
+    users."""
+    with _x64(request.node):
+        yield
 
 
 @pytest.fixture
@@ -35,7 +71,8 @@ def perturbed(mesh, scale=1.0, seed=0):
 
 @pytest.fixture
 def small_ribbon():
-    return jm.ribbon(n_medial=7, length=60.0, width=16.0, center=(50.0, 50.0), dtype="float64")
+    dtype = "float64" if jax.config.jax_enable_x64 else "float32"  # float64 in the tests marked x64
+    return jm.ribbon(n_medial=7, length=60.0, width=16.0, center=(50.0, 50.0), dtype=dtype)
 
 
 def pytest_collection_modifyitems(config, items):

@@ -1,8 +1,12 @@
 """The benchmark's speed/accuracy rows: real float64, and errors that converge at each method's order."""
 
 import numpy as np
+import pytest
 
 from jaxmesh.bench import bench_accuracy
+
+#: float64 where these tests compare numbers to the precision of an independent numpy formula
+pytestmark = pytest.mark.x64
 
 
 def test_accuracy_rows_converge_at_the_integrators_order():

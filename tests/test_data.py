@@ -188,6 +188,7 @@ def test_phantom_true_mesh_matches_its_mask():
         assert seg.std() / seg.mean() < 0.02
 
 
+@pytest.mark.x64
 def test_mesh_from_phantom_mask_corresponds_to_the_true_mesh():
     for ph in jd.phantom_population(6, seed=3):
         mesh = jm.mesh_from_mask(ph.mask, n_medial=30, dtype="float64")

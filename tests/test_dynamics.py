@@ -11,6 +11,9 @@ from conftest import perturbed
 import jaxmesh as jm
 from jaxmesh.simulate import RestRamp, _simulate_core, internal_forces
 
+#: float64 where these tests compare numbers to the precision of an independent numpy formula
+pytestmark = pytest.mark.x64
+
 
 # ---------------------------------------------------------------------------------------------
 # Independent plain-numpy implementation of eq. 2 (Hooke + damping) and eq. 4, for reference.

@@ -15,29 +15,57 @@ from jaxmesh.image import binarize
 from jaxmesh.metrics import dice
 
 
-def test_configs_share_the_image_energy_and_pose_grid():
+def test_configs_are_composed_of_small_parts_with_one_table_of_flat_names():
+    """No config class inherits from another, none has more than 15 fields, and the flat option names
+    (jaxmesh.fitting.OPTIONS) reach each part's field."""
+    from jaxmesh.fitting import OPTIONS, RelaxConfig
+
+    fitting = jm.fitting
+    parts = (fitting.EnergyConfig, fitting.PoseConfig, fitting.DynamicsConfig, fitting.RelaxConfig,
+             fitting.EndsConfig, fitting.ModelConfig, fitting.EquilibriumConfig, fitting.OptimConfig)
+    for cls in (jm.DynamicConfig, jm.GradientConfig, *parts, fitting.ModelSchedule):
+        assert cls.__bases__ == (object,), cls
+        assert len(dataclasses.fields(cls)) <= 15, cls
+    # both fits share the image energy and pose parts, and are made of parts only (and the pixel size)
     for cls in (jm.DynamicConfig, jm.GradientConfig):
-        assert issubclass(cls, jm.fitting.ImageEnergyConfig) and issubclass(cls, jm.fitting.PoseGridConfig)
-        assert issubclass(cls, jm.fitting.FitConfig)
-    names = {f.name for f in dataclasses.fields(jm.fitting.ImageEnergyConfig)}
-    assert "n_medial" not in names and "shift" not in names  # the image energy holds only the image energy
-    grid = jm.DynamicConfig(shift=4.0, shift_step=4.0, angles=(0.0, 5.0), scales=(1.0,)).coarse_grid()
+        kinds = {f.name: f.type for f in dataclasses.fields(cls)}
+        assert set(kinds) - {"pixel_mm"} <= {"energy", "pose", "dynamics", "relax", "ends", "model", "equilibrium",
+                                             "optim"}
+    # every flat name lands on its part, and back
+    g = jm.GradientConfig()
+    for name, (part, field) in OPTIONS.items():
+        assert g.flat()[name] == getattr(getattr(g, part), field), name
+    a = jm.DynamicConfig.of(relax_ks=0.5, sigmas=(3.0, 1.0), n_medial=20)
+    assert a == jm.DynamicConfig(relax=RelaxConfig(ks=0.5), energy=fitting.EnergyConfig(sigmas=(3.0, 1.0)),
+                                 model=fitting.ModelConfig(n_medial=20))
+    assert a.replace(relax_ks=0.3).relax == jm.DynamicConfig().relax  # the other relax fields kept
+    # "equilibrium" is the gradient fit's part and the flat name of its method: both readings work
+    g = jm.GradientConfig.of(equilibrium="bptt", bptt_steps=5)
+    assert g.equilibrium == fitting.EquilibriumConfig(method="bptt", bptt_steps=5) and g.flat()["equilibrium"] == "bptt"
+    assert jm.GradientConfig(equilibrium=g.equilibrium) == g.replace(equilibrium=g.equilibrium)
+    with pytest.raises(ValueError, match="equilibrium='euler' is unknown"):
+        jm.GradientConfig.of(equilibrium="euler")
+    # defaults differ by part, not by subclass: the gradient fit's relaxation softens shear as the others
+    assert jm.DynamicConfig().relax.shear_ks == 0.1 and jm.GradientConfig().relax.shear_ks is None
+    with pytest.raises(ValueError, match=r"unknown option\(s\) \['lr_pose'\]; see jm.DynamicConfig"):
+        jm.DynamicConfig.of(lr_pose=0.1)  # a gradient-fit option on the dynamic fit
+    grid = jm.DynamicConfig.of(shift=4.0, shift_step=4.0, angles=(0.0, 5.0), scales=(1.0,)).pose.coarse_grid()
     assert grid.shape == (3 * 3 * 2 * 1, 4)
     np.testing.assert_allclose(grid[:, 2].max(), np.deg2rad(5.0))
 
 
 def test_pose_grids_list_every_pose_in_nested_loop_order():
     """Coarse and fine grids equal plain nested loops (t_row, t_col, angle, scale; the last varying fastest)."""
-    cfg = jm.DynamicConfig(shift=8.0, shift_step=4.0, angles=(-5.0, 0.0, 10.0), scales=(0.9, 1.0))
+    cfg = jm.DynamicConfig.of(shift=8.0, shift_step=4.0, angles=(-5.0, 0.0, 10.0), scales=(0.9, 1.0))
     shifts = [-8.0, -4.0, 0.0, 4.0, 8.0]
     loops = [[r, c, np.pi * a / 180.0, np.log(s)]
-             for r in shifts for c in shifts for a in cfg.angles for s in cfg.scales]
-    np.testing.assert_allclose(cfg.coarse_grid(), loops, rtol=1e-15, atol=0)
+             for r in shifts for c in shifts for a in cfg.pose.angles for s in cfg.pose.scales]
+    np.testing.assert_allclose(cfg.pose.coarse_grid(), loops, rtol=1e-15, atol=0)
     q = np.array([1.0, -2.0, 0.1, 0.05])
     da, ds = np.pi * 2.5 / 180.0, 0.5 * np.log(1.0 / 0.9)
     steps = [-2.0, -1.0, 0.0, 1.0, 2.0]
     fine = [q + [a, b, c, d] for a in steps for b in steps for c in (-da, 0.0, da) for d in (-ds, 0.0, ds)]
-    np.testing.assert_allclose(cfg.fine_grid(q), fine, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(cfg.pose.fine_grid(q), fine, rtol=1e-12, atol=1e-15)
 
 
 @pytest.mark.parametrize("cls, old", [(jm.DynamicConfig, "tol"), (jm.GradientConfig, "tol"),
@@ -52,7 +80,7 @@ def test_the_pre_1_0_option_names_are_gone(cls, old):
     with pytest.raises(TypeError):
         jm.fitting.Stage(name="deform", sigma=2.0, steps=10, status="OK", energy=0.0)["status"]  # attributes only
     with pytest.raises(ValueError, match="mode_bound=-1"):
-        jm.DynamicConfig(mode_bound=-1.0)
+        jm.DynamicConfig.of(mode_bound=-1.0)
 
 
 def test_stage_is_typed():
@@ -104,6 +132,7 @@ def test_every_entry_point_binarises_a_probability_map_alike():
     np.testing.assert_array_equal(np.asarray(soft_field.data), np.asarray(region_field(ph.image, 1.5, rule).data))
 
 
+@pytest.mark.x64
 def test_one_similarity_transform():
     """pose_transform (the fits' q), transform_points and transform_mesh agree; similarity_fit inverts them."""
     rng = np.random.default_rng(0)
@@ -139,7 +168,7 @@ def test_pose_search_refines_the_grid(small_ribbon):
     img = np.zeros((100, 100))
     img[np.asarray(jm.rasterize(small_ribbon, (100, 100)))] = 1.0
     mask = jm.transform_mask(img > 0, translation=(3.0, 2.0))
-    cfg = jm.DynamicConfig(shift=4.0, angles=(0.0,), scales=(1.0,), k_reg=0.0)
+    cfg = jm.DynamicConfig.of(shift=4.0, angles=(0.0,), scales=(1.0,), k_reg=0.0)
     fields = FieldCache(cfg, img, mask, small_ribbon.x.dtype)
     c0 = jnp.mean(small_ribbon.x, axis=0)
     coarse = pose_search(fields, cfg, small_ribbon, c0, [1.0], per_edge=2, refine=False)
@@ -166,7 +195,7 @@ def test_pose_search_coarse_grid_at_grid_sigma_fine_grid_at_sigmas0(small_ribbon
 
     monkeypatch.setattr(common, "grid_search", spy)
     for grid_sigma, coarse_sigma in ((4.0, 4.0), (None, 3.0)):
-        cfg = jm.DynamicConfig(shift=4.0, angles=(0.0,), scales=(1.0,), k_reg=0.0, sigmas=(3.0, 1.0),
+        cfg = jm.DynamicConfig.of(shift=4.0, angles=(0.0,), scales=(1.0,), k_reg=0.0, sigmas=(3.0, 1.0),
                                grid_sigma=grid_sigma)
         fields = FieldCache(cfg, img, mask, small_ribbon.x.dtype)
         res = pose_search(fields, cfg, small_ribbon, c0, [1.0], per_edge=2, refine=True)
@@ -178,14 +207,14 @@ def test_pose_search_coarse_grid_at_grid_sigma_fine_grid_at_sigmas0(small_ribbon
 
 
 def test_grid_sigma_is_converted_with_pixel_mm_and_checked():
-    cfg = jm.DynamicConfig(pixel_mm=2.0).in_pixels()
-    assert cfg.grid_sigma == 2.0 and cfg.sigmas == (1.75, 1.0, 1.0)
-    assert jm.GradientConfig(pixel_mm=2.0).in_pixels().sigmas == (1.75, 1.0, 1.0)  # (3.5, 2, 1) at 1 mm
-    assert jm.DynamicConfig(pixel_mm=8.0).in_pixels().grid_sigma == 1.0  # at least MIN_SIGMA
-    assert jm.DynamicConfig(grid_sigma=None, pixel_mm=2.0).in_pixels().grid_sigma is None
+    cfg = jm.DynamicConfig.of(pixel_mm=2.0).in_pixels()
+    assert cfg.pose.grid_sigma == 2.0 and cfg.energy.sigmas == (1.75, 1.0, 1.0)
+    assert jm.GradientConfig.of(pixel_mm=2.0).in_pixels().energy.sigmas == (1.75, 1.0, 1.0)  # (3.5, 2, 1) at 1 mm
+    assert jm.DynamicConfig.of(pixel_mm=8.0).in_pixels().pose.grid_sigma == 1.0  # at least MIN_SIGMA
+    assert jm.DynamicConfig.of(grid_sigma=None, pixel_mm=2.0).in_pixels().pose.grid_sigma is None
     for bad in (0.0, -1.0, float("nan"), "4"):
         with pytest.raises(ValueError, match="grid_sigma=.* must be a positive px value"):
-            jm.DynamicConfig(grid_sigma=bad)
+            jm.DynamicConfig.of(grid_sigma=bad)
 
 
 def test_field_cache_shares_one_smoothing_and_equals_the_public_fields(small_ribbon):
@@ -236,13 +265,26 @@ def test_the_presets_are_one_table():
 
     for name, options in PRESETS.items():
         cfg = preset_config(name)
-        assert all(getattr(cfg, k) == v for k, v in options.items())
+        assert all(cfg.flat()[k] == v for k, v in options.items())
         assert _preset(name) == cfg == _preset_config("gradient", name)
     assert jm.GradientConfig.fast() == preset_config("fast") and preset_config("default") == jm.GradientConfig()
-    assert jm.GradientConfig.with_operators(energy_rtol=1e-2).energy_rtol == 1e-2
+    assert jm.GradientConfig.with_operators(energy_rtol=1e-2).optim.energy_rtol == 1e-2
     sub = next(a for a in build_parser()._actions if a.dest == "command")
     for cmd in ("segment", "batch", "cc"):
         preset = next(a for a in sub.choices[cmd]._actions if a.dest == "preset")
         assert tuple(preset.choices) == tuple(PRESETS), cmd
     with pytest.raises(ValueError, match="preset='slow' is unknown"):
         preset_config("slow")
+
+
+def test_energy_choices_have_a_documented_tie_tolerance():
+    """Every choice between candidates compares energies with ENERGY_RTOL: a near-tie keeps the incumbent."""
+    from jaxmesh.fitting.common import ENERGY_RTOL, lower
+
+    def plain(a, b):  # the rule, written out: lower by more than ENERGY_RTOL of the larger size (or of 1)
+        return a < b - ENERGY_RTOL * max(abs(a), abs(b), 1.0)
+
+    for a, b in ((-1000.0, -1000.005), (-1000.02, -1000.0), (0.0, 1e-6), (-1.0, 0.0), (5.0, 5.0), (-3e4, -2.9999e4)):
+        assert lower(a, b) == plain(a, b), (a, b)
+    assert not lower(-1000.0 * (1 + 0.5 * ENERGY_RTOL), -1000.0)  # float32 rounding of a sum is a tie
+    assert lower(-1000.0 * (1 + 2 * ENERGY_RTOL), -1000.0)

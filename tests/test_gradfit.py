@@ -14,6 +14,9 @@ from jaxmesh.fitting import GradientConfig, OperatorSpec, fit_batch, fit_gradien
 from jaxmesh.fitting.gradient import make_energy, make_problem
 from jaxmesh.metrics import dice
 
+#: float64 where these tests compare numbers to the precision of an independent numpy formula
+pytestmark = pytest.mark.x64
+
 
 def _deformed_rest(mesh):
     c = jm.operators.medial_point(mesh, 0.5)
@@ -70,7 +73,7 @@ def phantom_problem():
     ph = data.cc_phantom(7, dtype="float64")
     # the implicit gradient is exact at a converged equilibrium: Newton to 1e-10 here (the fit's default
     # tolerance, warm-started from the previous step, is checked against this in the tests below)
-    cfg = GradientConfig(operators=(OperatorSpec("local_scale", 0.3), OperatorSpec("bend", 0.6, 0.3)),
+    cfg = GradientConfig.of(operators=(OperatorSpec("local_scale", 0.3), OperatorSpec("bend", 0.6, 0.3)),
                          newton_iters=30, newton_tol=1e-10)
     prep = prepare(ph.image, ph.mask, cfg, init_mesh=ph.mesh, dtype="float64")
     return cfg, prep
@@ -78,7 +81,7 @@ def phantom_problem():
 
 def test_energy_gradients_match_finite_differences(phantom_problem):
     cfg, prep = phantom_problem
-    specs = tuple(cfg.operators)
+    specs = tuple(cfg.optim.operators)
     prob = make_problem(prep, 1.0)
     energy = make_energy(cfg, specs)
     theta = {"pose": jnp.asarray([1.0, -0.5, 0.02, 0.03]), "modes": jnp.zeros((0,)),
@@ -99,7 +102,7 @@ def test_energy_gradients_match_finite_differences(phantom_problem):
 def test_recovers_known_parameters_on_a_phantom():
     ph = data.cc_phantom(11, vary=False)
     specs = (OperatorSpec("local_scale", 0.5),)
-    cfg = GradientConfig(operators=specs, stages=(("pose", 60), ("pose+ops", 120)))
+    cfg = GradientConfig.of(operators=specs, stages=(("pose", 60), ("pose+ops", 120)))
     from jaxmesh.fitting.gradient import Problem, posed_shape
 
     base = ph.mesh
@@ -143,7 +146,7 @@ def test_batch_equals_single_fits():
         img, ref, _ = data.load_mni_slice(x)
         imgs.append(img)
         inits.append(jm.transform_mask(data.load_mni_slice(6 - x)[1], translation=(2.0, 2.0)))
-    cfg = GradientConfig(stages=(("pose", 20), ("pose+ops", 20)))
+    cfg = GradientConfig.of(stages=(("pose", 20), ("pose+ops", 20)))
     batch = fit_batch(imgs, inits, config=cfg)
     for (_, bmesh), img, init in zip(batch, imgs, inits):
         m, mesh, _ = fit_gradient(img, init, config=cfg)
@@ -188,7 +191,7 @@ def test_batch_vmap_equals_map_over_images_of_several_sizes():
     imgs = [img0, small, img2[3:, 5:]]
     inits = [init0, init_small, init0[3:, 5:]]
     assert len({bucket_of(i.shape) for i in imgs}) == 2 and imgs[0].shape != imgs[2].shape
-    cfg = GradientConfig(stages=(("pose", 10), ("pose+ops", 10)))
+    cfg = GradientConfig.of(stages=(("pose", 10), ("pose+ops", 10)))
     staged = {mode: fit_batch(imgs, inits, config=cfg, batch_mode=mode, relax_rounds=0) for mode in ("map", "vmap")}
     for (_, a), (_, b) in zip(staged["map"], staged["vmap"]):
         np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), atol=1e-3)
@@ -211,16 +214,16 @@ def test_lbfgs_option_runs():
 
 def test_bad_gradient_options():
     with pytest.raises(ValueError, match="equilibrium='euler' is unknown"):
-        GradientConfig(equilibrium="euler")
+        GradientConfig.of(equilibrium="euler")
     with pytest.raises(ValueError, match="must name pose/modes/ops"):
-        GradientConfig(stages=(("form", 10),))
+        GradientConfig.of(stages=(("form", 10),))
     with pytest.raises(ValueError, match="OperatorSpec kind='twist'"):
         OperatorSpec("twist", 0.5)
     # the image-energy options shared with the dynamic fit are checked the same way
     with pytest.raises(ValueError, match="k_ext=-1.0 must be a positive finite number"):
-        GradientConfig(k_ext=-1.0)
+        GradientConfig.of(k_ext=-1.0)
     with pytest.raises(ValueError, match="image_term='edges' is unknown"):
-        GradientConfig(image_term="edges")
+        GradientConfig.of(image_term="edges")
     img, ref, _ = data.load_mni_slice(0)
     with pytest.raises(ValueError, match=r"unknown gradient option\(s\) \['k_extt'\]; see jm.GradientConfig"):
         fit_batch([img], [ref], k_extt=3.0)
@@ -254,7 +257,7 @@ def test_gradient_fit_with_a_model_on_mni(mni_loo, preset, start, target):
     fitted = [g for g, _, _ in gradient_stages(cfg, len(info.pose["modes"]), len(info.pose["ops"]))]
     assert "modes" in fitted[-1]  # with a model the shape stage fits the modes
     # the pose stage, the gradient stages, the closing bounded relaxation
-    assert [s.name for s in info.stages] == ["pose grid", "pose dynamics"] + fitted + ["relax"] * cfg.relax_rounds
+    assert [s.name for s in info.stages] == ["pose grid", "pose dynamics"] + fitted + ["relax"] * cfg.relax.rounds
     grad = [s for s in info.stages if "equilibrium_converged" in s.details]
     assert len(grad) == len(fitted) and not info.warnings and all(s.details["equilibrium_converged"] for s in grad)
 
@@ -292,30 +295,30 @@ def test_gradient_fit_without_a_model_changes_the_shape(mni0_near):
     cfg = GradientConfig()
     fitted = [g for g, _, _ in gradient_stages(cfg, 0)]
     assert any("ops" in g for g in fitted)
-    fit = fitted + ["relax"] * cfg.relax_rounds
+    fit = fitted + ["relax"] * cfg.relax.rounds
     # the splenium refit reruns the deformation and relaxation from the enlarged start, then decides
     assert [s.name for s in info.stages] == (["pose grid", "pose dynamics"] + fit
                                              + [f"splenium {n}" for n in fit] + ["splenium"])
     assert info.stages[-1].status.startswith(("KEPT", "NOT KEPT"))
-    assert info.pose["modes"] == [] and len(info.pose["ops"]) == len(cfg.operators)
+    assert info.pose["modes"] == [] and len(info.pose["ops"]) == len(cfg.optim.operators)
     assert max(abs(k) for k in info.pose["ops"]) > 1e-3  # the operators moved
 
 
 def test_stages_that_cannot_change_anything_are_skipped():
     from jaxmesh.fitting.gradient import gradient_stages
 
-    cfg = GradientConfig(stages=(("pose", 10), ("modes", 5), ("ops", 5), ("pose+modes+ops", 7), ("pose", 0)))
+    cfg = GradientConfig.of(stages=(("pose", 10), ("modes", 5), ("ops", 5), ("pose+modes+ops", 7), ("pose", 0)))
     assert gradient_stages(cfg, 0, 0) == [("pose", 10, 2.0), ("pose", 7, 1.0)]
     assert gradient_stages(cfg, 3, 0) == [("pose", 10, 2.0), ("modes", 5, 1.0), ("pose+modes", 7, 1.0)]
     assert [g for g, _, _ in gradient_stages(cfg, 3, 2)] == ["pose", "modes", "ops", "pose+modes+ops"]
     # "shape": the modes with a model, the operators without one
-    shape = GradientConfig(stages=(("pose+shape", 10),))
+    shape = GradientConfig.of(stages=(("pose+shape", 10),))
     assert [g for g, _, _ in gradient_stages(shape, 3)] == ["pose+modes"] and shape.active_operators(3) == ()
     assert [g for g, _, _ in gradient_stages(shape, 0)] == ["pose+ops"]
-    assert len(shape.active_operators(0)) == len(shape.operators)
-    modes = GradientConfig(stages=(("pose", 10), ("pose+modes", 10)))
+    assert len(shape.active_operators(0)) == len(shape.optim.operators)
+    modes = GradientConfig.of(stages=(("pose", 10), ("pose+modes", 10)))
     assert modes.active_operators(0) == ()  # no stage fits an operator: none is evaluated
-    assert len(GradientConfig.with_operators().active_operators(3)) == len(GradientConfig().operators)
+    assert len(GradientConfig.with_operators().active_operators(3)) == len(GradientConfig().optim.operators)
 
 
 def test_operators_not_in_the_scene_are_not_evaluated(mni0_near, monkeypatch):
@@ -347,9 +350,9 @@ def _fd_check(cfg, prep, theta, x_warm, groups, rtol):
     differences of the energy solved to 1e-11 (the exact equilibrium), along random directions."""
     from jaxmesh.fitting.gradient import make_energy, make_problem
 
-    specs = tuple(cfg.operators)
+    specs = tuple(cfg.optim.operators)
     prob = make_problem(prep, 1.0)
-    exact = make_energy(dataclasses.replace(cfg, newton_tol=1e-11, newton_iters=60), specs)
+    exact = make_energy(cfg.replace(newton_tol=1e-11, newton_iters=60), specs)
     g = jax.grad(lambda th: make_energy(cfg, specs)(th, prob, x_warm)[0])(theta)
     f = jax.jit(lambda th: exact(th, prob, x_warm)[0])
     rng = np.random.default_rng(5)
@@ -365,7 +368,7 @@ def test_energy_gradient_matches_finite_differences_at_nonzero_modes(mni_model64
     from jaxmesh.fitting.gradient import prepare, solve_shape
 
     model, img, ref, init = mni_model64
-    cfg = GradientConfig(operators=(OperatorSpec("local_scale", 0.3), OperatorSpec("bend", 0.6, 0.3)),
+    cfg = GradientConfig.of(operators=(OperatorSpec("local_scale", 0.3), OperatorSpec("bend", 0.6, 0.3)),
                          stages=(("pose+modes+ops", 10),))
     prep = prepare(img, init, cfg, model=model, dtype="float64")
     n = prep.shape.n_modes
@@ -373,12 +376,12 @@ def test_energy_gradient_matches_finite_differences_at_nonzero_modes(mni_model64
              "ops": jnp.asarray([0.08, -0.05])}
     from jaxmesh.fitting.gradient import make_problem, posed_shape
 
-    mesh = posed_shape(theta, make_problem(prep, 1.0), tuple(cfg.operators))
+    mesh = posed_shape(theta, make_problem(prep, 1.0), tuple(cfg.optim.operators))
     # warm start: the equilibrium of the mean shape, as the first step of a stage sees it
     x_warm = solve_shape(cfg, posed_shape({**theta, "modes": theta["modes"] * 0}, make_problem(prep, 1.0),
-                                          tuple(cfg.operators)), mesh.x)[0]
+                                          tuple(cfg.optim.operators)), mesh.x)[0]
     x, res = solve_shape(cfg, mesh, x_warm)
-    assert float(res) <= cfg.newton_tol  # Newton ran to its tolerance from the warm start
+    assert float(res) <= cfg.equilibrium.newton_tol  # Newton ran to its tolerance from the warm start
     _fd_check(cfg, prep, theta, x_warm, ("modes", "ops", "pose"), rtol=2e-3)
 
 
@@ -419,8 +422,9 @@ def test_newton_residual_is_reported_and_an_unconverged_fit_says_so(mni0_near):
 def test_bptt_reports_its_residual(mni_model64):
     """The eq. 4 path stopped after a few steps is reported as not converged, with its residual."""
     model, img, ref, init = mni_model64
-    cfg = GradientConfig(equilibrium="bptt", bptt_steps=5, stages=(("pose+modes", 3),), relax_ks=None)
+    cfg = GradientConfig.of(equilibrium="bptt", bptt_steps=5, stages=(("pose+modes", 3),), relax_ks=None)
     _, _, info = fit_gradient(img, init, model=model, config=cfg)
     st = next(s for s in info.stages if "equilibrium_residual" in s.details)
-    assert st.details["equilibrium_residual"] > cfg.newton_tol and "NOT CONVERGED (eq. 4 residual" in st.status
+    assert st.details["equilibrium_residual"] > cfg.equilibrium.newton_tol
+    assert "NOT CONVERGED (eq. 4 residual" in st.status
     assert info.warnings

@@ -20,6 +20,9 @@ from jaxmesh.image import (
     normalize_image,
 )
 
+#: float64 where these tests compare numbers to the precision of an independent numpy formula
+pytestmark = pytest.mark.x64
+
 
 def _keys_np(x):
     """Keys cubic convolution kernel (a = -1/2) and its derivative, plain numpy."""

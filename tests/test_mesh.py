@@ -11,6 +11,9 @@ import pytest
 import jaxmesh as jm
 from jaxmesh.mesh import ladder_springs
 
+#: float64 where these tests compare numbers to the precision of an independent numpy formula
+pytestmark = pytest.mark.x64
+
 K = jm.SpringKind
 
 

@@ -21,6 +21,9 @@ from jaxmesh.cli import main as cli_main
 from jaxmesh.data import cc_phantom, load_mni_slice
 from jaxmesh.meshing import medial
 
+#: float64 where these tests compare numbers to the precision of an independent numpy formula
+pytestmark = pytest.mark.x64
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

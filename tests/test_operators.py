@@ -14,6 +14,9 @@ import jaxmesh as jm
 from jaxmesh.simulate import internal_forces
 from jaxmesh.templates import arch
 
+#: float64 where these tests compare numbers to the precision of an independent numpy formula
+pytestmark = pytest.mark.x64
+
 C = (50.0, 50.0)
 STEPS = 2000  # one compiled actuation program for every geometry test below
 

@@ -107,26 +107,27 @@ def test_mirror_mesh_is_an_involution():
 
 
 def test_pixel_mm_converts_the_lengths():
-    import dataclasses
 
-    from jaxmesh.fitting.common import LENGTHS, MIN_SIGMA
+    from jaxmesh.fitting.config import LENGTHS, MIN_SIGMA
 
-    cfg = jm.DynamicConfig(pixel_mm=2.0, sigmas=(3.0, 2.0, 1.0))
+    cfg = jm.DynamicConfig.of(pixel_mm=2.0, sigmas=(3.0, 2.0, 1.0))
     px = cfg.in_pixels()
-    assert px.sigmas == (1.5, 1.0, max(0.5, MIN_SIGMA)) and px.pixel_mm is None
-    assert px.shift == cfg.shift / 2 and px.shift_step == cfg.shift_step / 2
+    assert px.energy.sigmas == (1.5, 1.0, max(0.5, MIN_SIGMA)) and px.pixel_mm is None
+    assert px.pose.shift == cfg.pose.shift / 2 and px.pose.shift_step == cfg.pose.shift_step / 2
     # the units contract: every length option, the boundary samples' spacing and the speeds included
-    assert px.spacing == cfg.spacing / 2 and px.speed_tol == cfg.speed_tol / 2 and px.grid_sigma == cfg.grid_sigma / 2
-    g = jm.GradientConfig(pixel_mm=0.5)
-    assert g.in_pixels().bptt_tol == g.bptt_tol * 2 and g.in_pixels().spacing == g.spacing * 2
-    assert jm.DynamicConfig(pixel_mm=8.0, spacing=2.0).in_pixels().spacing == 0.5  # floored at MIN_SPACING
-    others = {f.name for f in dataclasses.fields(jm.GradientConfig)} - set(LENGTHS) - {"pixel_mm"}
-    unchanged = jm.GradientConfig(pixel_mm=2.0).in_pixels()
-    assert all(getattr(unchanged, n) == getattr(jm.GradientConfig(), n) for n in others)  # dimensionless: as given
+    assert px.energy.spacing == cfg.energy.spacing / 2 and px.dynamics.speed_tol == cfg.dynamics.speed_tol / 2
+    assert px.pose.grid_sigma == cfg.pose.grid_sigma / 2
+    g = jm.GradientConfig.of(pixel_mm=0.5)
+    assert g.in_pixels().equilibrium.bptt_tol == g.equilibrium.bptt_tol * 2
+    assert g.in_pixels().energy.spacing == g.energy.spacing * 2
+    assert jm.DynamicConfig.of(pixel_mm=8.0, spacing=2.0).in_pixels().energy.spacing == 0.5  # floored at MIN_SPACING
+    others = set(jm.GradientConfig().flat()) - set(LENGTHS) - {"pixel_mm"}
+    unchanged = jm.GradientConfig.of(pixel_mm=2.0).in_pixels().flat()
+    assert all(unchanged[n] == jm.GradientConfig().flat()[n] for n in others)  # dimensionless: as given
     assert px.in_pixels() == px and jm.DynamicConfig().in_pixels() == jm.DynamicConfig()
-    assert min(jm.GradientConfig(pixel_mm=10.0).in_pixels().sigmas) == MIN_SIGMA  # floored
+    assert min(jm.GradientConfig.of(pixel_mm=10.0).in_pixels().energy.sigmas) == MIN_SIGMA  # floored
     with pytest.raises(ValueError, match="pixel_mm=0"):
-        jm.DynamicConfig(pixel_mm=0.0)
+        jm.DynamicConfig.of(pixel_mm=0.0)
 
 
 def test_a_2mm_slice_fits_with_its_pixel_size():
@@ -135,4 +136,4 @@ def test_a_2mm_slice_fits_with_its_pixel_size():
                              scale=0.95)
     mask, mesh, info = jm.segment(img, init, pixel_mm=2.0)
     assert info.pixel_mm == 2.0 and dice(mask, ref) >= 0.85
-    assert info.stages[0].sigma == jm.DynamicConfig().sigmas[0] / 2  # the pose grid at sigmas[0] mm, in 2 mm px
+    assert info.stages[0].sigma == jm.DynamicConfig().energy.sigmas[0] / 2  # the pose grid at sigmas[0] mm, in 2 mm px

@@ -13,6 +13,9 @@ from jaxmesh.geometry import transform_points
 from jaxmesh.pose import lowest_mode
 from jaxmesh.simulate import internal_forces
 
+#: float64 where these tests compare numbers to the precision of an independent numpy formula
+pytestmark = pytest.mark.x64
+
 # one compiled program for every rotation below (the step count and recording are static)
 ROT = dict(duration=40.0, settle=40.0, dt=0.05, record_every=40, return_info=True)
 

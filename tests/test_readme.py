@@ -45,8 +45,12 @@ def test_the_readme_example_runs(capsys):
 
 
 def test_tour_runs():
+    """Every Python block of the tour, in order, in one namespace."""
     namespace = {}
-    exec(compile(_python_block(DOCS / "guide" / "tour.md", "# A tour"), "tour", "exec"), namespace)  # noqa: S102
+    blocks = re.findall(r"```python\n(.*?)```", (DOCS / "guide" / "tour.md").read_text(), re.S)
+    assert len(blocks) >= 2
+    for i, code in enumerate(blocks):
+        exec(compile(code, f"tour block {i}", "exec"), namespace)  # noqa: S102 - our own docs
     from jaxmesh.metrics import dice
 
     assert dice(namespace["mask"], namespace["reference"]) > 0.9

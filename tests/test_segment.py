@@ -55,7 +55,7 @@ def test_grid_search_second_polarity_is_the_negated_pass(mni0):
     c0 = jnp.mean(mesh.x, axis=0)
     grid = np.array([[tr, tc, a, s] for tr in (-4.0, 0.0, 4.0) for tc in (-4.0, 0.0, 4.0) for a in (-0.1, 0.0)
                      for s in (0.0, 0.1)])
-    fields = FieldCache(jm.DynamicConfig(k_reg=0.05), normalize_image(img), other, mesh.x.dtype)
+    fields = FieldCache(jm.DynamicConfig.of(k_reg=0.05), normalize_image(img), other, mesh.x.dtype)
     best = grid_search(fields, 2.0, mesh, c0, grid, [1.0, -1.0], 4)
     e, pol, pose = best.energy, best.polarity, best.pose
     both = {p: np.asarray(grid_energies(fields.terms(2.0, mesh, polarity=p, per_edge=4), mesh.x, c0,
@@ -180,7 +180,7 @@ def test_model_stage_is_guarded_and_reports_the_runs_status(mni0, mni_model, mon
     assert halvings and calls[1] == pytest.approx(calls[0] / 2)
     assert model_stages[0].dt == pytest.approx(calls[0] / 2 ** int(halvings.group(1)))
     assert all(s.status.startswith(("OK", "CONVERGED")) for s in model_stages[1:])
-    assert calls[0] <= jm.DynamicConfig().dt and dice(mask, ref) >= 0.9
+    assert calls[0] <= jm.DynamicConfig().dynamics.dt * (1 + 1e-6) and dice(mask, ref) >= 0.9  # dt as float32
 
     def always_bad(mesh, term, basis, dt, *a, **k):
         out, w, s, status = real(mesh, term, basis, dt, *a, **k)
@@ -461,7 +461,7 @@ def test_a_slice_fitted_at_the_wrong_pixel_size_warns(monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         jm.segment(img2, ref2, anterior="right", pixel_mm=2.0)
-        jm.segment(img2, ref2, anterior="right", config=jm.DynamicConfig(pixel_mm=2.0))
+        jm.segment(img2, ref2, anterior="right", config=jm.DynamicConfig.of(pixel_mm=2.0))
 
 
 @pytest.mark.parametrize("shear_ks", [0.1, None])
@@ -480,7 +480,7 @@ def test_relaxation_softens_the_shear_springs_by_their_own_factor(monkeypatch, s
     monkeypatch.setattr(rx, "settle", fake_settle)
     monkeypatch.setattr(rx, "guard_dt", lambda *a, **k: 0.1)
     ctx = type("Ctx", (), {"term": staticmethod(lambda sigma, m, k_reg=None: None)})()
-    cfg = jm.DynamicConfig(relax_ks=0.3, relax_shear_ks=shear_ks, relax_rounds=2)
+    cfg = jm.DynamicConfig.of(relax_ks=0.3, relax_shear_ks=shear_ks, relax_rounds=2)
     out, stages = rx.relax(mesh, cfg, ctx)
     ks0, kind = np.asarray(mesh.ks, np.float64), np.asarray(mesh.kind)
     shear = kind == int(jm.SpringKind.SHEAR)
@@ -490,7 +490,7 @@ def test_relaxation_softens_the_shear_springs_by_their_own_factor(monkeypatch, s
         np.testing.assert_allclose(ks[shear], (0.3 if shear_ks is None else shear_ks) * ks0[shear], rtol=1e-6)
     np.testing.assert_array_equal(np.asarray(out.ks), np.asarray(mesh.ks))
     with pytest.raises(ValueError, match=r"relax_shear_ks=1.5 must be in \(0, 1\] or None"):
-        jm.DynamicConfig(relax_shear_ks=1.5)
+        jm.DynamicConfig.of(relax_shear_ks=1.5)
 
 
 def test_relax_k_reg_sets_the_region_term_of_the_relaxation_only(monkeypatch):
@@ -514,7 +514,7 @@ def test_relax_k_reg_sets_the_region_term_of_the_relaxation_only(monkeypatch):
     masks = {}
     for k in (None, 0.2, 0.9):
         seen.clear()
-        masks[k] = jm.segment(ph.image, init, config=jm.DynamicConfig(n_medial=12, relax_k_reg=k),
+        masks[k] = jm.segment(ph.image, init, config=jm.DynamicConfig.of(n_medial=12, relax_k_reg=k),
                               anterior="right")[0]
         relax_k = np.array([v for name, v in seen if name.endswith("relax")])  # the fit's and the splenium refit's
         other_k = np.array([v for name, v in seen if not name.endswith("relax")])
@@ -524,7 +524,7 @@ def test_relax_k_reg_sets_the_region_term_of_the_relaxation_only(monkeypatch):
     np.testing.assert_array_equal(masks[None], masks[0.2])  # None is k_reg
     assert masks[0.9].sum() > masks[None].sum()  # a stronger pull outward grows the outline
     with pytest.raises(ValueError, match=r"relax_k_reg=-1.0 must be a finite number >= 0 or None \(None: k_reg\)"):
-        jm.DynamicConfig(relax_k_reg=-1.0)
+        jm.DynamicConfig.of(relax_k_reg=-1.0)
 
 
 def test_folded_cells_counts_inverted_cells():
@@ -586,7 +586,7 @@ def test_splenium_refit_not_kept_leaves_the_fit_as_it_was():
 @pytest.mark.parametrize("bad", [0.0, -1.4, float("nan"), True, "1.4"])
 def test_splenium_scale_is_checked(bad):
     with pytest.raises(ValueError, match=r"splenium_scale=.* must be a finite number > 0 \(eq. 6's amplitude"):
-        jm.DynamicConfig(splenium_scale=bad)
+        jm.DynamicConfig.of(splenium_scale=bad)
 
 
 def _eq6_factor(mesh, fraction, radius, amplitude):
@@ -645,7 +645,7 @@ def test_genu_refit_runs_after_the_splenium_refit_and_says_so():
     ph = data.cc_phantom(3)
     init = jm.transform_mask(ph.mask, translation=(2.0, -2.0))
     with pytest.raises(ValueError, match=r"genu_scale=0 must be a finite number > 0 .*or None \(no genu refit\)"):
-        jm.DynamicConfig(genu_scale=0)
+        jm.DynamicConfig.of(genu_scale=0)
     for method in ("dynamic", "gradient"):
         mask, _, info = jm.segment(ph.image, init, method=method, genu_scale=1.4)
         names = [s.name for s in info.stages]

@@ -17,6 +17,9 @@ from jaxmesh.cli import main
 from jaxmesh.io import read_mask, write_mask, write_png
 from jaxmesh.metrics import dice
 
+#: float64 where these tests compare numbers to the precision of an independent numpy formula
+pytestmark = pytest.mark.x64
+
 M = 30  # the CLI default, shared by train and segment
 DEF_KIND = {"S": 0, "B": 1, "TL": 2, "TR": 3}
 

@@ -103,7 +103,7 @@ def test_a_table_with_other_fit_defaults_is_marked_stale(tmp_path):
     import update_docs
 
     now = splits.fit_defaults()
-    assert now["dynamic"]["sigmas"] == list(jm.DynamicConfig().sigmas)
+    assert now["dynamic"]["sigmas"] == list(jm.DynamicConfig().energy.sigmas)
     rec = tmp_path / "speed_accuracy.json"
     rec.write_text(json.dumps(dict(rows=[], defaults=now)))
     assert update_docs._stale_defaults(rec, now) == ""

@@ -16,6 +16,9 @@ import jaxmesh as jm
 from jaxmesh.image import EdgeForce, ImageField, image_potential
 from jaxmesh.io import write_mask
 
+#: float64 where these tests compare numbers to the precision of an independent numpy formula
+pytestmark = pytest.mark.x64
+
 ROOT = Path(__file__).resolve().parents[1]
 CAUGHT = {"guard", "guard°", "NaN", "div", "gain"}
 
@@ -239,7 +242,7 @@ def test_guarded_terms_carry_cell_bounds_and_the_same_stability_bound():
     mask = np.zeros(img.shape, bool)
     mask[42:56, 25:100] = True
     mesh = jm.mesh_from_mask(mask, n_medial=12)
-    cfg = jm.DynamicConfig(n_medial=12).in_pixels()
+    cfg = jm.DynamicConfig.of(n_medial=12).in_pixels()
     fields = FieldCache(cfg, img, mask, mesh.x.dtype)
     ctx = DeformContext(fields=fields, polarity=1.0, per_edge=2, energy=0.0)
     guarded = ctx.term(1.0, mesh)
@@ -248,8 +251,8 @@ def test_guarded_terms_carry_cell_bounds_and_the_same_stability_bound():
     edge_p = plain.terms[0] if hasattr(plain, "terms") else plain
     assert edge_g.field.cells is not None and edge_p.field.cells is None
     assert edge_g.field.data is edge_p.field.data  # one field, computed once
-    a = jm.max_stable_dt(mesh, kv=cfg.kv, forces=(guarded,))
-    b = jm.max_stable_dt(mesh, kv=cfg.kv, forces=(plain,))
+    a = jm.max_stable_dt(mesh, kv=cfg.dynamics.kv, forces=(guarded,))
+    b = jm.max_stable_dt(mesh, kv=cfg.dynamics.kv, forces=(plain,))
     assert np.isfinite(a) and a == pytest.approx(b, rel=1e-6)
     assert ctx.term(1.0, mesh) is guarded  # cached
 

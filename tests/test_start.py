@@ -57,7 +57,7 @@ def test_standard_profile_is_the_bundled_cc_and_scales_with_the_length():
 
 def test_start_thickness_option():
     with pytest.raises(ValueError, match=r"start_thickness='thin' must be 'standard'"):
-        jm.DynamicConfig(start_thickness="thin")
+        jm.DynamicConfig.of(start_thickness="thin")
     case = splits.dev_split(quick=True)[0]
     init = splits.start_mask(case, "near")
     with warnings.catch_warnings():
@@ -98,6 +98,6 @@ def test_pose_dynamics_stay_in_their_trust_region():
         mask, mesh, info = jm.segment(case.image, start, pixel_mm=case.pixel_mm)
     (dyn,) = [s for s in info.stages if s.name == "pose dynamics"]
     assert dyn.status == "REVERTED to the grid pose: the dynamics left its trust region"
-    assert info.pose["scale"] <= max(jm.DynamicConfig().scales) * POSE_TRUST["scale"]
+    assert info.pose["scale"] <= max(jm.DynamicConfig().pose.scales) * POSE_TRUST["scale"]
     extent = np.ptp(np.asarray(mesh.x), axis=0)
     assert np.all(extent <= np.asarray(case.image.shape) * 1.5)

@@ -1,4 +1,4 @@
-"""The pose grid's axial stretches of the starting mesh (``PoseGridConfig.stretches``,
+"""The pose grid's axial stretches of the starting mesh (``PoseConfig.stretches``,
 :func:`jaxmesh.fitting.posing.stretched`): a short template fitted to a long object."""
 
 import jax.numpy as jnp
@@ -9,6 +9,9 @@ import jaxmesh as jm
 from jaxmesh.fitting.fields import FieldCache
 from jaxmesh.fitting.posing import AXIAL_KINDS, find_pose, stretched
 from jaxmesh.metrics import dice
+
+#: float64 where these tests compare numbers to the precision of an independent numpy formula
+pytestmark = pytest.mark.x64
 
 
 def _medial_length(x, medial):
@@ -65,7 +68,7 @@ def _long_object(short):
 def test_the_pose_grid_keeps_the_stretch_of_lowest_energy():
     short = _short()
     img, ref, init = _long_object(short)
-    cfg = jm.DynamicConfig(shift=4.0, angles=(0.0,), scales=(1.0, 1.1)).in_pixels()
+    cfg = jm.DynamicConfig.of(shift=4.0, angles=(0.0,), scales=(1.0, 1.1)).in_pixels()
     fields = FieldCache(cfg, img, init, short.x.dtype)
     c0 = jnp.mean(short.x, axis=0)
     out = {st: find_pose(fields, cfg, short, c0, [1.0], per_edge=2, stretches=st) for st in ((1.0,), (1.0, 1.3))}
@@ -93,12 +96,12 @@ def test_a_fit_of_a_long_object_gains_from_the_stretch():
 
 
 def test_fits_with_a_model_and_the_fast_preset_do_not_stretch():
-    assert jm.GradientConfig.fast().stretches == (1.0,)
-    assert jm.DynamicConfig().stretches == (1.0, 1.3) == jm.GradientConfig().stretches
+    assert jm.GradientConfig.fast().pose.stretches == (1.0,)
+    assert jm.DynamicConfig().pose.stretches == (1.0, 1.3) == jm.GradientConfig().pose.stretches
 
 
 @pytest.mark.parametrize("bad", [(), (0.0,), (1.0, -1.3), (float("nan"),), ("a",), 1.3, None])
 def test_bad_stretches_are_a_one_line_error(bad):
     with pytest.raises(ValueError, match=r"stretches=.* must be a non-empty tuple of factors > 0") as e:
-        jm.DynamicConfig(stretches=bad)
+        jm.DynamicConfig.of(stretches=bad)
     assert "\n" not in str(e.value)

@@ -384,7 +384,7 @@ def test_fit_status_names_the_stages_that_did_not_end_well():
                                              for i, s in enumerate(statuses)])
 
     fine = ("OK", "CONVERGED", "OK (dt halved 1x after the guard caught a step)", "REVERTED to the grid pose",
-            "KEPT: energy -3 < the fit's -2", "NOT KEPT: energy -1 >= the fit's -2")
+            "KEPT: energy -3 < the fit's -2", "NOT KEPT: energy -1 not below the fit's -2 (ties within 1e-05 kept)")
     assert fit_status(info(*fine)) == "ok"
     bad = fit_status(info("OK", "ENERGY_GAIN at every dt down to 0.01 (4 halvings): ...",
                        "REVERTED to the round before: the dynamics ended NONFINITE"))

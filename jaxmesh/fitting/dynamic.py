@@ -53,15 +53,15 @@ import numpy as np
 from ..geometry import to_device
 from ..meshing import mesh_from_mask, rasterize
 from ..transforms import transform_mesh
+from . import config as conf
 from .common import (
-    DynamicsConfig,
     FieldCache,
-    FitConfig,
     SegmentInfo,
     check_inputs,
     polarity_candidates,
     samples_per_edge,
 )
+from .config import DynamicsConfig, EndsConfig, EnergyConfig, ModelConfig, PoseConfig, RelaxConfig
 from .posing import find_pose, pose_dynamics
 from .relax import SETTLE_RETRIES, DeformContext, relax, settle
 from .splenium import refit_genu, refit_splenium
@@ -69,36 +69,40 @@ from .splenium import refit_genu, refit_splenium
 __all__ = ["SETTLE_RETRIES", "DeformContext", "DynamicConfig", "pose_dynamics", "segment_dynamic", "settle"]
 
 
-@dataclasses.dataclass(frozen=True)
-class DynamicConfig(FitConfig, DynamicsConfig):
-    """Options of the dynamic segmentation (``segment(..., method="dynamic")``).
+@conf.composed
+class DynamicConfig:
+    """Options of the dynamic segmentation (``segment(..., method="dynamic")``), composed of parts.
 
     Attributes
     ----------
-    n_medial, sigmas, image_term, polarity, k_ext, k_reg, spacing, shift, shift_step, angles, scales, pixel_mm
-        The mesh, the image energy and the pose grid (:class:`jaxmesh.fitting.common.FitConfig`).
-    model_levels, model_modes, mode_bound
-        The shape model's active modes, when a model is given (:func:`jaxmesh.fitting.segment_with_model`).
-    dt, kv, steps, speed_tol, integrator
-        The guarded dynamics of the deformation stages (:class:`jaxmesh.fitting.common.DynamicsConfig`).
-    relax_ks, relax_shear_ks, relax_rounds, relax_bound, relax_k_reg
-        The closing relaxation (:func:`jaxmesh.fitting.relax.relax`; ``relax_ks=None`` turns it off).
-    splenium_scale : float or None
-        The splenium refit (:class:`jaxmesh.fitting.common.DynamicsConfig`).
+    energy : EnergyConfig
+        The image energy (smoothing schedule, image term, strengths, sample spacing).
+    pose : PoseConfig
+        The pose grid and the pose dynamics after it.
+    dynamics : DynamicsConfig
+        The guarded dynamics of the deformation stages.
+    relax : RelaxConfig
+        The closing relaxation (``relax=RelaxConfig(ks=None)`` turns it off).
+    ends : EndsConfig
+        The splenium (and genu) refit.
+    model : ModelConfig
+        The start's mesh and, with a shape model, its active modes
+        (:func:`jaxmesh.fitting.segment_with_model`).
+    pixel_mm : float or None
+        Pixel size of the image, mm: the length options (:data:`jaxmesh.fitting.config.LENGTHS`) are then
+        mm, converted once at the fit's entry (:meth:`in_pixels`). None: 1 mm/px.
 
-    Notes
-    -----
-    ``sigmas`` is ``(3.5, 2.0, 1.0)`` here (and for the gradient fit; ``FitConfig``'s ``(3.0, 2.0, 1.0)``
-    otherwise): the pose's fine grid and its pose dynamics at 3.5 px keep a thin, curled subject's start
-    from shrinking onto part of it (tuned on dev: the dev split and both warp probes,
-    ``experiments/splits.py``).
+    Every option also has a flat name (:data:`jaxmesh.fitting.config.OPTIONS`), as ``jm.segment`` takes
+    it: ``DynamicConfig.of(relax_ks=0.5)`` is ``DynamicConfig(relax=RelaxConfig(ks=0.5))``.
     """
 
-    sigmas: tuple[float, ...] = (3.5, 2.0, 1.0)
-
-    def __post_init__(self):
-        FitConfig.__post_init__(self)
-        DynamicsConfig.__post_init__(self)
+    energy: EnergyConfig = dataclasses.field(default_factory=EnergyConfig)
+    pose: PoseConfig = dataclasses.field(default_factory=PoseConfig)
+    dynamics: DynamicsConfig = dataclasses.field(default_factory=DynamicsConfig)
+    relax: RelaxConfig = dataclasses.field(default_factory=RelaxConfig)
+    ends: EndsConfig = dataclasses.field(default_factory=EndsConfig)
+    model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
+    pixel_mm: float | None = None
 
 
 #: A deformation stage: ``deform(mesh, ctx) -> (mesh, energy, stages)``.
@@ -108,7 +112,7 @@ Deform = Callable[[Any, DeformContext], tuple]
 def deform_by_dynamics(mesh, cfg: DynamicConfig, ctx: DeformContext):
     """Step 4: full mesh dynamics at each deformation sigma, coarse to fine. Returns (mesh, energy, stages)."""
     stages, energy = [], ctx.energy
-    for sigma in cfg.stage_sigmas:
+    for sigma in cfg.energy.stage_sigmas:
         mesh, st = settle(mesh, ctx.term(sigma, mesh), cfg, name="deform", sigma=sigma)
         stages.append(st)
         energy = st.energy
@@ -123,9 +127,9 @@ def segment_dynamic(image, init_mask, cfg: DynamicConfig, *, init_mesh=None, dty
     """
     pixel_mm, cfg = cfg.pixel_mm, cfg.in_pixels()
     img, m = check_inputs(image, init_mask)
-    mesh0 = init_mesh if init_mesh is not None else mesh_from_mask(m, n_medial=cfg.n_medial, dtype=dtype)
+    mesh0 = init_mesh if init_mesh is not None else mesh_from_mask(m, n_medial=cfg.model.n_medial, dtype=dtype)
     t0 = time.perf_counter()
-    per_edge = samples_per_edge(mesh0, cfg.spacing)
+    per_edge = samples_per_edge(mesh0, cfg.energy.spacing)
     dt_ = mesh0.x.dtype
     fields = FieldCache(cfg, img, m, dt_)
     x0 = mesh0.x
@@ -136,7 +140,7 @@ def segment_dynamic(image, init_mask, cfg: DynamicConfig, *, init_mesh=None, dty
     # (axial stretches of the start only without a model: a model's stage fits its own rest lengths)
     best, q, energy, stages, start, c0 = find_pose(fields, cfg, mesh0, c0, polarity_candidates(cfg, img, m),
                                                    per_edge=per_edge,
-                                                   stretches=cfg.stretches if deform is None else (1.0,))
+                                                   stretches=cfg.pose.stretches if deform is None else (1.0,))
     ctx = DeformContext(fields=fields, polarity=best.polarity, per_edge=per_edge, energy=energy)
 
     def fit_from(shape):

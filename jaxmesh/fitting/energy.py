@@ -144,13 +144,14 @@ def posed_shape(theta, prob: Problem, specs):
 def solve_shape(cfg, mesh, x_warm):
     """The equilibrium ``x*`` of the posed ``mesh`` (its rest lengths, tethered to its positions) and its
     force residual (:func:`jaxmesh.equilibrium.force_residual`), by Newton or by eq. 4."""
-    if cfg.equilibrium == "implicit":
-        x = equilibrium(mesh, anchor=mesh.x, eps=cfg.eps, method="newton", x0=x_warm, iters=cfg.newton_iters,
-                        tol=cfg.newton_tol)
+    eq = cfg.equilibrium
+    if eq.method == "implicit":
+        x = equilibrium(mesh, anchor=mesh.x, eps=eq.eps, method="newton", x0=x_warm, iters=eq.newton_iters,
+                        tol=eq.newton_tol)
     else:
-        x = equilibrium(mesh, anchor=mesh.x, eps=cfg.eps, method="dynamics", x0=mesh.x, steps=cfg.bptt_steps,
-                        dt=cfg.bptt_dt, kv=cfg.bptt_kv, tol=cfg.bptt_tol, checkpoint=True)
-    res = jax.lax.stop_gradient(force_residual(x, mesh, rest=mesh.rest, anchor=mesh.x, eps=cfg.eps))
+        x = equilibrium(mesh, anchor=mesh.x, eps=eq.eps, method="dynamics", x0=mesh.x, steps=eq.bptt_steps,
+                        dt=eq.bptt_dt, kv=eq.bptt_kv, tol=eq.bptt_tol, checkpoint=True)
+    res = jax.lax.stop_gradient(force_residual(x, mesh, rest=mesh.rest, anchor=mesh.x, eps=eq.eps))
     return x, res
 
 
@@ -161,7 +162,7 @@ def make_energy(cfg, specs):
         mesh = posed_shape(theta, prob, specs)
         x, res = solve_shape(cfg, mesh, x_warm)
         e_img = prob.term.energy(x.T)
-        prior = cfg.prior_weight * jnp.sum(theta["modes"] ** 2) + cfg.op_weight * jnp.sum(theta["ops"] ** 2)
+        prior = cfg.optim.prior_weight * jnp.sum(theta["modes"] ** 2) + cfg.optim.op_weight * jnp.sum(theta["ops"] ** 2)
         return e_img + prior, (x, res)
 
     return energy

@@ -43,7 +43,7 @@ class FieldCache:
 
     Parameters
     ----------
-    cfg : ImageEnergyConfig
+    cfg : DynamicConfig or GradientConfig
     image : (H, W) float
     init_mask : (H, W) bool
         For the region term's local threshold.
@@ -89,13 +89,13 @@ class FieldCache:
     def terms(self, sigma, mesh, *, polarity, per_edge, k_reg=None, cell_bounds: bool = False):
         """The scene's image term at ``sigma``: the edge term, plus the region term if ``k_reg > 0``.
 
-        ``k_reg``: the region term's strength (None: ``cfg.k_reg``). ``cell_bounds``: the edge term's
+        ``k_reg``: the region term's strength (None: ``cfg.energy.k_reg``). ``cell_bounds``: the edge term's
         field carries its per-cell derivative maxima (:meth:`get`), for terms of guarded stages.
 
         With a fixed ``per_edge`` a term depends on the mesh's topology only (its outline), so it is
         built once per (sigma, polarity, sampling, outline) and reused by every stage of the fit.
         """
-        k_reg = float(self.cfg.k_reg if k_reg is None else k_reg)
+        k_reg = float(self.cfg.energy.k_reg if k_reg is None else k_reg)
         key = None
         if per_edge is not None:
             key = ("term", float(sigma), float(polarity), int(per_edge), k_reg, bool(cell_bounds),
@@ -109,18 +109,18 @@ class FieldCache:
         return term
 
     def _build_terms(self, sigma, mesh, *, polarity, per_edge, k_reg, cell_bounds=False):
-        cfg = self.cfg
-        kind = "intensity" if cfg.image_term == "polarity" else "potential"
+        en = self.cfg.energy
+        kind = "intensity" if en.image_term == "polarity" else "potential"
         field = self.get(kind, sigma, cell_bounds=cell_bounds)
-        if cfg.image_term == "polarity":
-            edge = PolarityEdgeForce.create(field, mesh, polarity=polarity, k_ext=cfg.k_ext, spacing=cfg.spacing,
+        if en.image_term == "polarity":
+            edge = PolarityEdgeForce.create(field, mesh, polarity=polarity, k_ext=en.k_ext, spacing=en.spacing,
                                             per_edge=per_edge)
-        elif cfg.image_term == "potential":
-            edge = PolygonEdgeForce.create(field, mesh, k_ext=cfg.k_ext, spacing=cfg.spacing, per_edge=per_edge)
+        elif en.image_term == "potential":
+            edge = PolygonEdgeForce.create(field, mesh, k_ext=en.k_ext, spacing=en.spacing, per_edge=per_edge)
         else:
-            edge = EdgeForce.create(field, mesh, k_ext=cfg.k_ext)
+            edge = EdgeForce.create(field, mesh, k_ext=en.k_ext)
         if not k_reg:
             return edge
         region = RegionForce.create(self.get("region", sigma), mesh, k_reg=k_reg * polarity,
-                                    spacing=cfg.spacing, per_edge=per_edge)
+                                    spacing=en.spacing, per_edge=per_edge)
         return TermSum((edge, region))

@@ -40,7 +40,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-import types
 from typing import Any
 
 import jax
@@ -52,15 +51,23 @@ from ..cache import program
 from ..geometry import pose_transform
 from ..mesh import Mesh
 from ..meshing import mesh_from_mask, rasterize
+from . import config as conf
 from .common import (
-    DynamicsConfig,
     FieldCache,
-    FitConfig,
     SegmentInfo,
     Stage,
     check_inputs,
     polarity_candidates,
     samples_per_edge,
+)
+from .config import (
+    DynamicsConfig,
+    EndsConfig,
+    EnergyConfig,
+    EquilibriumConfig,
+    ModelConfig,
+    PoseConfig,
+    RelaxConfig,
 )
 from .energy import (
     DEFAULT_OPERATORS,
@@ -77,79 +84,39 @@ from .posing import find_pose
 from .relax import DeformContext, relax
 from .splenium import refit_genu, refit_splenium
 
-__all__ = ["DEFAULT_OPERATORS", "PRESETS", "GradientConfig", "ModelShape", "OperatorSpec", "Prepared", "Problem",
-           "apply_operators", "fit_gradient", "fitted_mesh", "gradient_stage", "gradient_stages", "initial_theta",
-           "make_energy", "make_problem", "place_model", "posed_shape", "preset_config", "prepare", "runner",
-           "solve_shape",
+__all__ = ["DEFAULT_OPERATORS", "PRESETS", "GradientConfig", "ModelShape", "OperatorSpec",
+           "OptimConfig", "Prepared", "Problem", "apply_operators", "fit_gradient", "fitted_mesh", "gradient_stage",
+           "gradient_stages", "initial_theta", "make_energy", "make_problem", "place_model", "posed_shape",
+           "preset_config", "prepare", "runner", "runner_settings", "solve_shape",
            "stage_learning_rates", "stage_warnings", "stalled"]
 
 
 @dataclasses.dataclass(frozen=True)
-class GradientConfig(FitConfig, DynamicsConfig):
-    """Options of the gradient fit (``segment(..., method="gradient")``).
+class OptimConfig:
+    """The gradient fit's optimiser, its stages and the priors of its energy.
 
     Attributes
     ----------
-    n_medial, sigmas, image_term, polarity, k_ext, k_reg, spacing, shift, shift_step, angles, scales, pixel_mm
-        The mesh, the image energy and the pose grid, shared with the dynamic fit
-        (:class:`jaxmesh.fitting.common.FitConfig`); ``sigmas`` is ``(3.5, 2.0, 1.0)``, as the dynamic fit's
-        (with the standard-thickness start the dev mean Dice rose 0.9296 -> 0.9417, ``experiments/splits.py``).
-    model_levels, model_modes, mode_bound
-        The shape model's active modes and their bound (standardised weights within
-        ``+-mode_bound``), shared with the dynamic fit.
-    equilibrium : str
-        ``"implicit"`` (Newton + implicit gradient) or ``"bptt"`` (eq. 4 + backprop through the scan).
-    eps : float
-        Tether stiffness of the equilibrium.
-    newton_iters : int
-        Most Newton iterations per equilibrium solve (warm-started from the previous one).
-    newton_tol : float
-        The equilibrium's tolerance on its force residual (:func:`jaxmesh.equilibrium.force_residual`,
-        force units): Newton stops there, and a stage of either path whose final residual is
-        above it is reported as not converged (its status and ``info.warnings``): the implicit
-        gradient is exact only at the equilibrium.
-    bptt_steps, bptt_dt, bptt_kv, bptt_tol
-        The eq. 4 path: at most ``bptt_steps`` steps of ``bptt_dt`` with drag ``bptt_kv``,
-        masked once the largest node speed is below ``bptt_tol`` (px, or mm with ``pixel_mm``, per time unit).
     optimizer : str
         ``"adam"`` or ``"lbfgs"``.
     stages : tuple of (str, int)
-        Gradient stages: the parameter group(s) (``"pose"``, ``"modes"``, ``"ops"``, or
-        ``"shape"``: the modes with a model, the operator amplitudes without one; joined by
-        ``+``) and the iterations of each. A group with no parameters (``modes`` without a
-        model) is dropped from its stage, and a stage left with nothing to fit is skipped; the
-        stage is reported by the groups it fitted.
+        Gradient stages: the parameter group(s) (``"pose"``, ``"modes"``, ``"ops"``, or ``"shape"``: the
+        modes with a model, the operator amplitudes without one; joined by ``+``) and the iterations of
+        each. A group with no parameters is dropped from its stage, and a stage left with nothing to fit
+        is skipped; the stage is reported by the groups it fitted.
     lr_pose, lr_modes, lr_ops : float
-        Adam step sizes: px and radians (x 0.02, scale x 0.02) per step for the pose,
-        standard deviations for the modes, log-amplitude for the operators.
+        Adam step sizes: px and radians (x 0.02, scale x 0.02) per step for the pose, standard deviations
+        for the modes, log-amplitude for the operators.
     operators : tuple of OperatorSpec
-        Operators with fitted amplitudes (eq. 5-10 at stations along the axis); only evaluated
-        when a stage fits them (``ops``, or ``shape`` without a model): the shape prior of a
-        fit without a model.
+        Operators with fitted amplitudes (eq. 5-10 at stations along the axis); only evaluated when a
+        stage fits them (``ops``, or ``shape`` without a model): the shape prior of a fit without a model.
     prior_weight, op_weight : float
         Weights of ``sum z^2`` and ``sum (log K)^2``.
     energy_rtol : float
-        A stage stops when the energy changed by less than this fraction over the last 5
-        iterations (:func:`stalled`).
-    splenium_scale
-        The splenium refit (:class:`jaxmesh.fitting.common.DynamicsConfig`); fits with a model skip it.
-    dt, kv, steps, speed_tol, integrator, relax_ks, relax_shear_ks, relax_rounds, relax_bound, relax_k_reg
-        The closing relaxation (:func:`jaxmesh.fitting.relax.relax`): bounded creep under the
-        image forces, so the boundary reaches edges the starting shape or the model's span
-        misses (``relax_ks=None`` or ``relax_rounds=0`` turns it off). ``relax_shear_ks`` is None
-        here (the shear springs softened as the others): the gradient stages already fit the shape,
-        and the softer shear springs of the dynamic fit lowered its dev Dice (0.9558 -> 0.9545).
+        A stage stops when the energy changed by less than this fraction over the last 5 iterations
+        (:func:`stalled`).
     """
 
-    sigmas: tuple[float, ...] = (3.5, 2.0, 1.0)
-    equilibrium: str = "implicit"
-    eps: float = 0.05
-    newton_iters: int = 8
-    newton_tol: float = 1e-3
-    bptt_steps: int = 400
-    bptt_dt: float = 0.1
-    bptt_kv: float = 1.0
-    bptt_tol: float = 1e-3
     optimizer: str = "adam"
     stages: tuple[tuple[str, int], ...] = (("shape", 30),)
     lr_pose: float = 0.3
@@ -159,39 +126,67 @@ class GradientConfig(FitConfig, DynamicsConfig):
     prior_weight: float = 1.0
     op_weight: float = 50.0
     energy_rtol: float = 1e-3
-    relax_shear_ks: float | None = None
 
     def __post_init__(self):
-        FitConfig.__post_init__(self)
-        DynamicsConfig.__post_init__(self)
-        if self.equilibrium not in ("implicit", "bptt"):
-            raise ValueError(f"equilibrium={self.equilibrium!r} is unknown; use 'implicit' or 'bptt'")
         if self.optimizer not in ("adam", "lbfgs"):
             raise ValueError(f"optimizer={self.optimizer!r} is unknown; use 'adam' or 'lbfgs'")
         for group, n in self.stages:
             bad = set(group.split("+")) - {"pose", "modes", "ops", "shape"}
             if bad or int(n) < 0:
                 raise ValueError(f"stage {(group, n)!r} must name pose/modes/ops/shape (joined by '+') with n >= 0")
-        if isinstance(self.newton_iters, bool) or int(self.newton_iters) < 1:
-            raise ValueError(f"newton_iters={self.newton_iters!r} must be an int >= 1")
-        self.check_positive("newton_tol", "bptt_tol")
+
+
+@conf.composed
+class GradientConfig:
+    """Options of the gradient fit (``segment(..., method="gradient")``), composed of parts.
+
+    Attributes
+    ----------
+    energy, pose, dynamics, ends, model, pixel_mm
+        The image energy, the pose grid, the guarded dynamics of the closing relaxation, the splenium
+        refit (fits with a model skip it), the start's mesh and the model's active modes, and the pixel
+        size: as the dynamic fit's (:class:`jaxmesh.DynamicConfig`).
+    relax : RelaxConfig
+        The closing relaxation (:func:`jaxmesh.fitting.relax.relax`): bounded creep under the image
+        forces, so the boundary reaches edges the starting shape or the model's span misses. Its
+        ``shear_ks`` is None here (the shear springs softened as the others): the gradient stages already
+        fit the shape, and the dynamic fit's softer shear springs lowered the dev Dice (0.9558 -> 0.9545).
+    equilibrium : EquilibriumConfig
+        The static equilibrium inside the energy and its gradient.
+    optim : OptimConfig
+        The optimiser, the stages and the priors.
+
+    Every option also has a flat name (:data:`jaxmesh.fitting.config.OPTIONS`), as ``jm.segment`` takes
+    it: ``GradientConfig.of(lr_pose=0.5)``.
+    """
+
+    energy: EnergyConfig = dataclasses.field(default_factory=EnergyConfig)
+    pose: PoseConfig = dataclasses.field(default_factory=PoseConfig)
+    dynamics: DynamicsConfig = dataclasses.field(default_factory=DynamicsConfig)
+    relax: RelaxConfig = dataclasses.field(default_factory=lambda: RelaxConfig(shear_ks=None))
+    ends: EndsConfig = dataclasses.field(default_factory=EndsConfig)
+    model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
+    equilibrium: EquilibriumConfig = dataclasses.field(default_factory=EquilibriumConfig)
+    optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
+    pixel_mm: float | None = None
 
     @classmethod
     def fast(cls, **overrides) -> GradientConfig:
         """The documented fast preset (:data:`PRESETS` ``"fast"``), for inits within about 10 px and 6 degrees
         (e.g. a fit carried over from the neighbouring slice)."""
-        return cls(**{**PRESETS["fast"], **overrides})
+        return preset_config("fast", **overrides)
 
     @classmethod
     def with_operators(cls, **overrides) -> GradientConfig:
         """The full schedule (:data:`PRESETS` ``"operators"``)."""
-        return cls(**{**PRESETS["operators"], **overrides})
+        return preset_config("operators", **overrides)
 
     def active_operators(self, n_modes: int = 0) -> tuple:
         """The operators a fit with ``n_modes`` modes evaluates: ``operators`` if a stage names ``ops``
         (or ``shape`` and there are no modes), else none."""
         want = {"ops"} | ({"shape"} if not n_modes else set())
-        return tuple(self.operators) if any(want & set(g.split("+")) for g, n in self.stages if n) else ()
+        stages = self.optim.stages
+        return tuple(self.optim.operators) if any(want & set(g.split("+")) for g, n in stages if n) else ()
 
 
 # ------------------------------------------------------------------------------------------
@@ -202,11 +197,11 @@ def gradient_stages(cfg: GradientConfig, n_modes: int, n_ops: int | None = None)
     sigma for later stages). ``shape`` is ``modes`` with modes, else ``ops``; a group with no
     parameters (``modes`` without modes, ``ops`` without operators) is dropped from its stage; a
     stage of 0 iterations or with no group left is skipped."""
-    sig = cfg.stage_sigmas
+    sig = cfg.energy.stage_sigmas
     n_ops = len(cfg.active_operators(n_modes)) if n_ops is None else n_ops
     sizes = {"pose": 4, "modes": n_modes, "ops": n_ops}
     out = []
-    for k, (group, iters) in enumerate(cfg.stages):
+    for k, (group, iters) in enumerate(cfg.optim.stages):
         names = [("modes" if n_modes else "ops") if g == "shape" else g for g in group.split("+")]
         groups = [g for g in dict.fromkeys(names) if sizes[g]]
         if not iters or not groups:
@@ -238,7 +233,7 @@ def preset_config(preset: str = "default", **overrides) -> GradientConfig:
     """The :class:`GradientConfig` of preset ``preset`` (:data:`PRESETS`), with single options overridden."""
     if preset not in PRESETS:
         raise ValueError(f"preset={preset!r} is unknown; choose one of {sorted(PRESETS)}")
-    return GradientConfig(**{**PRESETS[preset], **overrides})
+    return GradientConfig.of(**{**PRESETS[preset], **overrides})
 
 def stalled(e, e_old, k, rtol):
     """The early-stop rule of every gradient stage (Adam and L-BFGS): after at least 5 iterations, the
@@ -250,11 +245,11 @@ def stage_learning_rates(theta, cfg, group):
     """Adam step sizes of a stage: the configured ones for the groups it names, 0 for the others."""
     active = set(group.split("+"))
     dt = theta["pose"].dtype
-    pose_lr = jnp.array([cfg.lr_pose, cfg.lr_pose, 0.02 * cfg.lr_pose, 0.02 * cfg.lr_pose], dt)
+    pose_lr = jnp.array([cfg.optim.lr_pose, cfg.optim.lr_pose, 0.02 * cfg.optim.lr_pose, 0.02 * cfg.optim.lr_pose], dt)
     return {
         "pose": pose_lr * ("pose" in active),
-        "modes": jnp.full_like(theta["modes"], cfg.lr_modes * ("modes" in active)),
-        "ops": jnp.full_like(theta["ops"], cfg.lr_ops * ("ops" in active)),
+        "modes": jnp.full_like(theta["modes"], cfg.optim.lr_modes * ("modes" in active)),
+        "ops": jnp.full_like(theta["ops"], cfg.optim.lr_ops * ("ops" in active)),
     }
 
 
@@ -281,9 +276,9 @@ def stage_runner(cfg, specs, *, batched=False):
         (e, (x, _)), g = vg(theta, prob, x_warm)
         upd, state_new = adam.update(g, state, theta)
         new = jax.tree_util.tree_map(lambda p, u, s: p - s * u, theta, upd, lr)
-        new = {**new, "modes": jnp.clip(new["modes"], -cfg.mode_bound, cfg.mode_bound)}
+        new = {**new, "modes": jnp.clip(new["modes"], -cfg.model.bound, cfg.model.bound)}
         # early stop: hist[k % 5] holds E of 5 steps ago (the step that stops is not taken)
-        done_new = done | stalled(e, hist[k % 5], k, cfg.energy_rtol) | ~jnp.isfinite(e)
+        done_new = done | stalled(e, hist[k % 5], k, cfg.optim.energy_rtol) | ~jnp.isfinite(e)
         keep = lambda a, b: jnp.where(done_new, a, b)  # noqa: E731
         theta = jax.tree_util.tree_map(keep, theta, new)
         state = jax.tree_util.tree_map(keep, state, state_new)
@@ -309,17 +304,20 @@ def stage_runner(cfg, specs, *, batched=False):
 
 _RUNNERS: dict = {}
 
-#: The fields of a GradientConfig that the compiled stage runner depends on (the others, e.g. the
-#: sigmas, the pose grid or the relaxation, reach it only as traced inputs or not at all).
-RUNNER_FIELDS = ("equilibrium", "eps", "newton_iters", "newton_tol", "bptt_steps", "bptt_dt", "bptt_kv", "bptt_tol",
-                 "prior_weight", "op_weight", "mode_bound", "energy_rtol")
+def runner_settings(cfg) -> GradientConfig:
+    """The part of a configuration the compiled stage runner depends on: its equilibrium, the priors' weights,
+    the stop rule and the modes' bound, over the defaults elsewhere (the sigmas, the pose grid or the
+    relaxation reach the runner only as traced inputs or not at all)."""
+    return GradientConfig(equilibrium=cfg.equilibrium, model=ModelConfig(bound=cfg.model.bound),
+                          optim=OptimConfig(prior_weight=cfg.optim.prior_weight, op_weight=cfg.optim.op_weight,
+                                            energy_rtol=cfg.optim.energy_rtol))
 
 
 def runner(cfg, specs, batched=False):
-    """The compiled :func:`stage_runner` for a configuration: one program per distinct :data:`RUNNER_FIELDS`,
+    """The compiled :func:`stage_runner` for a configuration: one program per distinct :func:`runner_settings`,
     operators and batch mode (configurations differing elsewhere share it), kept on disk by
     :class:`jaxmesh.cache.Program` so that a later process neither traces nor compiles it again."""
-    settings = tuple((f, getattr(cfg, f)) for f in RUNNER_FIELDS)
+    settings = runner_settings(cfg)
     key = (settings, tuple(specs), batched)
     if key not in _RUNNERS:
         _RUNNERS[key] = functools.partial(_stage_program, settings=settings, specs=tuple(specs), batched=batched)
@@ -328,9 +326,8 @@ def runner(cfg, specs, batched=False):
 
 @program(static_argnames=("settings", "specs", "batched"))
 def _stage_program(theta, x_warm, prob, lr, iters, settings, specs, batched):
-    """:func:`stage_runner` for the configuration ``settings`` (its :data:`RUNNER_FIELDS`, as pairs)."""
-    return stage_runner(types.SimpleNamespace(**dict(settings)), specs, batched=batched)(theta, x_warm, prob, lr,
-                                                                                        iters)
+    """:func:`stage_runner` for the configuration ``settings`` (:func:`runner_settings`)."""
+    return stage_runner(settings, specs, batched=batched)(theta, x_warm, prob, lr, iters)
 
 
 def lbfgs_stage(cfg, specs, iters, theta, x_warm, prob, group):
@@ -360,7 +357,7 @@ def lbfgs_stage(cfg, specs, iters, theta, x_warm, prob, group):
         free, state, value = step(free, state)
         value = float(value)
         if not np.isfinite(value) or (hist and bool(stalled(value, hist[max(len(hist) - 5, 0)], len(hist),
-                                                            cfg.energy_rtol))):
+                                                            cfg.optim.energy_rtol))):
             break
         hist.append(value)
     theta = {**frozen, **free}
@@ -417,18 +414,18 @@ def prepare(image, init_mask, cfg, *, model=None, init_mesh=None, dtype=None, pe
     """Numpy-side preparation of one image: starting mesh, polarity and pose grid, fields."""
     img, m = check_inputs(image, init_mask)
     if model is not None:  # the model's mean placed on the init (its mesh when given)
-        base, shape = place_model(model, init_mesh if init_mesh is not None else m, levels=cfg.model_levels,
-                                  modes=cfg.model_modes, dtype=dtype)
+        base, shape = place_model(model, init_mesh if init_mesh is not None else m, levels=cfg.model.levels,
+                                  modes=cfg.model.modes, dtype=dtype)
     elif init_mesh is not None:
         base, shape = init_mesh, None
     else:
-        base, shape = mesh_from_mask(m, n_medial=cfg.n_medial, dtype=dtype), None
-    per_edge = per_edge or samples_per_edge(base, cfg.spacing)
+        base, shape = mesh_from_mask(m, n_medial=cfg.model.n_medial, dtype=dtype), None
+    per_edge = per_edge or samples_per_edge(base, cfg.energy.spacing)
     fields = FieldCache(cfg, img, m, base.x.dtype)
     c0 = jnp.mean(base.x, axis=0)
     best, q, energy, stages, base, c0 = find_pose(fields, cfg, base, c0, polarity_candidates(cfg, img, m),
                                                   per_edge=per_edge,
-                                                  stretches=cfg.stretches if shape is None else (1.0,))
+                                                  stretches=cfg.pose.stretches if shape is None else (1.0,))
     return Prepared(image=img, mask=m, base=base, shape=shape, fields=fields, c0=c0, polarity=best.polarity,
                     pose0=q, per_edge=per_edge, grid_energy=energy, grid_poses=best.evaluated, pose_stages=stages)
 
@@ -496,7 +493,7 @@ def fit_gradient(image, init_mask, *, model=None, config: GradientConfig | None 
         stages = []
         for group, iters, sigma in gradient_stages(cfg, int(theta["modes"].shape[0]), len(specs)):
             prob = make_problem(p, sigma)
-            if cfg.optimizer == "adam":
+            if cfg.optim.optimizer == "adam":
                 lr = stage_learning_rates(theta, cfg, group)
                 theta, x, e, n, res = runner(cfg, specs)(theta, x_warm, prob, lr, jnp.asarray(iters, jnp.int32))
             else:
@@ -535,9 +532,9 @@ def gradient_stage(cfg: GradientConfig, group, sigma, n, e, res, x) -> Stage:
         raise FloatingPointError(f"gradient fit: stage {group!r} produced a non-finite energy or shape; "
                                  "lower the learning rates (lr_*) or use equilibrium='bptt'")
     res = float(res)
-    tol = cfg.newton_tol
+    tol = cfg.equilibrium.newton_tol
     converged = res <= tol
-    path = "Newton" if cfg.equilibrium == "implicit" else "eq. 4"
+    path = "Newton" if cfg.equilibrium.method == "implicit" else "eq. 4"
     status = "OK" if converged else (f"EQUILIBRIUM NOT CONVERGED ({path} residual {res:.3g} > {tol:.3g}; "
                                      "the gradient is approximate)")
     return Stage(name=group, sigma=float(sigma), steps=int(n), status=status, energy=float(e),

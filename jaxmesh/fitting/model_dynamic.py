@@ -19,7 +19,7 @@ paper's schedule, reusing the stages of the dynamic fit (:mod:`jaxmesh.fitting.d
    of the hierarchy is active at a time (``model_levels``; by default level 0 only,
    the whole-axis models of S, B, TL and TR); a level's clipped deviation is
    then frozen into the offset of the next. Level 0 runs over the deformation sigmas
-   (``config.sigmas[1:]``, coarse to fine), finer levels at the finest sigma.
+   (``config.energy.sigmas[1:]``, coarse to fine), finer levels at the finest sigma.
 4. **Relaxation** under the image forces (the dynamic fit's relaxation rounds):
    rest lengths relaxed to the current lengths, springs softened, so the
    boundary can follow the image where the subject leaves the model's span.
@@ -74,10 +74,10 @@ class ModelSchedule:
         past 3-4 rounds the projections no longer move the fit (``splits.TUNED``).
     relax : str
         The closing relaxation under the image forces. ``"bounded"`` (default): the
-        dynamics run to equilibrium (``config.speed_tol``) with the last projected rest
+        dynamics run to equilibrium (``config.dynamics.speed_tol``) with the last projected rest
         lengths at full stiffness, then the bounded creep rounds of every fit
         (:func:`jaxmesh.fitting.relax.relax`: rest lengths reset to the current lengths within a
-        factor ``1 + config.relax_bound`` of the model's, springs softened by ``config.relax_ks``),
+        factor ``1 + config.relax.bound`` of the model's, springs softened by ``config.relax.ks``),
         so the boundary reaches edges outside the model's span while the bound keeps it near it;
         on dev (``experiments/splits.py``: MNI x = 0, 3, 6, phantoms 100..107, unperturbed, mirrored
         and warped) mean Dice 0.953 against 0.952 for ``"settle"``. ``"settle"``: the first part
@@ -157,11 +157,11 @@ def model_stage(model: ShapeModel, schedule: ModelSchedule, cfg: DynamicConfig, 
     dtype = mesh.x.dtype
     offset = model.mean_lengths
     energy, stages = ctx.energy, []
-    sigmas = cfg.stage_sigmas
-    for i, level in enumerate(cfg.model_levels):
+    sigmas = cfg.energy.stage_sigmas
+    for i, level in enumerate(cfg.model.levels):
         if int(level) >= model.n_levels:
             raise ValueError(f"model level {level} does not exist; the model has levels 0..{model.n_levels - 1}")
-        basis = model.basis(int(level), modes=cfg.model_modes, offset=offset, dtype=dtype)
+        basis = model.basis(int(level), modes=cfg.model.modes, offset=offset, dtype=dtype)
         if basis.n_weights == 0:  # nothing to fit at this level (e.g. a tiny training set)
             continue
         w = basis.zeros()
@@ -171,15 +171,15 @@ def model_stage(model: ShapeModel, schedule: ModelSchedule, cfg: DynamicConfig, 
 
             def run(dt, start=mesh, term=term, basis=basis, trace=trace):
                 out, ws, log_s, status = projected_dynamics(
-                    start, term, basis, jnp.asarray(dt, dtype), jnp.asarray(cfg.kv, dtype),
-                    jnp.asarray(cfg.mode_bound, dtype), project_every=schedule.project_every, rounds=schedule.rounds)
+                    start, term, basis, jnp.asarray(dt, dtype), jnp.asarray(cfg.dynamics.kv, dtype),
+                    jnp.asarray(cfg.model.bound, dtype), project_every=schedule.project_every, rounds=schedule.rounds)
                 trace.update(ws=ws, log_s=log_s)
                 return out, worst_status(status), schedule.rounds * schedule.project_every
 
             mesh, dt, status, steps = run_guarded(run, mesh, term, cfg, name=f"model level {level}", sigma=sigma)
             w = trace["ws"][-1]
             energy = float(boundary_energy(term, mesh.x))
-            lim = cfg.mode_bound * np.sqrt(np.asarray(basis.lam))
+            lim = cfg.model.bound * np.sqrt(np.asarray(basis.lam))
             stages.append(Stage(
                 name=f"model level {level}", sigma=float(sigma), steps=steps, status=status, energy=energy, dt=dt,
                 details=dict(modes=int(basis.n_weights), mahalanobis=float(mahalanobis(basis, w)),
@@ -222,21 +222,22 @@ def segment_with_model(image, init_mask, model, config=None, *, schedule: ModelS
     """
     model = as_model(model)
     schedule = schedule if schedule is not None else ModelSchedule()
-    cfg = config if config is not None else DynamicConfig(n_medial=model.n_medial)
+    cfg = config if config is not None else DynamicConfig.of(n_medial=model.n_medial)
     if "n_medial" in options and int(options["n_medial"]) != model.n_medial:
         raise ValueError(f"n_medial={options['n_medial']} does not match the shape model (n_medial="
                          f"{model.n_medial}); pass n_medial={model.n_medial} or retrain the model")
     cfg = DynamicConfig.resolve(cfg, "segment option", **options)
-    if cfg.n_medial != model.n_medial:
-        if config is not None and config.n_medial != model.n_medial:
-            raise ValueError(f"config.n_medial={config.n_medial} does not match the shape model (n_medial="
+    if cfg.model.n_medial != model.n_medial:
+        if config is not None and config.model.n_medial != model.n_medial:
+            raise ValueError(f"n_medial={config.model.n_medial} (the config's) does not match the shape model "
+                             f"(n_medial="
                              f"{model.n_medial}); use n_medial={model.n_medial} or retrain the model")
-        cfg = dataclasses.replace(cfg, n_medial=model.n_medial)
+        cfg = cfg.replace(n_medial=model.n_medial)
     _, m = check_inputs(image, init_mask)
     if init_mesh is None:
         init_mesh = mesh_from_mask(m, **model.mesh_options(), dtype=dtype)
     if schedule.relax == "settle":
-        cfg = dataclasses.replace(cfg, relax_ks=None)
+        cfg = cfg.replace(relax_ks=None)
     pixel_mm, cfg = cfg.pixel_mm, cfg.in_pixels()
     placed = model.place(init_mesh, dtype=dtype if dtype is not None else init_mesh.x.dtype)
     deform = functools.partial(model_stage, model, schedule, cfg)

@@ -24,7 +24,7 @@ from ..cache import program
 from ..equilibrium import equilibrium
 from ..geometry import pose_transform, to_device
 from ..mesh import SpringKind
-from .common import Stage, boundary_energy, boundary_energy_fn, pose_search
+from .common import Stage, boundary_energy, boundary_energy_fn, lower, pose_search
 
 __all__ = ["AXIAL_KINDS", "POSE_TRUST", "find_pose", "pose_dynamics", "stretched"]
 
@@ -100,7 +100,7 @@ def pose_dynamics(term, x0, c0, mass, q0, dt, gamma, steps_arr):
 
 def find_pose(fields, cfg, mesh, c0, candidates, *, per_edge, stretches=(1.0,)):
     """The pose grid (coarse at ``grid_sigma``, then fine) for each axial stretch of ``mesh``, and
-    ``cfg.pose_steps`` steps of :func:`pose_dynamics` for the best, at ``sigmas[0]``.
+    ``cfg.pose.pose_steps`` steps of :func:`pose_dynamics` for the best, at ``sigmas[0]``.
 
     Each factor of ``stretches`` gives a starting mesh (:func:`stretched`, about its own centroid;
     1.0: ``mesh`` about ``c0``) and its own grid; the stretch and pose of lowest boundary energy at
@@ -131,23 +131,27 @@ def find_pose(fields, cfg, mesh, c0, candidates, *, per_edge, stretches=(1.0,)):
         tried.append((float(factor), m, c, pose_search(fields, cfg, m, c, candidates, per_edge=per_edge, refine=True)))
     if not tried:  # no stretch settled: the mesh as given
         tried.append((1.0, mesh, c0, pose_search(fields, cfg, mesh, c0, candidates, per_edge=per_edge, refine=True)))
-    factor, mesh, c0, best = min(tried, key=lambda t: t[3].energy)
+    chosen = tried[0]  # the first stretch (1.0 first by default) unless another is lower beyond a tie
+    for t in tried[1:]:
+        if lower(t[3].energy, chosen[3].energy):
+            chosen = t
+    factor, mesh, c0, best = chosen
     q, energy = np.asarray(best.pose, np.float64), best.energy
-    stages = [Stage(name="pose grid", sigma=cfg.sigmas[0], steps=sum(t[3].evaluated for t in tried), status="OK",
+    stages = [Stage(name="pose grid", sigma=cfg.energy.sigmas[0], steps=sum(t[3].evaluated for t in tried), status="OK",
                     energy=energy, details=dict(grid_sigma=cfg.coarse_grid_sigma, stretch=factor,
                                                 stretch_energies=[(t[0], t[3].energy) for t in tried]))]
-    if cfg.pose_steps:
+    if cfg.pose.pose_steps:
         dt_ = mesh.x.dtype
         q_dyn = np.asarray(pose_dynamics(best.term, mesh.x, c0, mesh.mass, to_device(q, dt_), to_device(0.5, dt_),
-                                         to_device(0.5, dt_), to_device(np.zeros(cfg.pose_steps))), np.float64)
+                                         to_device(0.5, dt_), to_device(np.zeros(cfg.pose.pose_steps))), np.float64)
         e = float(boundary_energy(best.term, pose_transform(mesh.x, c0, to_device(q_dyn, dt_))))
         finite = bool(np.all(np.isfinite(q_dyn))) and np.isfinite(e)
-        trusted = finite and _trusted(q_dyn, q, cfg.shift)
-        ok = trusted and e <= energy
+        trusted = finite and _trusted(q_dyn, q, cfg.pose.shift)
+        ok = trusted and not lower(energy, e)  # not higher than the grid's pose, beyond the tie tolerance
         if ok:
             q, energy = q_dyn, e
         status = ("OK" if ok else "REVERTED to the grid pose" if not finite or trusted
                   else "REVERTED to the grid pose: the dynamics left its trust region")
-        stages.append(Stage(name="pose dynamics", sigma=cfg.sigmas[0], steps=cfg.pose_steps, status=status,
+        stages.append(Stage(name="pose dynamics", sigma=cfg.energy.sigmas[0], steps=cfg.pose.pose_steps, status=status,
                             energy=energy))
     return best, q, energy, stages, mesh, c0

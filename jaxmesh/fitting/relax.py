@@ -1,13 +1,13 @@
 """The guarded dynamics every fitting method ends with: :func:`settle` and the bounded relaxation.
 
-* :func:`run_guarded` is the one stability guard of the fits: dt is at most ``cfg.dt`` and at most
+* :func:`run_guarded` is the one stability guard of the fits: dt is at most ``cfg.dynamics.dt`` and at most
   90% of the scene's stability bound (:func:`jaxmesh.max_stable_dt`, strong image forces lower it),
   and a run that the guard still catches (non-finite, diverged, or an energy gain in a
   conservative, damped scene, i.e. a step overshooting the nonlinear image force) is rerun from
   the same start at half the dt, up to :data:`SETTLE_RETRIES` times. The dynamic fit's stages
   (:func:`settle`) and the model-driven stage (:mod:`jaxmesh.fitting.model_dynamic`) both use it.
 * :func:`settle` runs the dynamics (paper eq. 1-4) to equilibrium, in chunks of
-  :data:`CHUNK` steps that stop once the largest node speed is below ``cfg.speed_tol``.
+  :data:`CHUNK` steps that stop once the largest node speed is below ``cfg.dynamics.speed_tol``.
 * :func:`relax` is the closing relaxation of every method: rest lengths reset to the current
   lengths (plastic creep) and the springs softened by ``relax_ks``, ``relax_rounds`` times, each
   reset clipped to within a factor ``1 + relax_bound`` of the rest lengths the fit arrived with,
@@ -61,8 +61,9 @@ class DeformContext:
 
 
 def guard_dt(mesh, term, cfg) -> float:
-    """The time step of a guarded stage: ``min(cfg.dt, 0.9 * max_stable_dt(scene))``."""
-    return min(float(cfg.dt), 0.9 * max_stable_dt(mesh, integrator=cfg.integrator, kv=cfg.kv, forces=(term,)))
+    """The time step of a guarded stage: ``min(cfg.dynamics.dt, 0.9 * max_stable_dt(scene))``."""
+    dyn = cfg.dynamics
+    return min(float(dyn.dt), 0.9 * max_stable_dt(mesh, integrator=dyn.integrator, kv=dyn.kv, forces=(term,)))
 
 
 def run_guarded(run: Callable[[float], tuple], mesh, term, cfg, *, name: str, sigma, dt: float | None = None):
@@ -92,8 +93,8 @@ def run_guarded(run: Callable[[float], tuple], mesh, term, cfg, *, name: str, si
                 return out, dt, (f"ENERGY_GAIN at every dt down to {dt:.4g} ({SETTLE_RETRIES} halvings): not a "
                                  "time-step instability; the image energy is not smooth here"), int(steps)
             raise NonFiniteError(f"{name} stage (sigma {sigma}): the dynamics ended {Status(int(code)).name} even at "
-                                 f"dt={dt:.4g} ({SETTLE_RETRIES} halvings); lower k_ext (now {cfg.k_ext}) or raise "
-                                 f"kv (now {cfg.kv})")
+                                 f"dt={dt:.4g} ({SETTLE_RETRIES} halvings); lower k_ext (now {cfg.energy.k_ext}) or "
+                                 f"raise kv (now {cfg.dynamics.kv})")
         dt = dt / 2
     status = Status(int(code)).name + (f" (dt halved {attempt}x after the guard caught a step)" if attempt else "")
     return out, dt, status, int(steps)
@@ -102,8 +103,8 @@ def run_guarded(run: Callable[[float], tuple], mesh, term, cfg, *, name: str, si
 def settle(mesh, term, cfg, *, name, sigma, steps=None, dt=None):
     """Dynamics (eq. 4 by default) to equilibrium under the internal and image forces, guarded.
 
-    At most ``steps`` (default ``cfg.steps``) steps, in chunks of :data:`CHUNK` that stop at the
-    first one whose largest node speed falls below ``cfg.speed_tol``; each chunk is checked by
+    At most ``steps`` (default ``cfg.dynamics.steps``) steps, in chunks of :data:`CHUNK` that stop at the
+    first one whose largest node speed falls below ``cfg.dynamics.speed_tol``; each chunk is checked by
     the guard (:func:`run_guarded`; ``dt`` as there).
 
     Returns
@@ -113,15 +114,15 @@ def settle(mesh, term, cfg, *, name, sigma, steps=None, dt=None):
         Its ``energy`` is the boundary energy at the end; ``details["max_speed"]`` the largest
         node speed there (px per time unit: the equilibrium's residual).
     """
-    total = cfg.steps if steps is None else int(steps)
+    total = cfg.dynamics.steps if steps is None else int(steps)
     speed = {}
 
     def run(dt):
         cur, taken, code = mesh, 0, Status.OK
         while taken < total:
             n = min(CHUNK, total - taken)
-            cur, info = simulate(cur, dt=dt, steps=n, kv=cfg.kv, forces=(term,), tol=cfg.speed_tol,
-                                 integrator=cfg.integrator, return_info=True, raise_on_nonfinite=False,
+            cur, info = simulate(cur, dt=dt, steps=n, kv=cfg.dynamics.kv, forces=(term,), tol=cfg.dynamics.speed_tol,
+                                 integrator=cfg.dynamics.integrator, return_info=True, raise_on_nonfinite=False,
                                  check_stability=False)
             code = int(info.status)
             taken += int(info.steps_taken)
@@ -140,10 +141,10 @@ def relax(mesh, cfg, ctx: Any, *, name: str = "relax"):
     """The closing relaxation: ``relax_rounds`` rounds of creep under the image forces, bounded.
 
     Each round resets the rest lengths to the current lengths, clipped to within a factor
-    ``1 + cfg.relax_bound`` of the rest lengths at the start of the relaxation (the fit's own:
+    ``1 + cfg.relax.bound`` of the rest lengths at the start of the relaxation (the fit's own:
     the init's, or the shape model's), softens the springs to ``relax_ks`` times their
     stiffness (the shear springs to ``relax_shear_ks`` times, when given) and settles
-    (:func:`settle`) at the finest sigma, with the region term at ``cfg.relax_k_reg`` when given.
+    (:func:`settle`) at the finest sigma, with the region term at ``cfg.relax.k_reg`` when given.
     ``ctx`` has ``term(sigma, mesh, k_reg=...)`` (:class:`DeformContext`).
     The rounds share one scene (the same springs, softening and image term), so the stability
     bound is computed for the first and reused (the guard still checks every run).
@@ -153,26 +154,26 @@ def relax(mesh, cfg, ctx: Any, *, name: str = "relax"):
     with the mesh of the round before, and its stage says so.
     """
     stages = []
-    if cfg.relax_ks is None or not cfg.relax_rounds:
+    if cfg.relax.ks is None or not cfg.relax.rounds:
         return mesh, stages
     # numpy on the concrete mesh (the preparation of each round; the settle itself is compiled)
     dtype = mesh.x.dtype
     ks0, rest0 = mesh.ks, np.asarray(mesh.rest, np.float64)
-    soft = np.full(np.shape(ks0), float(cfg.relax_ks))
-    if cfg.relax_shear_ks is not None:
-        soft[np.asarray(mesh.kind) == SpringKind.SHEAR] = float(cfg.relax_shear_ks)
+    soft = np.full(np.shape(ks0), float(cfg.relax.ks))
+    if cfg.relax.shear_ks is not None:
+        soft[np.asarray(mesh.kind) == SpringKind.SHEAR] = float(cfg.relax.shear_ks)
     ks_soft = to_device(np.asarray(ks0, np.float64) * soft, dtype)
-    sigma = cfg.sigmas[-1]
-    if cfg.relax_bound is None:
+    sigma = cfg.energy.sigmas[-1]
+    if cfg.relax.bound is None:
         lo = hi = None
     else:
-        lo, hi = rest0 / (1.0 + cfg.relax_bound), rest0 * (1.0 + cfg.relax_bound)
+        lo, hi = rest0 / (1.0 + cfg.relax.bound), rest0 * (1.0 + cfg.relax.bound)
     dt = None
-    for _ in range(cfg.relax_rounds):
+    for _ in range(cfg.relax.rounds):
         rest = np.asarray(mesh.lengths(), np.float64)
         rest = to_device(rest if lo is None else np.clip(rest, lo, hi), dtype)
         start = dataclasses.replace(mesh, rest=rest, ks=ks_soft, v=to_device(np.zeros(mesh.v.shape), dtype))
-        term = ctx.term(sigma, start, k_reg=cfg.relax_k_reg)
+        term = ctx.term(sigma, start, k_reg=cfg.relax.k_reg)
         dt = guard_dt(start, term, cfg) if dt is None else dt
         try:
             mesh, st = settle(start, term, cfg, name=name, sigma=sigma, dt=dt)

@@ -43,7 +43,7 @@ def segment(image, init_mask, *, method: str = "dynamic", model=None, config=Non
         All options; ``**options`` override single fields (e.g. ``k_ext=30``, ``pixel_mm=2.0``).
     init_mesh : Mesh or None
         A starting mesh to use as given instead of meshing ``init_mask`` (whose medial axis then gets
-        the standard thickness, ``config.start_thickness``; :mod:`jaxmesh.fitting.start`).
+        the standard thickness, ``config.model.start_thickness``; :mod:`jaxmesh.fitting.start`).
     anterior : "right", "left" or None
         The side of the image the object's anterior end is on (for the CC: the genu). The fit
         runs in the canonical frame (anterior toward +col) and a ``"left"`` slice is mirrored
@@ -86,7 +86,7 @@ def segment(image, init_mask, *, method: str = "dynamic", model=None, config=Non
     if size_warning:
         warnings.warn(size_warning, UserWarning, stacklevel=2)
     n_medial = model.n_medial if model is not None else int(options.get(
-        "n_medial", config.n_medial if config is not None else DynamicConfig.n_medial))
+        "n_medial", config.model.n_medial if config is not None else DynamicConfig().model.n_medial))
     mesh0 = mesh1 = None  # the init's mesh and (with a model) its mirror's: the fit reuses the one it fits
     fallback = None  # whether the init's medial axis is its principal axis (meshing's fallback), once known
 
@@ -112,7 +112,7 @@ def segment(image, init_mask, *, method: str = "dynamic", model=None, config=Non
         init_mesh = mirror_mesh(init_mesh, width) if init_mesh is not None else mesh1
     elif init_mesh is None:
         init_mesh = mesh0
-    thickness = options.get("start_thickness", config.start_thickness if config is not None else "standard")
+    thickness = options.get("start_thickness", config.model.start_thickness if config is not None else "standard")
     if not given and model is None and thickness == "standard":
         if init_mesh is None:
             init_mesh = meshed(m, n_medial=n_medial, start="max_col")

@@ -32,7 +32,7 @@ import numpy as np
 from ..cache import program
 from ..geometry import to_device
 from ..stability import NonFiniteError
-from .common import Stage, boundary_energy
+from .common import ENERGY_RTOL, Stage, boundary_energy, lower
 from .energy import OperatorSpec, apply_operators
 
 __all__ = ["GENU_OPERATOR", "SPLENIUM_OPERATOR", "enlarge_ends", "folded_cells", "refit_genu", "refit_splenium"]
@@ -80,17 +80,18 @@ def enlarge_ends(mesh, ops):
 
 
 def refit_genu(mesh, energy, start, fit_from, cfg, ctx, *, splenium_stages=(), name: str = "genu"):
-    """As :func:`refit_splenium`, at the anterior end: the start's genu enlarged by ``cfg.genu_scale``.
+    """As :func:`refit_splenium`, at the anterior end: the start's genu enlarged by ``cfg.ends.genu_scale``.
 
     When the splenium refit was kept (its ``splenium_stages`` end with a KEPT decision), the refit's
     start has both ends enlarged, so that the genu refit does not undo it. Returns ``(mesh, energy,
-    stages)`` as :func:`refit_splenium`; no stages when ``cfg.genu_scale`` is None.
+    stages)`` as :func:`refit_splenium`; no stages when ``cfg.ends.genu_scale`` is None.
     """
-    if cfg.genu_scale is None:
+    if cfg.ends.genu_scale is None:
         return mesh, energy, []
     splenium_kept = bool(splenium_stages) and splenium_stages[-1].status.startswith("KEPT")
-    ops = ((GENU_OPERATOR, cfg.genu_scale),) + (((SPLENIUM_OPERATOR, cfg.splenium_scale),) if splenium_kept else ())
-    return _refit(mesh, energy, enlarge_ends(start, ops), fit_from, cfg, ctx, name, cfg.genu_scale)
+    ops = ((GENU_OPERATOR, cfg.ends.genu_scale),)
+    ops += ((SPLENIUM_OPERATOR, cfg.ends.splenium_scale),) if splenium_kept else ()
+    return _refit(mesh, energy, enlarge_ends(start, ops), fit_from, cfg, ctx, name, cfg.ends.genu_scale)
 
 
 def refit_splenium(mesh, energy, start, fit_from, cfg, ctx, *, name: str = "splenium"):
@@ -114,16 +115,16 @@ def refit_splenium(mesh, energy, start, fit_from, cfg, ctx, *, name: str = "sple
         says whether the refit was kept and why (its ``details``: both energies and fold counts).
         Empty when ``splenium_scale`` is None.
     """
-    if cfg.splenium_scale is None:
+    if cfg.ends.splenium_scale is None:
         return mesh, energy, []
-    return _refit(mesh, energy, enlarge_splenium(start, cfg.splenium_scale), fit_from, cfg, ctx, name,
-                  cfg.splenium_scale)
+    return _refit(mesh, energy, enlarge_splenium(start, cfg.ends.splenium_scale), fit_from, cfg, ctx, name,
+                  cfg.ends.splenium_scale)
 
 
 def _refit(mesh, energy, enlarged, fit_from, cfg, ctx, name, amplitude):
     """Fit ``enlarged`` (a start with an end enlarged) by ``fit_from``; keep it if better than ``mesh``."""
-    sigma = cfg.sigmas[-1]
-    score = ctx.term(sigma, mesh, k_reg=cfg.relax_k_reg)
+    sigma = cfg.energy.sigmas[-1]
+    score = ctx.term(sigma, mesh, k_reg=cfg.relax.k_reg)
     e_fit, f_fit = float(boundary_energy(score, mesh.x)), folded_cells(mesh)
     try:
         cand, _, more = fit_from(enlarged)
@@ -132,13 +133,14 @@ def _refit(mesh, energy, enlarged, fit_from, cfg, ctx, name, amplitude):
     more = [dataclasses.replace(s, name=f"{name} {s.name}") for s in more]
     e_cand, f_cand = float(boundary_energy(score, cand.x)), folded_cells(cand)
     finite = bool(np.all(np.isfinite(np.asarray(cand.x)))) and np.isfinite(e_cand)
-    keep = finite and e_cand < e_fit and f_cand <= f_fit
+    better = finite and lower(e_cand, e_fit)  # lower beyond the tie tolerance, ENERGY_RTOL
+    keep = better and f_cand <= f_fit
     if keep:
         status = f"KEPT: energy {e_cand:.5g} < the fit's {e_fit:.5g}"
     elif not finite:
         status = "NOT KEPT: the refit is not finite"
-    elif e_cand >= e_fit:
-        status = f"NOT KEPT: energy {e_cand:.5g} >= the fit's {e_fit:.5g}"
+    elif not better:
+        status = f"NOT KEPT: energy {e_cand:.5g} not below the fit's {e_fit:.5g} (ties within {ENERGY_RTOL:g} kept)"
     else:
         status = f"NOT KEPT: {f_cand} folded cells > the fit's {f_fit}"
     summary = Stage(name=name, sigma=float(sigma), steps=0, status=status,

@@ -6,7 +6,7 @@ axis curves, but not of its thickness: a start 2 px too thin, or a thin arc draw
 made the pose grid (which scales every spring alike) shrink the mesh onto part of the object, and a
 start 2 px too thick made it grow onto the tissue around it; the bounded creep of the closing
 relaxation could not undo either (on the MNI dev slices, areas from six reasonable starts spread by
-44-195 %, ``experiments/measure_stability.py``). So by default (``FitConfig.start_thickness =
+44-195 %, ``experiments/measure_stability.py``). So by default (``ModelConfig.start_thickness =
 "standard"``) the start keeps only the init's medial chain, and its boundary nodes are placed at the
 standard half-thickness (:func:`standard_profile`) along the chain's normals, as fractions of the
 chain's length (so that the profile scales with the object). The image then decides the thickness,
@@ -30,7 +30,7 @@ from ..templates import from_medial
 
 __all__ = ["START_THICKNESS", "profile_of", "standard_profile", "with_standard_thickness"]
 
-#: The values of ``FitConfig.start_thickness``.
+#: The values of ``ModelConfig.start_thickness``.
 START_THICKNESS = ("standard", "init")
 
 #: Nodes of the mesh the standard profile was measured on.

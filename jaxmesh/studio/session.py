@@ -64,10 +64,10 @@ def local_fit_options() -> dict:
     import jaxmesh as jm
 
     cfg = jm.DynamicConfig()
-    n_shift = len(np.arange(-cfg.shift, cfg.shift + 1e-9, cfg.shift_step))
+    n_shift = len(np.arange(-cfg.pose.shift, cfg.pose.shift + 1e-9, cfg.pose.shift_step))
     return dict(shift=0.4, shift_step=0.8 / max(n_shift - 1, 1),
-                angles=tuple(float(a) for a in np.linspace(-1.0, 1.0, len(cfg.angles))),
-                scales=tuple(float(s) for s in np.linspace(0.99, 1.02, len(cfg.scales))), stretches=(1.0,))
+                angles=tuple(float(a) for a in np.linspace(-1.0, 1.0, len(cfg.pose.angles))),
+                scales=tuple(float(s) for s in np.linspace(0.99, 1.02, len(cfg.pose.scales))), stretches=(1.0,))
 
 #: Operators of the page: name -> (jaxmesh function name, uses a region).
 OPERATORS = {"bulge": ("bulge", True), "stretch": ("stretch", True), "local_scale": ("local_scale", True),
