@@ -19,7 +19,7 @@ import jaxmesh as jm  # noqa: E402
 
 
 def pytest_configure(config):
-    config.addinivalue_line("markers", "x64: run with jax_enable_x64 on (float64 available), for this test or module only")
+    config.addinivalue_line("markers", "x64: run with jax_enable_x64 on (float64 available), for this test or module")
 
 
 def _x64(node):

@@ -204,16 +204,17 @@ def test_anatomical_frame_against_numpy():
         anatomical_frame(np.stack([10 * np.cos(t), 10 * np.sin(t)], axis=1))
 
 
+@pytest.mark.x64  # exact invariance, at float64 precision (float32 agreement: tests/test_float32.py)
 def test_a_rigid_motion_changes_no_measure(mni):
     mesh = jm.mesh_from_mask(mni[1], n_medial=30)
     a = measure(mesh, pixel_mm=1.0)
     for angle, shift in ((25.0, (3.0, -7.0)), (-40.0, (-5.5, 12.25)), (80.0, (0.0, 0.0))):
         b = measure(moved(mesh, angle, shift), pixel_mm=1.0)
         ra, rb = a.csv_row(), b.csv_row()
-        for k in ra:  # float32 positions: a moved node is rounded by about 1e-7 of its coordinates
-            assert rb[k] == pytest.approx(ra[k], rel=2e-5, abs=2e-5), (angle, k)
-        assert np.allclose(b.thickness_mm, a.thickness_mm, rtol=2e-5, atol=2e-5)
-        assert b.frame.angle_deg == pytest.approx(a.frame.angle_deg + angle, abs=1e-5)
+        for k in ra:
+            assert rb[k] == pytest.approx(ra[k], rel=1e-6, abs=1e-6), (angle, k)
+        assert np.allclose(b.thickness_mm, a.thickness_mm, rtol=1e-6, atol=1e-6)
+        assert b.frame.angle_deg == pytest.approx(a.frame.angle_deg + angle, abs=1e-6)
 
 
 def test_a_mask_measured_in_any_pose_gives_the_same_numbers(mni):

@@ -180,7 +180,7 @@ def test_model_stage_is_guarded_and_reports_the_runs_status(mni0, mni_model, mon
     assert halvings and calls[1] == pytest.approx(calls[0] / 2)
     assert model_stages[0].dt == pytest.approx(calls[0] / 2 ** int(halvings.group(1)))
     assert all(s.status.startswith(("OK", "CONVERGED")) for s in model_stages[1:])
-    assert calls[0] <= jm.DynamicConfig().dynamics.dt * (1 + 1e-6) and dice(mask, ref) >= 0.9  # dt as float32
+    assert calls[0] <= float(np.float32(jm.DynamicConfig().dynamics.dt)) and dice(mask, ref) >= 0.9  # dt in float32
 
     def always_bad(mesh, term, basis, dt, *a, **k):
         out, w, s, status = real(mesh, term, basis, dt, *a, **k)
